@@ -1,0 +1,170 @@
+"""The ``pina-studio`` command line: every job the GUI does, as a subcommand.
+
+Each subcommand is a thin wrapper over one ``capture``/``core`` function, so the CLI,
+the GUI and the tests run the same code. A problem with the user's input ends the
+command with one sentence on stderr and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from capture.frames import CaptureError
+
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    """Exception types whose message is meant for the user (printed without traceback)."""
+    return (CaptureError,)
+
+
+# ----------------------------------------------------------------------- commands
+def cmd_info(args: argparse.Namespace) -> int:
+    """Print what a k4a recording holds: tracks, modes, frame count, duration, intrinsics."""
+    from capture.mkv_reader import MkvReader
+
+    with MkvReader(args.file) as reader:
+        print(describe_recording(reader))
+    return 0
+
+
+def describe_recording(reader) -> str:
+    """A human-readable summary of an open :class:`capture.mkv_reader.MkvReader`."""
+    lines = [f"{reader.path}"]
+    for track in reader.tracks:
+        fourcc = f" {track.fourcc}" if track.fourcc else ""
+        mode = f"  mode {track.mode}" if track.mode else ""
+        lines.append(f"  track {track.name:<6} {track.codec}{fourcc}  {track.width}x{track.height}{mode}")
+    lines.append(f"  depth mode   {reader.depth_mode}")
+    lines.append(f"  colour mode  {reader.color_mode or 'none'}")
+    lines.append(f"  frames       {reader.frame_count} at {reader.fps} fps, {reader.duration_s:.2f} s")
+    serial = reader.tags.get("K4A_DEVICE_SERIAL_NUMBER")
+    if serial:
+        lines.append(f"  device       serial {serial}")
+    for name, cam in (("depth", reader.calibration.depth), ("colour", reader.calibration.color)):
+        lines.append(f"  {name:<6} intrinsics {cam.width}x{cam.height}  fx {cam.fx:.2f}  fy {cam.fy:.2f}  "
+                     f"cx {cam.cx:.2f}  cy {cam.cy:.2f}")
+    return "\n".join(lines)
+
+
+def open_live_source(name: str, *, seconds: float, fps: int, seed: int):
+    """The frame source behind ``record --source``: the synthetic renderer or a Kinect."""
+    if name == "synthetic":
+        from capture.synthetic import SyntheticSource
+
+        return SyntheticSource(num_frames=max(1, round(seconds * fps)), fps=fps, seed=seed)
+    from capture.kinect import KinectSource, kinect_status
+
+    available, reason = kinect_status()
+    if not available:
+        raise CaptureError(reason)
+    return KinectSource(fps=fps)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """Record from a source into a k4a ``.mkv``, with a progress bar; Ctrl-C keeps the file."""
+    from tqdm import tqdm
+
+    from capture.recording import record
+
+    source = open_live_source(args.source, seconds=args.seconds, fps=args.fps, seed=args.seed)
+    total = round(args.seconds * args.fps)
+    with source, tqdm(total=total, unit="frame", desc="recording", disable=args.quiet) as bar:
+        summary = record(source, args.out, seconds=args.seconds, on_frame=lambda frame, n: bar.update(1))
+    print(f"wrote {summary.path}: {summary.frames} frames, {summary.duration_s:.2f} s, "
+          f"{summary.dropped} dropped")
+    return 0
+
+
+def cmd_points(args: argparse.Namespace) -> int:
+    """Write the segmented person of one frame as a coloured point cloud with normals."""
+    from capture.mkv_reader import MkvReader
+    from core.pointcloud import person_cloud, save_ply
+
+    with MkvReader(args.file) as reader:
+        count = reader.frame_count
+        if not 0 <= args.frame < count:
+            raise CaptureError(f"{reader.path} has {count} frames; --frame must be between 0 and {count - 1}.")
+        cloud = person_cloud(reader.frame(args.frame), reader.calibration)
+    if len(cloud) == 0:
+        raise CaptureError(f"No person was found in frame {args.frame} of {args.file}; "
+                           "stand 0.5-4 m in front of the camera.")
+    save_ply(cloud, args.out)
+    print(f"wrote {args.out}: {len(cloud)} points with normals and colour")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The main job on a shipped default: record a synthetic capture and summarise it."""
+    from capture.mkv_reader import MkvReader
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    recording = out / "synthetic.mkv"
+    cmd_record(argparse.Namespace(source="synthetic", seconds=args.seconds, fps=30, seed=0,
+                                  out=recording, quiet=args.quiet))
+    with MkvReader(recording) as reader:
+        print(describe_recording(reader))
+    return cmd_points(argparse.Namespace(file=recording, frame=0, out=out / "person.ply"))
+
+
+# ----------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pina-studio", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    info = sub.add_parser("info", help="describe a k4a .mkv recording")
+    info.add_argument("file", type=Path)
+    info.set_defaults(run=cmd_info)
+
+    rec = sub.add_parser("record", help="record RGB-D frames to a k4a .mkv")
+    rec.add_argument("--source", choices=("synthetic", "kinect"), default="synthetic")
+    rec.add_argument("--seconds", type=_positive_float, default=5.0)
+    rec.add_argument("--fps", type=int, choices=(5, 15, 30), default=30)
+    rec.add_argument("--seed", type=int, default=0, help="noise seed of the synthetic source")
+    rec.add_argument("--out", type=Path, required=True)
+    rec.add_argument("--quiet", action="store_true", help="no progress bar")
+    rec.set_defaults(run=cmd_record)
+
+    pts = sub.add_parser("points", help="write one frame's segmented person as a .ply point cloud")
+    pts.add_argument("file", type=Path)
+    pts.add_argument("--frame", type=int, default=0)
+    pts.add_argument("--out", type=Path, required=True)
+    pts.set_defaults(run=cmd_points)
+
+    demo = sub.add_parser("demo", help="run the main job on the shipped synthetic default")
+    demo.add_argument("--out", type=Path, default=Path("demo"))
+    demo.add_argument("--seconds", type=_positive_float, default=2.0)
+    demo.add_argument("--quiet", action="store_true")
+    demo.set_defaults(run=cmd_demo)
+    return parser
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError("must be positive")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: run one subcommand; user errors → one line on stderr, exit code 2."""
+    args = build_parser().parse_args(argv)
+    run: Callable[[argparse.Namespace], int] = args.run
+    try:
+        return run(args)
+    except _user_errors() as error:
+        print(f"pina-studio: error: {error}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("pina-studio: interrupted; files written so far are kept.", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
