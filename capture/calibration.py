@@ -147,31 +147,61 @@ class CameraIntrinsics:
         valid &= (uv[..., 1] >= -0.5) & (uv[..., 1] < self.height - 0.5)
         return uv, valid
 
+    def _distort_with_jacobian(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The distortion of :meth:`distort` on flat arrays of undistorted normalised ``x, y``,
+        and its analytic Jacobian: returns ``(xd, yd, dxd/dx, dxd/dy, dyd/dx, dyd/dy)``."""
+        k1, k2, k3, k4, k5, k6 = self.k
+        p1, p2 = self.p1, self.p2
+        tangential = 1.0 if self.rational_6kt else 2.0
+        xp, yp = x - self.codx, y - self.cody
+        xp2, yp2, xyp = xp * xp, yp * yp, xp * yp
+        rs = xp2 + yp2
+        a = 1 + rs * (k1 + rs * (k2 + rs * k3))
+        b = 1 + rs * (k4 + rs * (k5 + rs * k6))
+        b = np.where(b != 0, b, 1.0)
+        da = k1 + rs * (2 * k2 + 3 * k3 * rs)
+        db = k4 + rs * (2 * k5 + 3 * k6 * rs)
+        d = a / b
+        dd = 2 * (da * b - a * db) / (b * b)  # d(d)/d(rs) times d(rs)/d(xp) / xp = 2
+        xd = xp * d + (rs + 2 * xp2) * p2 + tangential * xyp * p1 + self.codx
+        yd = yp * d + (rs + 2 * yp2) * p1 + tangential * xyp * p2 + self.cody
+        cross = xyp * dd
+        dxd_dx = d + xp2 * dd + 6 * xp * p2 + tangential * yp * p1
+        dxd_dy = cross + 2 * yp * p2 + tangential * xp * p1
+        dyd_dx = cross + 2 * xp * p1 + tangential * yp * p2
+        dyd_dy = d + yp2 * dd + 6 * yp * p1 + tangential * xp * p2
+        return xd, yd, dxd_dx, dxd_dy, dyd_dx, dyd_dy
+
     def undistort(self, uv: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
         """Pixels ``(..., 2)`` → undistorted normalised rays (x/z, y/z) and a validity mask.
 
-        Gauss–Newton on the distortion model (as the SDK's iterative unprojection does),
-        vectorised over all pixels; a pixel is valid where the solution re-projects to
-        within 1e-3 px and lies inside the model's radius.
+        Gauss–Newton on the distortion model (as the SDK's iterative unprojection does)
+        with its analytic Jacobian, in float64, vectorised over all pixels; each pixel stops
+        iterating once its step is below 1e-12 (normalised units), or after ``iterations``
+        steps. A pixel is valid where the solution re-projects to within 1e-3 px and lies
+        inside the model's radius.
         """
         uv = np.asarray(uv, dtype=np.float64)
         target = (uv - [self.cx, self.cy]) / [self.fx, self.fy]
         if not self.has_distortion:
             return target, self._within_radius(target)
-        xy = target.copy()
-        eps = 1e-7
+        target_x, target_y = target[..., 0].ravel(), target[..., 1].ravel()
+        x, y = target_x.copy(), target_y.copy()
+        active = np.arange(x.size)
         for _ in range(iterations):
-            residual = self.distort(xy) - target
-            jx = (self.distort(xy + [eps, 0]) - self.distort(xy - [eps, 0])) / (2 * eps)
-            jy = (self.distort(xy + [0, eps]) - self.distort(xy - [0, eps])) / (2 * eps)
-            a, c = jx[..., 0], jx[..., 1]  # J = [[a, b], [c, d]], columns d/dx, d/dy
-            b, d = jy[..., 0], jy[..., 1]
+            xa, ya = x[active], y[active]
+            xd, yd, a, b, c, d = self._distort_with_jacobian(xa, ya)
+            rx, ry = xd - target_x[active], yd - target_y[active]
             det = a * d - b * c
             det = np.where(np.abs(det) > 1e-12, det, 1e-12)
-            dx = (d * residual[..., 0] - b * residual[..., 1]) / det
-            dy = (-c * residual[..., 0] + a * residual[..., 1]) / det
-            xy[..., 0] -= dx
-            xy[..., 1] -= dy
+            dx = (d * rx - b * ry) / det
+            dy = (-c * rx + a * ry) / det
+            x[active], y[active] = xa - dx, ya - dy
+            step = np.abs(dx) + np.abs(dy)
+            active = active[np.isfinite(step) & (step > 1e-12)]
+            if active.size == 0:
+                break
+        xy = np.stack([x, y], axis=-1).reshape(target.shape)
         error_px = np.linalg.norm((self.distort(xy) - target) * [self.fx, self.fy], axis=-1)
         valid = np.isfinite(error_px) & (error_px < 1e-3) & self._within_radius(xy)
         return xy, valid
@@ -238,7 +268,7 @@ class Calibration:
             depth_cam = by_location["CALIBRATION_CameraLocationD0"]
             color_cam = by_location["CALIBRATION_CameraLocationPV0"]
             depth = _intrinsics_from_json(depth_cam, DEPTH_MODES[depth_mode])
-            color = _intrinsics_from_json(color_cam, color_geometry)
+            color = _intrinsics_from_json(_as_4x3_sensor(color_cam), color_geometry)
             depth_rt, color_rt = _rt(depth_cam), _rt(color_cam)
         except (ValueError, KeyError, TypeError, IndexError, UnicodeDecodeError) as error:
             raise CaptureError(f"The calibration data is malformed ({_describe(error)}).") from None
@@ -276,6 +306,20 @@ def _rt(camera: dict) -> tuple[np.ndarray, np.ndarray]:
     if not (np.isfinite(rotation).all() and np.isfinite(translation).all()):
         raise ValueError("non-finite extrinsics")
     return rotation, translation
+
+
+def _as_4x3_sensor(camera: dict) -> dict:
+    """Legacy colour calibrations are normalised to a 16:9 sensor (3840×2160, e.g. the
+    SDK's own test data); like the SDK, map them onto the 4:3 one (4096×3072) first: the
+    16:9 image is its 2304-row band starting 384 rows down."""
+    width, height = camera.get("SensorWidth", 4096), camera.get("SensorHeight", 3072)
+    if width * 9 // 16 != height:
+        return camera
+    params = [float(x) for x in camera["Intrinsics"]["ModelParameters"]]
+    params[1] = (params[1] * 2304 + 384) / 3072  # cy
+    params[3] = params[3] * 2304 / 3072  # fy
+    return {**camera, "SensorWidth": 4096, "SensorHeight": 3072,
+            "Intrinsics": {**camera["Intrinsics"], "ModelParameters": params}}
 
 
 def _intrinsics_from_json(camera: dict, mode: ModeGeometry) -> CameraIntrinsics:
