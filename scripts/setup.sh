@@ -30,5 +30,5 @@ extras=""
 install_system_packages
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}" -e ".${extras}"
-# Anny builds its model data once (~90 s, ~800 MB in ~/.cache/anny); do it now, not mid-run.
-.venv/bin/python -c "import anny; anny.Anny()" >/dev/null 2>&1
+# Anny builds its model data once (~90 s; 50 MB kept in ~/.cache/pina-studio/anny); do it now, not mid-run.
+.venv/bin/python -c "from core.body import load_anny; load_anny()" >/dev/null 2>&1
