@@ -86,9 +86,10 @@ class SegmentationOptions:
         ransac_iterations: candidate planes tried (all at once, vectorised).
         cluster_max_jump_m: neighbouring pixels whose depths differ by more than this
             belong to different objects (a depth discontinuity).
-        min_person_size_m: a largest cluster whose bounding box has a shorter diagonal
-            than this (metres) is not a person (a cup, a chair leg): the result is empty.
-            Metric, so it means the same in every depth mode and at every distance.
+        min_person_size_m, max_person_size_m: a cluster whose bounding box diagonal
+            (metres) is outside this range is not a person (a cup, a chair leg; a wall,
+            a desk top). Metric, so it means the same in every depth mode and distance.
+        candidate_clusters: how many of the biggest clusters are tried, biggest first.
         seed: seed of the RANSAC sampling, so results are reproducible.
     """
 
@@ -100,6 +101,8 @@ class SegmentationOptions:
     ransac_samples: int = 2000
     ransac_iterations: int = 200
     cluster_max_jump_m: float = 0.05
+    max_person_size_m: float = 3.0
+    candidate_clusters: int = 4
     min_person_size_m: float = 0.5
     seed: int = 0
 
@@ -212,7 +215,8 @@ def segment_person(cloud: PointCloud, options: SegmentationOptions | None = None
     1. keep ``near_m <= z <= far_m``;
     2. find the floor (:func:`fit_floor_plane`) and drop points within
        ``floor_tolerance_m`` of it or below it;
-    3. keep the largest connected cluster on the depth grid (:func:`largest_cluster`).
+    3. keep the biggest person-sized connected cluster on the depth grid
+       (:func:`connected_clusters`).
 
     Returns an empty cloud when nothing person-sized is left (e.g. an empty room).
 
@@ -228,10 +232,13 @@ def segment_person(cloud: PointCloud, options: SegmentationOptions | None = None
     cloud = cloud.select(keep)
     if len(cloud) == 0:
         return PointCloud.empty()
-    person = cloud.select(largest_cluster(cloud, options.cluster_max_jump_m))
-    if np.linalg.norm(np.ptp(person.points, axis=0)) < options.min_person_size_m:
-        return PointCloud.empty()
-    return person
+    labels, by_size = connected_clusters(cloud, options.cluster_max_jump_m)
+    for label in by_size[: options.candidate_clusters]:
+        candidate = cloud.select(labels == label)
+        size = np.linalg.norm(np.ptp(candidate.points, axis=0))
+        if options.min_person_size_m <= size <= options.max_person_size_m:
+            return candidate
+    return PointCloud.empty()
 
 
 def fit_floor_plane(points: np.ndarray, options: SegmentationOptions) -> Plane | None:
@@ -290,8 +297,8 @@ def _refit_plane(inliers: np.ndarray, max_tilt_deg: float) -> Plane | None:
     return Plane(normals[0], float(offsets[0]))
 
 
-def largest_cluster(cloud: PointCloud, max_jump_m: float) -> np.ndarray:
-    """``(N,)`` bool: the points of the biggest connected object, by pixel count.
+def connected_clusters(cloud: PointCloud, max_jump_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(N,)`` cluster label of each point, and the labels sorted by pixel count (biggest first).
 
     Two 4-neighbouring depth pixels are connected when both have a point and their depths
     differ by at most ``max_jump_m``. The graph is labelled exactly with one
@@ -311,7 +318,8 @@ def largest_cluster(cloud: PointCloud, max_jump_m: float) -> np.ndarray:
     _, labels = cv2.connectedComponents(grid, connectivity=4, ltype=cv2.CV_32S)
     point_labels = labels[2 * (v - v0), 2 * (u - u0)]
     sizes = np.bincount(point_labels)
-    return point_labels == int(np.argmax(sizes))
+    present = np.flatnonzero(sizes)
+    return point_labels, present[np.argsort(-sizes[present], kind="stable")]
 
 
 # --------------------------------------------------------------------- normals

@@ -320,7 +320,9 @@ def test_closed_form_eigenvectors_match_numpy():
 # ----------------------------------------------------------------- real data, PLY
 def test_real_frame_pipeline_gives_a_consistent_cloud(real):
     frame, calibration = real
-    cloud = person_cloud(frame, calibration)  # a mug on a desk: the largest object is kept
+    assert len(person_cloud(frame, calibration)) == 0, "a mug on a desk: nothing person-sized"
+    anything = SegmentationOptions(max_person_size_m=np.inf)  # keep the biggest object whatever its size
+    cloud = person_cloud(frame, calibration, anything)
     assert len(cloud) > 1000
     assert cloud.points.shape == cloud.normals.shape == cloud.colors.shape == (len(cloud), 3)
     assert (np.einsum("ij,ij->i", cloud.normals, -cloud.points) > 0).all()
