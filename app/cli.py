@@ -113,6 +113,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return cmd_points(argparse.Namespace(file=recording, frame=0, out=out / "person.ply"))
 
 
+def cmd_gui(args: argparse.Namespace) -> int:
+    """Open the PINA Studio window, replaying FILE when given."""
+    from app.main_window import run_gui
+
+    return run_gui(args.file)
+
+
 # ----------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pina-studio", description=__doc__.split("\n")[0])
@@ -142,6 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seconds", type=_positive_float, default=2.0)
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(run=cmd_demo)
+
+    gui = sub.add_parser("gui", help="open the PINA Studio window")
+    gui.add_argument("file", type=Path, nargs="?", help="a k4a .mkv recording to replay")
+    gui.set_defaults(run=cmd_gui)
     return parser
 
 

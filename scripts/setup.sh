@@ -1,33 +1,41 @@
 #!/usr/bin/env bash
 # Create .venv and install PINA Studio into it; `setup.sh dev` adds the test tools.
 #
-# System libraries: Open3D needs libusb-1.0 and EGL/GL (Debian: libusb-1.0-0 libegl1 libgl1);
-# they are installed with apt-get when missing and we may (root or sudo).
+# Missing Debian packages are installed with apt-get (as root, or with sudo).
 # torch is pinned to the CPU build for machines without a GPU; on a CUDA machine,
 # install your CUDA torch into .venv first and run with TORCH_SPEC=torch.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-SYSTEM_PACKAGES="libusb-1.0-0 libegl1 libgl1 libgomp1"
+# Debian packages: Open3D needs libusb and EGL/GL; the Qt window needs the xcb plugin's
+# libraries; the tests run the OpenGL views for real under Xvfb.
+RUNTIME_PACKAGES="libusb-1.0-0 libegl1 libgl1 libglx-mesa0 libgl1-mesa-dri libegl-mesa0 libgomp1
+  libxcb-cursor0 libxcb-icccm4 libxcb-keysyms1 libxcb-image0 libxcb-render-util0 libxcb-randr0
+  libxcb-shape0 libxcb-xfixes0 libxcb-xkb1 libxkbcommon-x11-0 libx11-xcb1 libfontconfig1
+  libglib2.0-0 fonts-dejavu-core"
+TEST_PACKAGES="xvfb xauth"
+
 install_system_packages() {
+    command -v dpkg-query >/dev/null || { echo "note: not a Debian system; install the equivalents of: $*" >&2; return 0; }
     local missing=""
-    for lib in libusb-1.0.so.0 libEGL.so.1 libGL.so.1 libgomp.so.1; do
-        ldconfig -p | grep -q "$lib" || missing="$missing $lib"
+    for package in "$@"; do
+        dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed" || missing="$missing $package"
     done
     [ -z "$missing" ] && return 0
     local sudo=""
     [ "$(id -u)" -ne 0 ] && sudo="sudo"
-    if command -v apt-get >/dev/null && { [ -z "$sudo" ] || command -v sudo >/dev/null; }; then
-        echo "installing system libraries ($missing) with apt-get" >&2
-        $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq $SYSTEM_PACKAGES >/dev/null
-    else
-        echo "warning: missing$missing; install $SYSTEM_PACKAGES with your package manager" >&2
+    if [ -n "$sudo" ] && ! command -v sudo >/dev/null; then
+        echo "warning: missing Debian packages:$missing (install them as root)" >&2
+        return 0
     fi
+    echo "installing Debian packages:$missing" >&2
+    $sudo apt-get update -qq >/dev/null
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends $missing >/dev/null
 }
 
 extras=""
 [ "${1:-}" = "dev" ] && extras="[dev]"
-install_system_packages
+if [ -n "$extras" ]; then install_system_packages $RUNTIME_PACKAGES $TEST_PACKAGES; else install_system_packages $RUNTIME_PACKAGES; fi
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}" -e ".${extras}"
 # Anny builds its model data once (~90 s; 50 MB kept in ~/.cache/pina-studio/anny); do it now, not mid-run.

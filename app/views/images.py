@@ -1,0 +1,83 @@
+"""Colour and depth image views (pyqtgraph): fast ``ImageItem`` updates in a locked-aspect box.
+
+Images are row-major numpy arrays as :class:`capture.frames.RGBDFrame` holds them: colour
+``(H, W, 3)`` uint8 RGB, depth ``(h, w)`` uint16 millimetres, shown through a colour map
+with fixed levels so that the colours mean the same distance in every frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
+
+pg.setConfigOptions(imageAxisOrder="row-major", antialias=False)
+
+DEPTH_LEVELS_MM = (500, 4500)
+"""Depth range mapped onto the colour map (mm); the Azure Kinect's NFOV range is 0.5-3.9 m."""
+DEPTH_COLORMAP = "turbo"
+COLOR_DISPLAY_MAX_WIDTH = 960
+"""Wider colour images are shown at every 2nd (3rd…) pixel: the panel is narrower than
+that anyway, and a 1280×720 upload costs the GUI thread ~2.5× more."""
+
+
+class ImagePanel(QWidget):
+    """A title and a pyqtgraph image box that keeps the pixels square and y pointing down."""
+
+    def __init__(self, title: str, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.title = QLabel(title)
+        self.graphics = pg.GraphicsLayoutWidget()
+        self.graphics.setBackground((32, 34, 38))
+        self.view = self.graphics.addViewBox(lockAspect=True, invertY=True, enableMouse=False)
+        self.image = pg.ImageItem(axisOrder="row-major")
+        self.view.addItem(self.image)
+        self._shape: tuple[int, ...] | None = None
+        layout = QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.addWidget(self.title)
+        layout.addWidget(self.graphics, 1)
+
+    def _fit_on_new_shape(self, shape: tuple[int, ...]) -> None:
+        if shape != self._shape:
+            self._shape = shape
+            self.view.autoRange(padding=0.0)
+
+    def clear(self) -> None:
+        self.image.clear()
+        self._shape = None
+
+    def has_image(self) -> bool:
+        return self.image.image is not None
+
+
+class ColorView(ImagePanel):
+    """The colour camera's RGB image."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__("Colour", parent)
+
+    def show_color(self, color: np.ndarray | None) -> None:
+        """Show an ``(H, W, 3)`` uint8 RGB image; None (a depth-only recording) clears the view."""
+        if color is None:
+            self.clear()
+            return
+        stride = -(-color.shape[1] // COLOR_DISPLAY_MAX_WIDTH)
+        shown = color[::stride, ::stride] if stride > 1 else color
+        self.image.setImage(shown, autoLevels=False, levels=(0, 255))
+        self._fit_on_new_shape(shown.shape)
+
+
+class DepthView(ImagePanel):
+    """The depth image through a colour map; invalid (0 mm) pixels are black."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__("Depth", parent)
+        lut = pg.colormap.get(DEPTH_COLORMAP).getLookupTable(nPts=256, alpha=False)
+        lut[0] = 0  # values at or below the near level (including 0 = no measurement) are black
+        self.image.setLookupTable(lut)
+
+    def show_depth(self, depth_mm: np.ndarray) -> None:
+        """Show an ``(h, w)`` uint16 depth image in millimetres."""
+        self.image.setImage(depth_mm, autoLevels=False, levels=DEPTH_LEVELS_MM)
+        self._fit_on_new_shape(depth_mm.shape)

@@ -1,0 +1,370 @@
+"""Background workers: capture/core jobs in QThreads that report through Qt signals.
+
+Each worker is a :class:`Task` (a QObject moved to its own QThread) whose ``work()`` calls
+the same ``capture``/``core`` functions as the CLI, checks its cancel flag between frames
+and turns any exception into the ``errored`` signal (one readable sentence; the traceback
+goes to the log), so the window never freezes or vanishes. Frames for display travel
+through a :class:`LatestSlot`: a slow display skips frames instead of queueing them.
+
+Signals are connected to bound methods of widgets living in the GUI thread, so Qt
+delivers them there (queued connections); nothing in this module touches a widget.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from PySide6.QtCore import QObject, Qt, QThread, Signal
+
+from app.models import RecordingInfo
+from capture.calibration import Calibration
+from capture.frames import CaptureError, RGBDFrame
+from capture.mkv_reader import MkvReader
+from capture.recording import RecordingSummary, record
+from capture.source import FrameSource
+from core.pointcloud import PointCloud, person_cloud
+
+log = logging.getLogger(__name__)
+
+SourceFactory = Callable[[], FrameSource]
+"""Opens a frame source; called in the worker thread (opening a device or building the
+synthetic body takes seconds)."""
+
+_TASKS: set[Task] = set()
+
+
+def running_tasks() -> list[Task]:
+    """Tasks whose thread is still running (the test fixture fails a test that leaves one)."""
+    for task in [t for t in _TASKS if not t.is_running()]:
+        _TASKS.discard(task)
+    return list(_TASKS)
+
+
+def user_message(error: BaseException) -> str:
+    """The sentence the window shows for ``error``: CaptureError's own text, else its type and text."""
+    if isinstance(error, CaptureError):
+        return str(error)
+    return f"Unexpected {type(error).__name__}: {error}. Details are in the log."
+
+
+@dataclass
+class FramePacket:
+    """One frame ready for display: the images, and the segmented person once computed.
+
+    ``cloud`` points are metres in the depth-camera frame (see :mod:`core.pointcloud`);
+    ``generation`` tells which source the window had when it asked for the cloud, so a
+    late cloud of a previous source is not shown.
+    """
+
+    frame: RGBDFrame
+    calibration: Calibration
+    cloud: PointCloud | None = None
+    generation: int = 0
+
+
+class LatestSlot:
+    """A one-item mailbox between a producer thread and the GUI: ``put`` overwrites."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._item: Any = None
+
+    def put(self, item: Any) -> bool:
+        """Store ``item``; True when the slot was empty (the consumer needs a signal)."""
+        with self._lock:
+            was_empty = self._item is None
+            self._item = item
+        return was_empty
+
+    def take(self) -> Any:
+        """The latest item, or None if nothing new arrived since the last take."""
+        with self._lock:
+            item, self._item = self._item, None
+        return item
+
+
+class Task(QObject):
+    """A cancellable job run in its own QThread; subclasses implement :meth:`work`.
+
+    Signals: ``errored(str)`` with :func:`user_message`; ``done(object)`` with ``work()``'s
+    result when it returned normally; ``stopped()`` last, in every case.
+    """
+
+    errored = Signal(str)
+    done = Signal(object)
+    stopped = Signal()
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._cancel = threading.Event()
+        self._thread: QThread | None = None
+
+    def work(self) -> object:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> Task:
+        """Run :meth:`work` in a new thread; returns ``self``."""
+        self._thread = QThread()
+        self._thread.setObjectName(type(self).__name__)
+        self.moveToThread(self._thread)
+        self._thread.started.connect(self._run)
+        # Direct: quit from the worker thread itself, so that stop() can wait without the GUI loop.
+        self.stopped.connect(self._thread.quit, Qt.ConnectionType.DirectConnection)
+        _TASKS.add(self)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            result = self.work()
+        except CaptureError as error:  # the user's problem, said in a sentence: no traceback
+            log.warning("%s: %s", type(self).__name__, error)
+            self.errored.emit(user_message(error))
+        except Exception as error:  # every other failure becomes a message too, never a dead window
+            log.exception("%s failed", type(self).__name__)
+            self.errored.emit(user_message(error))
+        else:
+            self.done.emit(result)
+        finally:
+            self.stopped.emit()
+
+    def cancel(self) -> None:
+        """Ask the job to stop at its next frame (returns at once)."""
+        self._cancel.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
+    def is_running(self) -> bool:
+        return self._thread is not None and self._thread.isRunning()
+
+    def stop(self, timeout_ms: int = 10_000) -> bool:
+        """Cancel and wait for the thread to end; True when it did within ``timeout_ms``."""
+        self.cancel()
+        if self._thread is None:
+            return True
+        return self._thread.wait(timeout_ms)
+
+
+class FrameStream(Task):
+    """Live preview: frames from a source (synthetic demo or Kinect), images only.
+
+    ``loop`` restarts a finite source (the synthetic demo) when it runs dry. A packet
+    waits in :attr:`slot`; ``packet_ready`` says a new one is there. The person's cloud
+    is computed by a :class:`CloudTask`, so slow segmentation never holds the images back.
+    """
+
+    opened = Signal(str)
+    packet_ready = Signal()
+
+    def __init__(self, open_source: SourceFactory, *, loop: bool = False) -> None:
+        super().__init__()
+        self._open_source = open_source
+        self._loop = loop
+        self.slot = LatestSlot()
+
+    def work(self) -> None:
+        with self._open_source() as source:
+            self.opened.emit(type(source).__name__)
+            while not self.cancelled:
+                for frame in source:
+                    if self.cancelled:
+                        return
+                    if self.slot.put(FramePacket(frame, source.calibration)):
+                        self.packet_ready.emit()
+                if not self._loop:
+                    return
+
+
+class CloudTask(Task):
+    """Segments the person (:func:`core.pointcloud.person_cloud`) of the latest submitted
+    frame, in its own thread; frames submitted while it is busy are skipped.
+
+    :meth:`submit` may be called from any thread; results (the packet with ``cloud``
+    set) wait in :attr:`slot`, announced by ``packet_ready``.
+    """
+
+    packet_ready = Signal()
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._inbox = LatestSlot()
+        self._wake = threading.Event()
+        self.slot = LatestSlot()
+
+    def submit(self, packet: FramePacket) -> None:
+        self._inbox.put(packet)
+        self._wake.set()
+
+    def cancel(self) -> None:
+        super().cancel()
+        self._wake.set()
+
+    def work(self) -> None:
+        while not self.cancelled:
+            self._wake.wait()
+            self._wake.clear()
+            packet = self._inbox.take()
+            if packet is None or self.cancelled:
+                continue
+            cloud = person_cloud(packet.frame, packet.calibration)
+            if self.slot.put(dataclasses.replace(packet, cloud=cloud)):
+                self.packet_ready.emit()
+
+
+class RecordTask(Task):
+    """Record a live source to a k4a ``.mkv`` with :func:`capture.recording.record`.
+
+    ``progress(object)`` carries ``(timestamp_us, frames_written)`` after each frame
+    (µs exceed a C++ int, hence ``object``); preview frames go through :attr:`slot`.
+    ``done`` carries the RecordingSummary.
+    """
+
+    progress = Signal(object)
+    packet_ready = Signal()
+
+    def __init__(self, open_source: SourceFactory, path: Path, seconds: float) -> None:
+        super().__init__()
+        self._open_source = open_source
+        self.path = Path(path)
+        self._seconds = seconds
+        self.slot = LatestSlot()
+        self._calibration: Calibration | None = None
+
+    def work(self) -> RecordingSummary:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self._open_source() as source:
+            self._calibration = source.calibration
+            return record(source, self.path, seconds=self._seconds, on_frame=self._on_frame,
+                          should_stop=lambda: self.cancelled)
+
+    def _on_frame(self, frame: RGBDFrame, frames_written: int) -> None:
+        self.progress.emit((frame.timestamp_us, frames_written))
+        if self.slot.put(FramePacket(frame, self._calibration)):
+            self.packet_ready.emit()
+
+
+class ReplayTask(Task):
+    """Replay a k4a ``.mkv``: open it, then decode frames on request (seek) or in time (play).
+
+    Commands from the GUI thread (:meth:`seek`, :meth:`play`, :meth:`pause`) queue up and
+    are coalesced, so dragging the scrub slider decodes only the latest position. Playing
+    follows the clock at the recording's frame rate: when decoding falls behind, frames
+    are skipped rather than played slowly. Each decoded frame goes to :attr:`slot`;
+    ``position(index)`` follows it; ``ended`` says playback reached the last frame. A
+    CaptureError while opening (corrupt or foreign file) ends the task with its sentence
+    on ``errored``.
+    """
+
+    opened = Signal(object)
+    packet_ready = Signal()
+    position = Signal(int)
+    ended = Signal()
+
+    def __init__(self, path: Path) -> None:
+        super().__init__()
+        self.path = Path(path)
+        self._commands: queue.Queue[tuple[str, int]] = queue.Queue()
+        self.slot = LatestSlot()
+
+    # ------------------------------------------------------------------ commands (GUI thread)
+    def seek(self, index: int) -> None:
+        self._commands.put(("seek", index))
+
+    def play(self) -> None:
+        self._commands.put(("play", 0))
+
+    def pause(self) -> None:
+        self._commands.put(("pause", 0))
+
+    def cancel(self) -> None:
+        super().cancel()
+        self._commands.put(("cancel", 0))
+
+    # ------------------------------------------------------------------ worker thread
+    def work(self) -> None:
+        with MkvReader(self.path) as reader:
+            count = reader.frame_count
+            if count == 0:
+                raise CaptureError(f"{self.path} holds no complete depth frames to replay.")
+            self.opened.emit(RecordingInfo(self.path, count, reader.fps, reader.duration_s,
+                                           reader.depth_mode, reader.color_mode))
+            self._serve(reader, count, max(reader.fps, 1))
+
+    def _serve(self, reader: MkvReader, count: int, fps: int) -> None:
+        """Answer commands until cancelled. ``clock`` = (start time s, start index) while playing."""
+        index, shown = 0, -1
+        clock: tuple[float, int] | None = None
+        while not self.cancelled:
+            timeout = None if clock is None else max(0.0, clock[0] + (shown + 1 - clock[1]) / fps - time.perf_counter())
+            seek, play = self._next_commands(timeout)
+            if self.cancelled:
+                return
+            now = time.perf_counter()
+            if seek is not None:
+                index = max(0, min(seek, count - 1))
+                clock = None if clock is None else (now, index)
+            if play and clock is None and count > 1:
+                index = 0 if index >= count - 1 else index
+                clock = (now, index)
+            elif play is False:
+                clock = None
+            if clock is not None:
+                index = max(index, min(count - 1, clock[1] + int((now - clock[0]) * fps)))
+            if index != shown:
+                self._publish(reader, index)
+                shown = index
+            if clock is not None and index >= count - 1:
+                clock = None
+                self.ended.emit()
+
+    def _next_commands(self, timeout: float | None) -> tuple[int | None, bool | None]:
+        """Wait up to ``timeout`` s for commands, then take all queued ones: the last
+        seek target and the last play/pause wish (None where none came)."""
+        seek: int | None = None
+        play: bool | None = None
+        try:
+            commands = [self._commands.get(timeout=timeout)]
+        except queue.Empty:
+            return seek, play
+        while True:
+            try:
+                commands.append(self._commands.get_nowait())
+            except queue.Empty:
+                break
+        for name, value in commands:
+            if name == "seek":
+                seek = value
+            elif name in ("play", "pause"):
+                play = name == "play"
+        return seek, play
+
+    def _publish(self, reader: MkvReader, index: int) -> None:
+        frame = reader.frame(index)
+        self.position.emit(index)
+        if self.slot.put(FramePacket(frame, reader.calibration)):
+            self.packet_ready.emit()
+
+
+class CallTask(Task):
+    """Run one plain function in the background; ``done`` carries its return value.
+
+    For jobs without frames (the benchmark's heavy load; later the fit and export, which
+    will report progress through their own callbacks)."""
+
+    def __init__(self, function: Callable[[Callable[[], bool]], object]) -> None:
+        super().__init__()
+        self._function = function
+
+    def work(self) -> object:
+        return self._function(lambda: self.cancelled)

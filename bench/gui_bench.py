@@ -1,0 +1,207 @@
+"""GUI speed: live view frames/s while replaying an NFOV + 720p recording with the point
+cloud shown, and the UI's longest stall while a heavy job runs in a background worker.
+
+    .venv/bin/python bench/gui_bench.py [--seconds 4] [--load-seconds 5]
+
+1. **Replay.** A recording of the synthetic person (NFOV unbinned 640×576 depth, MJPG
+   720p colour, 30 fps; a few rendered frames cycled to ``--seconds`` long) is replayed
+   in the real MainWindow (play pressed, real-time clock). Reported: frames per second of
+   the colour + depth views and of the person's point cloud in the Open3D viewport
+   (segmented in its own worker, latest frame first), and each stage's cost per frame:
+   decode and ``person_cloud`` (workers), image update and viewport render (GUI).
+   Target (issue 6): at least 25 frames/s.
+2. **Stall.** A QTimer asks to fire every 5 ms; the longest gap between its ticks, minus
+   5 ms, is the event loop's longest stall. Measured idle, during the replay, and while a
+   ``CallTask`` runs a fit-like torch loop (MLP forward/backward/Adam, all cores but one).
+   Target: under 100 ms.
+
+Runs on Qt's offscreen platform unless ``QT_QPA_PLATFORM`` is set (Open3D renders through
+EGL there; under Xvfb/xcb through GLX).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+import numpy as np  # noqa: E402
+
+TICK_MS = 5
+
+
+class CycledSource:
+    """A FrameSource repeating a few rendered frames with fresh 30 fps timestamps (µs)."""
+
+    def __init__(self, frames, calibration, fps: int, count: int) -> None:
+        self._frames, self.calibration, self.fps, self._count = frames, calibration, fps, count
+
+    def __iter__(self):
+        for i in range(self._count):
+            yield dataclasses.replace(self._frames[i % len(self._frames)], index=i,
+                                      timestamp_us=round(i * 1e6 / self.fps), color_timestamp_us=None)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
+def make_recording(path: Path, seconds: float, fps: int = 30, distinct: int = 8) -> Path:
+    """Write ``seconds`` of NFOV + 720p frames of the synthetic person to ``path``."""
+    from capture.recording import record
+    from capture.synthetic import SyntheticSource
+
+    with SyntheticSource(num_frames=distinct * 4, fps=fps, seed=0) as source:
+        frames = [source.frame(i * 4) for i in range(distinct)]
+        calibration = source.calibration
+    record(CycledSource(frames, calibration, fps, round(seconds * fps)), path)
+    return path
+
+
+class StallMeter:
+    """Longest gap between ticks of a ``TICK_MS`` QTimer, in ms beyond the interval."""
+
+    def __init__(self) -> None:
+        from PySide6.QtCore import QTimer
+
+        self.timer = QTimer(interval=TICK_MS)
+        self.timer.timeout.connect(self._tick)
+        self.reset()
+
+    def reset(self) -> None:
+        self.last = time.perf_counter()
+        self.worst_ms = 0.0
+
+    def _tick(self) -> None:
+        now = time.perf_counter()
+        self.worst_ms = max(self.worst_ms, (now - self.last) * 1000 - TICK_MS)
+        self.last = now
+
+
+def run_loop_for(app, seconds: float, until=lambda: False) -> None:
+    """Process events for ``seconds`` or until ``until()``."""
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end and not until():
+        app.processEvents()
+        time.sleep(0.001)
+
+
+def fit_like_load(seconds: float):
+    """A torch optimisation loop (8×256 MLP on 64k points) for ``seconds``: what a fit does.
+
+    It uses all cores but one (``torch.set_num_threads``), leaving one to the GUI: the
+    configuration the fit worker should use."""
+    def run(cancelled) -> int:
+        import torch
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
+        layers = [torch.nn.Linear(3, 256), torch.nn.Softplus()]
+        for _ in range(6):
+            layers += [torch.nn.Linear(256, 256), torch.nn.Softplus()]
+        model = torch.nn.Sequential(*layers, torch.nn.Linear(256, 1))
+        optimiser = torch.optim.Adam(model.parameters(), 1e-3)
+        points = torch.rand(65536, 3)
+        steps, end = 0, time.perf_counter() + seconds
+        while time.perf_counter() < end and not cancelled():
+            loss = model(points).square().mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            steps += 1
+        return steps
+    return run
+
+
+def stage_costs(path: Path, window, frames: int = 20) -> dict[str, float]:
+    """Median ms per frame of decode, person_cloud, and the window's display of a packet."""
+    from app.workers import FramePacket
+    from capture.mkv_reader import MkvReader
+    from core.pointcloud import person_cloud
+
+    decode, cloud_ms, show = [], [], []
+    with MkvReader(path) as reader:
+        for i in range(frames):
+            t0 = time.perf_counter()
+            frame = reader.frame(i)
+            t1 = time.perf_counter()
+            cloud = person_cloud(frame, reader.calibration)
+            t2 = time.perf_counter()
+            window.show_images(FramePacket(frame, reader.calibration))
+            window.show_cloud(FramePacket(frame, reader.calibration, cloud))
+            t3 = time.perf_counter()
+            decode.append(t1 - t0), cloud_ms.append(t2 - t1), show.append(t3 - t2)
+    return {name: 1000 * float(np.median(v)) for name, v in
+            (("decode", decode), ("person_cloud", cloud_ms), ("display", show))}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seconds", type=float, default=4.0, help="length of the replayed recording")
+    parser.add_argument("--load-seconds", type=float, default=5.0, help="length of the heavy background job")
+    args = parser.parse_args()
+
+    from PySide6.QtWidgets import QApplication
+
+    from app.main_window import MainWindow
+    from app.settings import StudioSettings
+    from app.workers import CallTask
+
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    work = Path(tempfile.mkdtemp(prefix="pina-gui-bench-"))
+    print(f"platform {app.platformName()}, {os.cpu_count()} CPUs; writing the recording…", flush=True)
+    recording = make_recording(work / "nfov-720p.mkv", args.seconds)
+    window = MainWindow(StudioSettings(work / "settings.ini"))
+    window.resize(1500, 900)
+    window.show()
+    stall = StallMeter()
+    stall.timer.start()
+
+    run_loop_for(app, 1.0)
+    print(f"idle: longest stall {stall.worst_ms:.1f} ms")
+
+    opened = []
+    window.recording_opened.connect(opened.append)
+    window.open_recording(recording)
+    run_loop_for(app, 60.0, until=lambda: bool(opened) and window.viewport.rendered_image() is not None)
+    count = opened[0].frame_count
+    images: list[float] = []
+    clouds: list[float] = []
+    window.frame_shown.connect(lambda i: images.append(time.perf_counter()))
+    window.cloud_shown.connect(lambda i: clouds.append(time.perf_counter()))
+    stall.reset()
+    started = time.perf_counter()
+    window.replay_bar.play_button.click()
+    run_loop_for(app, args.seconds * 10, until=lambda: not window.replay_state.playing and images)
+    elapsed = time.perf_counter() - started
+    print(f"replay of {count} frames at 30 fps (NFOV 640x576 + 720p) took {elapsed:.2f} s: colour+depth views "
+          f"{len(images) / elapsed:.1f} frames/s (target >= 25), point cloud in the viewport "
+          f"{len(clouds) / elapsed:.1f} frames/s; longest UI stall {stall.worst_ms:.1f} ms")
+    costs = stage_costs(recording, window)
+    print("per frame (median): " + ", ".join(f"{k} {v:.1f} ms" for k, v in costs.items()))
+
+    stall.reset()
+    task = CallTask(fit_like_load(args.load_seconds))
+    steps = []
+    task.done.connect(steps.append)
+    task.start()
+    run_loop_for(app, args.load_seconds + 30, until=lambda: not task.is_running())
+    task.stop()
+    print(f"fit-like torch load in a worker ({steps[0] if steps else '?'} steps in {args.load_seconds:.0f} s): "
+          f"longest UI stall {stall.worst_ms:.1f} ms (target < 100)")
+    window.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
