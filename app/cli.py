@@ -99,6 +99,44 @@ def cmd_points(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_poses(args: argparse.Namespace) -> int:
+    """Fit (or reuse) the per-frame body poses of a recording, with a progress bar."""
+    from tqdm import tqdm
+
+    from core.pose_init import fit_recording_poses
+
+    with tqdm(unit="frame", desc="fitting poses", disable=args.quiet) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        track = fit_recording_poses(args.file, device=args.device, progress=progress, reuse=not args.refit)
+    fitted = int(track.valid.sum())
+    print(f"{fitted} of {len(track.valid)} frames fitted, mean residual {track.mean_residual_mm:.1f} mm")
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    """Write a synthetic capture of a (clothed) subject and its ground truth."""
+    from tqdm import tqdm
+
+    from capture.synthetic import write_synthetic_capture
+
+    frames = max(1, round(args.seconds * args.fps)) if args.seconds else None
+    with tqdm(unit="frame", desc="rendering", disable=args.quiet) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        summary = write_synthetic_capture(args.out, subject=args.subject, motion=args.motion, num_frames=frames,
+                                          fps=args.fps, seed=args.seed, noise=not args.clean, progress=progress)
+    print(f"wrote {summary.path} ({summary.frames} frames, {summary.duration_s:.2f} s) "
+          f"and its ground truth in {summary.ground_truth}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """The main job on a shipped default: record a synthetic capture and summarise it."""
     from capture.mkv_reader import MkvReader
@@ -143,6 +181,24 @@ def build_parser() -> argparse.ArgumentParser:
     pts.add_argument("--frame", type=int, default=0)
     pts.add_argument("--out", type=Path, required=True)
     pts.set_defaults(run=cmd_points)
+
+    poses = sub.add_parser("poses", help="fit the body pose of every frame of a recording (saved beside it)")
+    poses.add_argument("file", type=Path)
+    poses.add_argument("--device", default="cpu", help="cpu or cuda")
+    poses.add_argument("--refit", action="store_true", help="ignore poses saved by an earlier run")
+    poses.add_argument("--quiet", action="store_true")
+    poses.set_defaults(run=cmd_poses)
+
+    synth = sub.add_parser("synth", help="write a synthetic capture of a clothed subject and its ground truth")
+    synth.add_argument("--subject", default="skirt", help="body, skirt, top, trousers or outfit")
+    synth.add_argument("--motion", default="routine", help="routine (the capture routine), a shipped motion (turn, walk_in_place, arm_raises, squat) or a file")
+    synth.add_argument("--seconds", type=_positive_float, default=None, help="length (default: the whole motion)")
+    synth.add_argument("--fps", type=int, choices=(5, 15, 30), default=30)
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--clean", action="store_true", help="no sensor noise")
+    synth.add_argument("--out", type=Path, required=True)
+    synth.add_argument("--quiet", action="store_true")
+    synth.set_defaults(run=cmd_synth)
 
     demo = sub.add_parser("demo", help="run the main job on the shipped synthetic default")
     demo.add_argument("--out", type=Path, default=Path("demo"))

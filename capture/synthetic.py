@@ -18,198 +18,39 @@ subject is raycast with Open3D (``RaycastingScene``) inside its bounding box in 
 image; the floor and the optional back wall are planes intersected analytically. The
 sensor's imperfections are added by :mod:`capture.synthetic_noise`.
 
-Subjects are pluggable through :class:`MeshSequence`; the default, :class:`AnnyTurnSubject`,
-is the capture routine: an Anny body facing the camera in an A-pose that turns once about
-the vertical axis while moving its arms a little.
+Subjects are pluggable through :class:`MeshSequence` (see :mod:`capture.subjects`); the
+default is a plain :class:`~capture.subjects.BodySubject` playing the shipped ``turn``
+motion, the capture routine: facing the camera in an A-pose, one slow 360° turn. A subject
+whose meshes carry a :class:`~capture.subjects.BodyPose` (``pose["body"]``, world frame)
+gets it back in the depth-camera frame in :attr:`GroundTruth.body`.
+
+:func:`write_synthetic_capture` writes a whole capture: the ``.mkv`` and, next to it, its
+ground truth (``F_gt/``), read back by :func:`load_ground_truth`.
 """
 
 from __future__ import annotations
 
-import functools
+import json
+import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Iterator, Protocol
+from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import open3d as o3d
 
 from capture.calibration import Calibration, CameraIntrinsics, kinect_like_calibration
 from capture.frames import CaptureError, RGBDFrame
+from capture.subjects import BodyPose, BodySubject, MeshSequence, SubjectMesh, garments_for
 from capture.synthetic_noise import SensorNoise, noisy_color, noisy_depth_mm
 
-if TYPE_CHECKING:
-    import anny
-
-__all__ = ["AnnyTurnSubject", "Backdrop", "CameraPlacement", "GroundTruth", "MeshSequence", "SensorNoise",
-           "SubjectMesh", "SyntheticSource"]
+__all__ = ["Backdrop", "BodyPose", "CameraPlacement", "GroundTruth", "GroundTruthSequence", "MeshSequence",
+           "SensorNoise", "SubjectMesh", "SynthSummary", "SyntheticSource", "load_ground_truth",
+           "write_synthetic_capture"]
 
 # Labels of what a pixel's ray hits of the backdrop.
 _NOTHING, _FLOOR, _WALL = 0, 1, 2
-
-
-# ---------------------------------------------------------------------------- subjects
-@dataclass
-class SubjectMesh:
-    """One frame of a subject, in the world frame.
-
-    Attributes:
-        vertices: ``(V, 3)`` float, metres, world frame (z up, floor z = 0).
-        faces: ``(F, 3)`` int vertex indices of triangles.
-        vertex_colors: ``(V, 3)`` float albedo in 0..1.
-        pose: the pose parameters that produced this mesh (any dict), or ``None``.
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    vertex_colors: np.ndarray
-    pose: dict | None = None
-
-
-class MeshSequence(Protocol):
-    """A subject to render: a fixed number of meshes, one per frame."""
-
-    def __len__(self) -> int: ...
-
-    def mesh(self, index: int) -> SubjectMesh: ...
-
-
-@functools.lru_cache(maxsize=1)
-def _anny_model() -> anny.Anny:
-    """Anny's default model (104-bone rig, 13,718 vertices), built once per process.
-
-    The first build on a machine takes ~90 s (Anny assembles its model data and caches
-    ~800 MB in ``~/.cache/anny``, overridable with ``ANNY_CACHE_DIR``; Warp compiles its
-    skinning kernel into ``~/.cache/warp``); afterwards a build takes ~0.5 s.
-    """
-    import warp
-
-    if warp.config.log_level <= warp.LOG_INFO:
-        warp.config.log_level = warp.LOG_WARNING  # not Warp's device banner on stdout in every run
-    import anny
-
-    return anny.Anny()
-
-
-# Albedo per body region, from the bone that dominates each vertex's skinning weights:
-# a T-shirt, jeans, shoes, skin elsewhere, so the person reads as a person in colour.
-_SKIN = (0.86, 0.66, 0.53)
-_REGION_COLORS: tuple[tuple[tuple[str, ...], tuple[float, float, float]], ...] = (
-    (("spine", "clavicle", "shoulder01", "upperarm01"), (0.72, 0.22, 0.20)),
-    (("root", "pelvis", "upperleg", "lowerleg"), (0.18, 0.26, 0.45)),
-    (("foot", "toe"), (0.12, 0.12, 0.14)),
-    (("eye",), (0.08, 0.08, 0.08)),
-)
-
-
-class AnnyTurnSubject:
-    """The capture routine on an Anny body: face the camera in an A-pose, turn 360°.
-
-    Over ``num_frames`` frames the body turns ``turns`` times about the vertical axis
-    (counter-clockwise seen from above, starting facing −y, i.e. the default camera) and
-    swings its arms a little: abduction by up to ``arm_swing_deg`` about the A-pose of
-    Anny's rest pose (arms ~45° below horizontal) and a smaller forward swing. Frame 0
-    is the rest A-pose. ``seed`` varies the arm motion's amplitudes and rates.
-    Posed with Anny's own bone rotations ('local-ref' deltas: world-aligned rotations
-    about each bone's head) and the root's rigid transform; the feet rest on z = 0.
-    """
-
-    def __init__(self, num_frames: int = 90, phenotype: dict[str, float] | None = None, seed: int = 0,
-                 turns: float = 1.0, arm_swing_deg: float = 12.0) -> None:
-        if num_frames < 1:
-            raise CaptureError(f"A synthetic subject needs at least one frame, got num_frames={num_frames}.")
-        self._model = _anny_model()
-        self._phenotype = self._checked_phenotype(phenotype or {})
-        self._num_frames = num_frames
-        self._turns = turns
-        rng = np.random.default_rng(seed)
-        self._abduction_deg = arm_swing_deg * rng.uniform(0.7, 1.3)
-        self._flexion_deg = 0.5 * arm_swing_deg * rng.uniform(0.7, 1.3)
-        self._arm_cycles = rng.uniform(1.5, 2.5)
-        self._faces = self._model.get_triangular_faces().numpy().astype(np.int64)
-        self._colors = self._region_colors()
-        self._rest = self._rest_model()
-        self._floor_offset = float(self._run_model({})[:, 2].min())
-
-    def __len__(self) -> int:
-        return self._num_frames
-
-    @property
-    def model(self) -> anny.Anny:
-        """The Anny model that poses the body (one per process, shared by every subject)."""
-        return self._model
-
-    def _checked_phenotype(self, phenotype: dict[str, float]) -> dict[str, float]:
-        labels = list(self._model.phenotype_labels)
-        for key, value in phenotype.items():
-            if key not in labels:
-                raise CaptureError(f"Unknown Anny phenotype {key!r}; use one of {', '.join(labels)}.")
-            if not 0.0 <= float(value) <= 1.0:
-                raise CaptureError(f"Anny phenotype {key!r} must lie in 0..1, got {value}.")
-        return {key: float(value) for key, value in phenotype.items()}
-
-    def _region_colors(self) -> np.ndarray:
-        """``(V, 3)`` albedo from each vertex's dominant bone."""
-        weights = self._model.vertex_bone_weights.numpy()
-        bones = self._model.vertex_bone_indices.numpy()[np.arange(len(weights)), weights.argmax(axis=1)]
-        colors = np.tile(np.asarray(_SKIN), (len(weights), 1))
-        labels = np.asarray(self._model.bone_labels)[bones]
-        for prefixes, color in _REGION_COLORS:
-            colors[np.any([np.char.startswith(labels, prefix) for prefix in prefixes], axis=0)] = color
-        return colors
-
-    def _rest_model(self) -> dict:
-        """Anny's rest vertices and bone poses for the phenotype (fixed for the subject)."""
-        import torch
-
-        with torch.no_grad():
-            return self._model(phenotype_kwargs=self._phenotype or None)
-
-    def _run_model(self, deltas: dict[str, np.ndarray]) -> np.ndarray:
-        """Anny's posed vertices ``(V, 3)`` (m, world) for per-bone 4×4 deltas.
-
-        The second half of Anny's ``forward`` (kinematics and skinning) on the cached rest
-        model: the phenotype's blendshapes are evaluated once per subject, not per frame.
-        """
-        import torch
-
-        pose = {bone: torch.as_tensor(matrix, dtype=self._model.dtype)[None] for bone, matrix in deltas.items()}
-        with torch.no_grad():
-            transforms, _ = self._model.get_bone_transforms(pose or None, self._rest["rest_bone_poses"])
-            vertices = self._model.get_skinned_vertices(self._rest["rest_vertices"], transforms)
-        return vertices[0].numpy()
-
-    def pose(self, index: int) -> dict:
-        """The pose of frame ``index``: Anny 'local-ref' bone deltas (4×4, m) and the turn."""
-        phase = index / self._num_frames
-        yaw = 2.0 * np.pi * self._turns * phase
-        swing = np.sin(2.0 * np.pi * self._arm_cycles * phase)
-        abduction = np.radians(self._abduction_deg) * swing
-        flexion = np.radians(self._flexion_deg) * np.sin(2.0 * np.pi * 1.5 * self._arm_cycles * phase)
-        root = _rigid(_rotation_z(yaw), (0.0, 0.0, -self._floor_offset))
-        # About +y, a positive angle lowers the left arm (+x side), a negative one the right.
-        left = _rigid(_rotation_x(flexion) @ _rotation_y(abduction))
-        right = _rigid(_rotation_x(flexion) @ _rotation_y(-abduction))
-        return {
-            "model": "anny", "parameterization": "local-ref", "yaw_rad": float(yaw),
-            "phenotype": dict(self._phenotype),
-            "bone_deltas": {"root": root, "upperarm01.L": left, "upperarm01.R": right},
-        }
-
-    def mesh(self, index: int) -> SubjectMesh:
-        """Frame ``index``'s posed body in the world frame, with its pose."""
-        if not 0 <= index < self._num_frames:
-            raise CaptureError(f"Subject frame {index} is out of range (the subject has {self._num_frames} frames).")
-        pose = self.pose(index)
-        return SubjectMesh(self._run_model(pose["bone_deltas"]), self._faces, self._colors, pose)
-
-
-def _rotation_x(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _rotation_y(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
 
 
 def _rotation_z(angle: float) -> np.ndarray:
@@ -288,14 +129,19 @@ class GroundTruth:
     Attributes:
         vertices: ``(V, 3)`` float64, metres, depth-camera frame.
         faces: ``(F, 3)`` int64 triangles.
-        pose: the subject's pose parameters for this frame (see the subject), or ``None``.
+        pose: the subject's pose parameters for this frame (world frame, see the subject), or ``None``.
         world_to_camera: ``(4, 4)`` world → depth-camera transform of this render.
+        body: the 24-joint body pose in the **depth-camera frame** (global orientation,
+            pelvis ``trans`` and ``joints`` (24, 3) all in that frame, so that
+            ``BodyModel.forward(pose, trans, phenotype)`` gives the body in depth-camera
+            coordinates), or ``None`` when the subject has no body pose.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     pose: dict | None
     world_to_camera: np.ndarray
+    body: BodyPose | None = None
 
 
 # ---------------------------------------------------------------------------- rendering
@@ -440,9 +286,10 @@ class SyntheticSource:
     Frame ``i`` shows ``subject.mesh(i)`` seen from ``camera`` through ``calibration``
     (default: :func:`kinect_like_calibration`, NFOV unbinned 640×576 depth, 720p colour),
     with ``noise`` (``None``: Azure-Kinect-like defaults; ``SensorNoise.none()``: a clean
-    render), at timestamps ``round(i · 10⁶ / fps)`` µs. Without a subject it renders an
-    :class:`AnnyTurnSubject` of ``num_frames`` frames (a given subject's own length wins;
-    the default subject's motion does not depend on ``seed``, which drives the noise). The noise of frame ``i`` depends only on ``(seed, i)``: frames can be rendered in any
+    render), at timestamps ``round(i · 10⁶ / fps)`` µs. Without a subject it renders
+    ``BodySubject("turn", num_frames=num_frames, fps=fps)``: the first ``num_frames`` frames
+    of the turn (90 frames: a quarter turn; a given subject's own length wins, and its
+    frame rate should be ``fps``). ``seed`` drives the noise only. The noise of frame ``i`` depends only on ``(seed, i)``: frames can be rendered in any
     order and the same seed gives identical frames. ``num_threads`` is the raycaster's
     thread count (0: all cores).
     """
@@ -453,7 +300,7 @@ class SyntheticSource:
                  backdrop: Backdrop | None = None, num_threads: int = 0) -> None:
         if fps < 1:
             raise CaptureError(f"The synthetic source needs a positive frame rate, got fps={fps}.")
-        self.subject = subject if subject is not None else AnnyTurnSubject(num_frames)
+        self.subject = subject if subject is not None else BodySubject("turn", num_frames=num_frames, fps=fps)
         if len(self.subject) < 1:
             raise CaptureError(f"The synthetic subject {type(self.subject).__name__} has no frames.")
         self.calibration = calibration or kinect_like_calibration()
@@ -508,9 +355,11 @@ class SyntheticSource:
         return RGBDFrame(depth=depth, color=color, timestamp_us=timestamp, index=index)
 
     def ground_truth(self, index: int) -> GroundTruth:
-        """The mesh (depth-camera frame) and pose that frame ``index`` shows."""
+        """The mesh and the body pose (depth-camera frame) that frame ``index`` shows."""
         mesh, vertices = self._posed(index)
-        return GroundTruth(vertices, np.asarray(mesh.faces, np.int64), mesh.pose, self._world_to_camera.copy())
+        body = (mesh.pose or {}).get("body")
+        body = body.transformed(self._world_to_camera) if isinstance(body, BodyPose) else None
+        return GroundTruth(vertices, np.asarray(mesh.faces, np.int64), mesh.pose, self._world_to_camera.copy(), body)
 
     def _posed(self, index: int) -> tuple[SubjectMesh, np.ndarray]:
         """The subject's mesh of frame ``index`` (checked) and its vertices in the depth frame."""
@@ -520,7 +369,8 @@ class SyntheticSource:
             raise CaptureError(f"Synthetic frame {index} is out of range (the source has {len(self)} frames).")
         mesh = _checked_mesh(self.subject.mesh(index), type(self.subject).__name__, index)
         rotation, translation = self._world_to_camera[:3, :3], self._world_to_camera[:3, 3]
-        return mesh, np.asarray(mesh.vertices, np.float64) @ rotation.T + translation
+        # einsum, not BLAS: a threaded (V, 3) @ (3, 3) product stalls on a busy CPU.
+        return mesh, np.einsum("ij,vj->vi", rotation, np.asarray(mesh.vertices, np.float64)) + translation
 
     def _sense_depth(self, hits: _SubjectHits, rng: np.random.Generator) -> np.ndarray:
         """The subject composited over the backdrop, through the sensor's noise: uint16 mm."""
@@ -575,3 +425,163 @@ def _checked_mesh(mesh: SubjectMesh, subject: str, index: int) -> SubjectMesh:
     if problem:
         raise CaptureError(f"Frame {index} of the synthetic subject {subject} is malformed: {problem}.")
     return SubjectMesh(vertices, faces, colors, mesh.pose)
+
+
+# ---------------------------------------------------------------------------- captures on disk
+GROUND_TRUTH_FORMAT = 1
+
+
+@dataclass
+class SynthSummary:
+    """What :func:`write_synthetic_capture` wrote: the recording, its ground-truth folder,
+    the frame count and rate, and the recording's duration in seconds."""
+
+    path: Path
+    ground_truth: Path
+    frames: int
+    fps: int
+    duration_s: float
+
+
+@dataclass
+class GroundTruthSequence:
+    """A synthetic capture's ground truth as :func:`load_ground_truth` reads it.
+
+    Everything is in the recording's **depth-camera frame** (metres), frame ``i`` of the
+    ``.mkv`` matching index ``i``:
+
+    Attributes:
+        pose: ``(N, 24, 3)`` axis-angle, joint 0 the global orientation in the camera frame.
+        trans: ``(N, 3)`` pelvis positions; joints: ``(N, 24, 3)`` posed joint positions.
+        phenotype: ``(6,)`` Anny phenotype (``BodyModel.forward(pose[i], trans[i], phenotype)``
+            is the body under the clothes, in the camera frame).
+        world_to_camera: ``(4, 4)`` synthetic world (z up, floor z = 0) → depth camera.
+        fps: frame rate; timestamps_us: ``(N,)`` device timestamps of the frames.
+        faces: ``(F, 3)`` triangles shared by every frame (fixed topology).
+        vertices: ``(N, V, 3)`` float32 watertight surface per frame (memory-mapped).
+        info: subject, motion, garments and format version (``meta.json``).
+    """
+
+    pose: np.ndarray
+    trans: np.ndarray
+    joints: np.ndarray
+    phenotype: np.ndarray
+    world_to_camera: np.ndarray
+    fps: float
+    timestamps_us: np.ndarray
+    faces: np.ndarray
+    vertices: np.ndarray
+    info: dict
+
+    def __len__(self) -> int:
+        return len(self.pose)
+
+    def body(self, index: int) -> BodyPose:
+        """Frame ``index``'s body pose (depth-camera frame)."""
+        return BodyPose(self.pose[index], self.trans[index], self.joints[index], self.phenotype)
+
+
+def ground_truth_folder(recording: str | os.PathLike) -> Path:
+    """Where a synthetic recording's ground truth lives: ``F.mkv`` → ``F_gt/``."""
+    path = Path(recording)
+    return path.with_name(f"{path.stem}_gt")
+
+
+def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", motion: str = "turn", *,
+                            num_frames: int | None = None, fps: int = 30, seed: int = 0, noise: bool = True,
+                            phenotype: dict[str, float] | None = None, resolution: int = 256,
+                            progress: Callable[[int, int], None] | None = None) -> SynthSummary:
+    """Render a synthetic capture to ``out_mkv`` (Azure Kinect layout) and its ground truth.
+
+    ``subject``: a name of :data:`capture.subjects.SUBJECTS` (``body``, ``skirt``, ``top``,
+    ``trousers``, ``outfit``); ``motion``: a shipped motion, ``"routine"`` (turning while
+    moving arms and legs) or a motion file; ``num_frames``: default the motion's length
+    (looped when longer); ``noise``: Azure-Kinect-like sensor noise or a clean render;
+    ``progress(frames_done, total)`` after each frame. The ground truth goes to
+    :func:`ground_truth_folder` (``F_gt/``): ``poses.npz`` (``pose``, ``trans``, ``joints``,
+    ``phenotype``, ``world_to_camera``, ``fps``, ``timestamps_us``; camera frame),
+    ``faces.npy`` (F, 3) int32, ``vertices.npy`` (N, V, 3) float32 and ``meta.json``.
+    A first run for a clothed subject builds its template (~1 min at 256, then cached).
+    """
+    from capture.recording import record
+
+    out = Path(out_mkv)
+    if not out.parent.is_dir():
+        raise CaptureError(f"Cannot write {out}: the folder {out.parent} does not exist.")
+    body = BodySubject(motion, phenotype, garments_for(subject), num_frames, fps, seed, resolution)
+    source = SyntheticSource(body, fps=fps, seed=seed, noise=None if noise else SensorNoise.none())
+    writer = _GroundTruthWriter(ground_truth_folder(out), source, subject, motion)
+    total = len(source)
+
+    def on_frame(frame: RGBDFrame, written: int) -> None:
+        writer.add(frame)
+        if progress is not None:
+            progress(written, total)
+
+    with source:
+        summary = record(source, out, on_frame=on_frame)
+    writer.close()
+    return SynthSummary(out, writer.folder, summary.frames, fps, summary.duration_s)
+
+
+class _GroundTruthWriter:
+    """Streams each recorded frame's ground truth into a ``F_gt/`` folder (see :func:`write_synthetic_capture`)."""
+
+    def __init__(self, folder: Path, source: SyntheticSource, subject: str, motion: str) -> None:
+        self.folder, self.source = folder, source
+        folder.mkdir(parents=True, exist_ok=True)
+        first = source.ground_truth(0)
+        count = len(source)
+        np.save(folder / "faces.npy", first.faces.astype(np.int32))
+        self.vertices = np.lib.format.open_memmap(folder / "vertices.npy", mode="w+", dtype=np.float32,
+                                                  shape=(count, len(first.vertices), 3))
+        self.pose, self.trans, self.joints = np.zeros((count, 24, 3)), np.zeros((count, 3)), np.zeros((count, 24, 3))
+        self.timestamps = np.zeros(count, np.int64)
+        self.phenotype = first.body.phenotype
+        self.world_to_camera = first.world_to_camera
+        self.meta = {"format": GROUND_TRUTH_FORMAT, "subject": subject, "motion": motion,
+                     "garments": [g.kind for g in getattr(source.subject, "garments", ())],
+                     "frame": "depth camera (metres, x right, y down, z forward)"}
+        self.written = 0
+
+    def add(self, frame: RGBDFrame) -> None:
+        truth = self.source.ground_truth(frame.index)
+        self.vertices[frame.index] = truth.vertices
+        body = truth.body
+        self.pose[frame.index], self.trans[frame.index], self.joints[frame.index] = body.pose, body.trans, body.joints
+        self.timestamps[frame.index] = frame.timestamp_us
+        self.written = max(self.written, frame.index + 1)
+
+    def close(self) -> None:
+        """Flush the vertices and write the poses and metadata (only the frames recorded)."""
+        self.vertices.flush()
+        count = self.written
+        if count < len(self.vertices):
+            trimmed = np.array(self.vertices[:count])
+            del self.vertices
+            np.save(self.folder / "vertices.npy", trimmed)
+        np.savez(self.folder / "poses.npz", pose=self.pose[:count], trans=self.trans[:count],
+                 joints=self.joints[:count], phenotype=self.phenotype,
+                 world_to_camera=self.world_to_camera, fps=float(self.source.fps),
+                 timestamps_us=self.timestamps[:count])
+        (self.folder / "meta.json").write_text(json.dumps(self.meta, indent=2))
+
+
+def load_ground_truth(folder: str | os.PathLike) -> GroundTruthSequence:
+    """Read a ground-truth folder written by :func:`write_synthetic_capture` (``F_gt/`` or ``F.mkv``)."""
+    folder = Path(folder)
+    if folder.suffix.lower() == ".mkv":
+        folder = ground_truth_folder(folder)
+    needed = [folder / name for name in ("poses.npz", "faces.npy", "vertices.npy", "meta.json")]
+    missing = [path.name for path in needed if not path.is_file()]
+    if missing:
+        raise CaptureError(f"{folder} is not a synthetic ground-truth folder: {', '.join(missing)} missing.")
+    with np.load(needed[0]) as poses:
+        arrays = {key: poses[key] for key in poses.files}
+    vertices = np.load(needed[2], mmap_mode="r")
+    if vertices.ndim != 3 or len(vertices) != len(arrays["pose"]):
+        raise CaptureError(f"{needed[2]} holds {vertices.shape} vertices for {len(arrays['pose'])} poses; "
+                           "the folder is incomplete, write it again.")
+    return GroundTruthSequence(arrays["pose"], arrays["trans"], arrays["joints"], arrays["phenotype"],
+                               arrays["world_to_camera"], float(arrays["fps"]), arrays["timestamps_us"],
+                               np.load(needed[1]), vertices, json.loads(needed[3].read_text()))

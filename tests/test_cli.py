@@ -57,8 +57,30 @@ def test_record_info_points_round_trip(tmp_path, capsys):
     # the synthetic person stands ~2.2 m in front of the camera and is ~1.7 m tall
     assert 1.5 < np.median(points[:, 2]) < 3.0
     assert 1.4 < np.ptp(points[:, 1]) < 2.0
+    assert main(["poses", str(out), "--quiet"]) == 0
+    assert "6 of 6 frames fitted, mean residual" in capsys.readouterr().out
+    assert out.with_name("synthetic.poses.npz").exists()
 
 
 def test_points_frame_out_of_range(tmp_path, kinect_recording):
     result = run_cli("points", str(kinect_recording), "--frame", "5", "--out", str(tmp_path / "c.ply"))
     assert result.returncode == 2 and "between 0 and 0" in result.stderr
+
+
+def test_synth_writes_a_capture_and_its_ground_truth(tmp_path, capsys):
+    from capture.mkv_reader import MkvReader
+    from capture.synthetic import load_ground_truth
+
+    out = tmp_path / "skirt.mkv"
+    assert main(["synth", "--subject", "skirt", "--motion", "turn", "--seconds", "0.2", "--out", str(out),
+                 "--quiet"]) == 0
+    assert "6 frames" in capsys.readouterr().out
+    with MkvReader(out) as reader:
+        assert reader.frame_count == 6
+    truth = load_ground_truth(out)
+    assert len(truth) == 6
+
+
+def test_synth_unknown_subject_is_one_sentence(tmp_path):
+    result = run_cli("synth", "--subject", "cape", "--out", str(tmp_path / "x.mkv"), "--quiet")
+    assert result.returncode == 2 and "Traceback" not in result.stderr and "cape" in result.stderr

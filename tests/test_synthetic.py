@@ -5,14 +5,13 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
-import torch
 from scipy import ndimage
 
 from capture.calibration import kinect_like_calibration
 from capture.frames import CaptureError, RGBDFrame
 from capture.source import FrameSource
-from capture.synthetic import (AnnyTurnSubject, Backdrop, CameraPlacement, SensorNoise, SubjectMesh,
-                               SyntheticSource)
+from capture.subjects import BodySubject
+from capture.synthetic import Backdrop, CameraPlacement, SensorNoise, SubjectMesh, SyntheticSource
 
 CALIBRATION = kinect_like_calibration()
 
@@ -39,8 +38,8 @@ class PlaneSubject:
 
 
 @pytest.fixture(scope="module")
-def subject() -> AnnyTurnSubject:
-    return AnnyTurnSubject(num_frames=8)
+def subject() -> BodySubject:
+    return BodySubject("turn", num_frames=8)
 
 
 @pytest.fixture(scope="module")
@@ -130,25 +129,26 @@ def test_ground_truth_is_the_subject_seen_from_the_camera(clean, subject):
     np.testing.assert_allclose(truth.vertices, world @ R.T + t)
     np.testing.assert_allclose(-R.T @ t, [0.0, -2.2, 1.0], atol=1e-12)  # the camera's world position
     assert (R @ [0, 0, 1.0])[1] < -0.99  # world up is image up
-    assert truth.pose["yaw_rad"] == pytest.approx(2 * np.pi * 2 / 8)
+    world_body = subject.mesh(2).pose["body"]
+    np.testing.assert_allclose(truth.body.joints, world_body.joints @ R.T + t)
+    np.testing.assert_allclose(truth.body.trans, R @ world_body.trans + t)
 
 
 # ---------------------------------------------------------------------------- subject
-def test_turn_subject_matches_annys_own_forward_and_stands_on_the_floor(subject):
-    mesh = subject.mesh(3)
-    pose = {bone: torch.as_tensor(m)[None] for bone, m in mesh.pose["bone_deltas"].items()}
-    with torch.no_grad():
-        expected = subject.model(pose_parameters=pose)["vertices"][0].numpy()
-    np.testing.assert_allclose(mesh.vertices, expected, atol=1e-9)
-    first = subject.mesh(0).vertices
-    assert first[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+def test_default_subject_is_the_turn_on_our_skeleton_standing_on_the_floor():
+    source = SyntheticSource(num_frames=4)
+    assert isinstance(source.subject, BodySubject) and source.subject.motion.name == "turn"
+    assert len(source) == 4 and not source.subject.garments
+    first = source.subject.mesh(0).vertices
+    assert first[:, 2].min() == pytest.approx(0.0, abs=1e-6)
     assert 1.5 < first[:, 2].max() < 1.9
     assert first[:, 1].min() < -0.1  # facing the camera (−y): the toes and the nose
+    assert source.ground_truth(0).body.pose.shape == (24, 3)
 
 
-def test_turn_subject_rejects_an_unknown_phenotype():
+def test_subject_rejects_an_unknown_phenotype():
     with pytest.raises(CaptureError, match="phenotype 'size'"):
-        AnnyTurnSubject(num_frames=2, phenotype={"size": 0.5})
+        BodySubject(num_frames=2, phenotype={"size": 0.5})
 
 
 # ---------------------------------------------------------------------------- noise

@@ -1,0 +1,92 @@
+"""Pose initialisation on a synthetic capture: joint error against the ground truth and time per frame.
+
+    .venv/bin/python bench/pose_bench.py [--frames 300] [--subject skirt] [--motion routine] [--device cpu]
+
+The capture: a clothed subject (:data:`capture.subjects.SUBJECTS`) playing the capture
+routine (A-pose, a slow 360° turn while moving arms and legs), rendered with Kinect-like
+sensor noise. Frames are rendered first (not timed); then the person clouds and the fit are
+timed together. Joint error: distance between fitted and true joints (both ``core.body``
+joints, depth-camera frame), over all joints and over the joints the camera sees (the
+joint's pixel is on the person and the surface seen there lies less than 15 cm in front of
+the joint). Targets (issue 3): < 30 mm mean, < 20 mm visible, < 0.2 s per frame on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from capture.subjects import SUBJECTS, BodySubject
+from capture.synthetic import SyntheticSource
+from core.body import BodyModel
+from core.skeleton import JOINT_NAMES
+from core.pose_init import FrameStatus, fit_pose_track
+
+VISIBLE_DEPTH_MARGIN_M = 0.15
+
+
+def render(subject_name: str, motion: str, frames: int):
+    """Frames, calibration and true joints (N, 24, 3) of the benchmark capture (camera frame)."""
+    subject = BodySubject(motion=motion, phenotype={"height": 0.65, "weight": 0.6, "gender": 0.3},
+                          garments=SUBJECTS[subject_name], num_frames=frames)
+    source = SyntheticSource(subject, render_color=False)
+    rendered = [source.frame(index) for index in range(frames)]
+    world_to_camera = source.ground_truth(0).world_to_camera
+    joints = np.stack([subject.body_pose(index).transformed(world_to_camera).joints for index in range(frames)])
+    return rendered, source.calibration, joints, subject.phenotype
+
+
+def visible_joints(true_joints: np.ndarray, frames, calibration) -> np.ndarray:
+    """(N, 24) bool: the joint's pixel has depth at most 15 cm in front of the joint."""
+    uv, inside = calibration.depth.project(true_joints.reshape(-1, 3))
+    uv = np.rint(np.where(inside[:, None], uv, 0)).astype(int).reshape(len(frames), -1, 2)
+    inside = inside.reshape(len(frames), -1)
+    visible = np.zeros(inside.shape, bool)
+    for row, frame in enumerate(frames):
+        u = np.clip(uv[row, :, 0], 0, frame.depth.shape[1] - 1)
+        v = np.clip(uv[row, :, 1], 0, frame.depth.shape[0] - 1)
+        seen = frame.depth[v, u].astype(float) / 1000.0
+        visible[row] = inside[row] & (seen > 0) & (true_joints[row, :, 2] - seen < VISIBLE_DEPTH_MARGIN_M)
+    return visible
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--subject", default="skirt", choices=sorted(SUBJECTS))
+    parser.add_argument("--motion", default="routine")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--verbose", action="store_true", help="print every frame's mean joint error")
+    args = parser.parse_args()
+
+    start = time.perf_counter()
+    frames, calibration, true_joints, true_phenotype = render(args.subject, args.motion, args.frames)
+    print(f"rendered {len(frames)} frames of '{args.subject}' / '{args.motion}' in {time.perf_counter() - start:.1f} s")
+    body = BodyModel.load(args.device)
+    start = time.perf_counter()
+    track = fit_pose_track([(frame, calibration) for frame in frames], body=body, device=args.device)
+    seconds = time.perf_counter() - start
+
+    with torch.no_grad():
+        fitted = body(torch.as_tensor(track.poses, device=body.device), torch.as_tensor(track.trans, device=body.device),
+                      torch.as_tensor(track.phenotype, device=body.device)).joints.cpu().numpy()
+    errors = 1000.0 * np.linalg.norm(fitted - true_joints, axis=-1)
+    visible = visible_joints(true_joints, frames, calibration)
+    flagged = {status.name: int((track.status == status).sum()) for status in FrameStatus if status != FrameStatus.FITTED}
+    print(f"mean joint error      {errors.mean():6.1f} mm  (target < 30)")
+    print(f"visible joint error   {errors[visible].mean():6.1f} mm  (target < 20; {visible.mean():.0%} of joints visible)")
+    print(f"median / 95th pct     {np.median(errors):6.1f} / {np.percentile(errors, 95):.1f} mm")
+    print(f"per-frame mean, worst {errors.mean(1).max():6.1f} mm at frame {int(errors.mean(1).argmax())}")
+    if args.verbose:
+        print("per-frame mean joint error (mm):", np.round(errors.mean(1)).astype(int).tolist())
+        print("per-joint mean error (mm):", dict(zip(JOINT_NAMES, np.round(errors.mean(0)).astype(int).tolist())))
+    print(f"mean residual         {track.mean_residual_mm:6.1f} mm; flagged frames {flagged}")
+    print(f"phenotype fitted      {np.round(track.phenotype, 2).tolist()}  true {np.round(true_phenotype, 2).tolist()}")
+    print(f"time per frame        {seconds / len(frames):6.3f} s  (clouds + fit, target < 0.2; {seconds:.1f} s total)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,349 @@
+"""Pose initialisation: per-frame body poses and one shared body shape from a recording.
+
+Output convention (:class:`PoseTrack`): per frame a ``pose`` (24, 3) axis-angle (radians,
+:mod:`core.skeleton` joint order) whose joint 0 is the global orientation **in the
+depth-camera frame** (metres, x right, y down, z forward) and a ``trans`` (3,) metres, the
+pelvis position in that frame, so that ``BodyModel.forward(pose, trans, phenotype)`` puts
+the body where the camera saw it; ``phenotype`` (6,) is shared by all frames.
+
+How (see :mod:`core.pose_fit` for the energy): the first frame with a person is expected to
+show them facing the camera in roughly an A-pose (the capture routine); its root comes from
+the points, the height from the cloud's extent, then root, pose and phenotype are fitted.
+Later frames are fitted in small batches, each initialised from the previous fit. Frames
+that cannot be fitted — no person or too few points, a residual far above the clip's median,
+the body half out of view — are flagged and their poses interpolated from valid neighbours.
+
+Results are saved next to the recording (``F.mkv`` → ``F.poses.npz``) with the recording's
+size and modification time and reused while those match.
+
+Optional keypoints: ``keypoints=`` takes a callable ``(frame, calibration, cloud) ->
+(24, 3) metres in the depth-camera frame, NaN where unknown, or None`` (e.g. a 2-D detector
+such as mediapipe's pose model lifted by depth); its points join the fit as a robust term.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation, Slerp
+
+from capture.calibration import Calibration
+from capture.frames import CaptureError, RGBDFrame
+from core.body import BodyModel
+from core.pointcloud import PointCloud, person_cloud
+from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
+from core.skeleton import NUM_JOINTS
+
+POSES_VERSION = 1
+KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
+"""Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
+
+
+class PoseInitError(CaptureError):
+    """A recording whose poses cannot be fitted (no person, no usable first frame)."""
+
+
+class FrameStatus(enum.IntEnum):
+    """Why a frame's pose is (not) a fit of its own."""
+
+    FITTED = 0
+    NO_PERSON = 1       # no person in view or fewer points than the fit needs
+    BAD_FIT = 2         # residual far above the clip's median
+    OUT_OF_VIEW = 3     # the fitted body is largely outside the depth image
+
+
+@dataclasses.dataclass
+class PoseTrack:
+    """Per-frame poses of one recording (see the module docstring for the frames).
+
+    Attributes:
+        poses: (N, 24, 3) float32 axis-angle; joint 0 the global orientation, camera frame.
+        trans: (N, 3) float32 metres, pelvis position in the depth-camera frame.
+        phenotype: (6,) float32 Anny phenotype shared by all frames.
+        status: (N,) uint8 :class:`FrameStatus` per frame; non-fitted frames are interpolated.
+        residual_mm: (N,) float32 mean distance of a frame's points to the fitted body (mm,
+            each point capped at 100 mm); NaN where the frame was not fitted.
+        frame_indices: (N,) int64 recording frame index of each entry.
+    """
+
+    poses: np.ndarray
+    trans: np.ndarray
+    phenotype: np.ndarray
+    status: np.ndarray
+    residual_mm: np.ndarray
+    frame_indices: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(N,) bool: frames whose pose is a fit of their own (not interpolated)."""
+        return self.status == FrameStatus.FITTED
+
+    @property
+    def mean_residual_mm(self) -> float:
+        """Mean residual over the fitted frames (mm); NaN when none was fitted."""
+        values = self.residual_mm[self.valid]
+        return float(values.mean()) if len(values) else float("nan")
+
+    def save(self, path: str | os.PathLike, recording: Path | None = None) -> None:
+        """Write an ``.npz``; with ``recording``, its size and mtime so that :func:`load_cached`
+        can tell whether the recording changed since."""
+        stamp = _file_stamp(recording) if recording is not None else (-1, -1)
+        np.savez_compressed(
+            path, version=np.int64(POSES_VERSION), poses=self.poses, trans=self.trans, phenotype=self.phenotype,
+            status=self.status, residual_mm=self.residual_mm, frame_indices=self.frame_indices,
+            recording_size=np.int64(stamp[0]), recording_mtime_ns=np.int64(stamp[1]),
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> PoseTrack:
+        """Read a file written by :meth:`save`; a CaptureError names a broken or foreign file."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if int(data["version"]) != POSES_VERSION:
+                    raise PoseInitError(f"{path} holds poses of format version {int(data['version'])}, "
+                                        f"not {POSES_VERSION}; delete it to refit.")
+                track = cls(**{field.name: data[field.name] for field in dataclasses.fields(cls)})
+        except (OSError, ValueError, KeyError) as error:
+            raise PoseInitError(f"{path} is not a readable poses file ({error}); delete it to refit.") from error
+        count = len(track.poses)
+        if track.poses.shape != (count, NUM_JOINTS, 3) or track.trans.shape != (count, 3) or track.phenotype.shape != (6,):
+            raise PoseInitError(f"{path} holds poses of the wrong shapes; delete it to refit.")
+        return track
+
+
+def poses_path(recording: str | os.PathLike) -> Path:
+    """Where the poses of ``F.mkv`` are saved: ``F.poses.npz`` beside it."""
+    recording = Path(recording)
+    return recording.with_name(recording.stem + ".poses.npz")
+
+
+def load_cached(recording: str | os.PathLike, frames: range | None = None) -> PoseTrack | None:
+    """The saved poses of a recording if they are current (same format version, recording
+    size and mtime, same frames), else None."""
+    recording = Path(recording)
+    path = poses_path(recording)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            stamp = (int(data["recording_size"]), int(data["recording_mtime_ns"]))
+            current = int(data["version"]) == POSES_VERSION and stamp == _file_stamp(recording)
+    except (OSError, ValueError, KeyError):
+        return None
+    if not current:
+        return None
+    track = PoseTrack.load(path)
+    if frames is not None and not np.array_equal(track.frame_indices, np.asarray(frames)):
+        return None
+    return track
+
+
+def _file_stamp(path: Path) -> tuple[int, int]:
+    info = path.stat()
+    return info.st_size, info.st_mtime_ns
+
+
+# ---------------------------------------------------------------------------- fitting
+def fit_recording_poses(path: str | os.PathLike, *, device: str | torch.device = "cpu", frames: range | None = None,
+                        progress: Callable[[int, int], None] | None = None,
+                        should_stop: Callable[[], bool] | None = None, reuse: bool = True,
+                        options: PoseFitOptions | None = None, keypoints: KeypointSource | None = None) -> PoseTrack:
+    """Fit (or reuse) the poses of a k4a recording and save them as ``F.poses.npz`` beside it.
+
+    ``frames``: which frames (default all); ``progress(done, total)`` after each batch;
+    ``should_stop()`` polled between batches: True ends early and returns the frames done so
+    far, unsaved. With ``reuse`` current saved poses are loaded instead of refitting.
+    Raises :class:`PoseInitError` (a CaptureError) when no frame can be fitted.
+    """
+    from capture.mkv_reader import MkvReader
+
+    path = Path(path)
+    if not path.is_file():
+        raise PoseInitError(f"{path} does not exist; give the path of a .mkv recording.")
+    with MkvReader(path) as reader:
+        selected = _checked_frames(frames, reader.frame_count, path)
+        if reuse and (cached := load_cached(path, selected)) is not None:
+            return cached
+        wanted = set(selected)
+        stream = ((frame, reader.calibration) for frame in reader if frame.index in wanted)
+        track = fit_pose_track(stream, count=len(selected), device=device, progress=progress,
+                               should_stop=should_stop, options=options, keypoints=keypoints, name=str(path))
+    if len(track) == len(selected):
+        track.save(poses_path(path), recording=path)
+    return track
+
+
+def _checked_frames(frames: range | None, frame_count: int, path: Path) -> range:
+    selected = range(frame_count) if frames is None else frames
+    if len(selected) == 0 or selected.start < 0 or selected[-1] >= frame_count:
+        raise PoseInitError(f"{path} has {frame_count} frames; frames {selected.start}..{selected.stop - 1} "
+                            f"are not a non-empty range inside it.")
+    return selected
+
+
+def fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]], *, count: int | None = None,
+                   device: str | torch.device = "cpu", progress: Callable[[int, int], None] | None = None,
+                   should_stop: Callable[[], bool] | None = None, options: PoseFitOptions | None = None,
+                   keypoints: KeypointSource | None = None, body: BodyModel | None = None,
+                   image_size: tuple[int, int] | None = None, name: str = "the frames") -> PoseTrack:
+    """Fit poses to a stream of person clouds or ``(frame, calibration)`` pairs (no file needed).
+
+    ``count`` (for progress) is the number of frames expected; ``image_size`` ``(w, h)`` of the
+    depth image, for bare clouds (taken from the calibration otherwise), enables the
+    out-of-view check. ``name`` is used in error messages. See :func:`fit_recording_poses`.
+    """
+    options = options or PoseFitOptions()
+    fitter = PoseFitter(body or BodyModel.load(device), options)
+    tracker = _Tracker(fitter, name)
+    rng = np.random.default_rng(options.seed)
+    indices: list[int] = []
+    for position, item in enumerate(frames):
+        observation, size, index = _observe(item, position, options, fitter.device, image_size, keypoints, rng)
+        indices.append(index)
+        tracker.add(observation, size)
+        if tracker.ready():
+            tracker.flush()
+            if progress is not None:
+                progress(len(indices), count or len(indices))
+        if should_stop is not None and should_stop():
+            break
+    tracker.flush()
+    if progress is not None:
+        progress(len(indices), count or len(indices))
+    return tracker.result(np.asarray(indices, np.int64))
+
+
+def _observe(item: PointCloud | tuple[RGBDFrame, Calibration], position: int, options: PoseFitOptions,
+             device: torch.device, image_size: tuple[int, int] | None, keypoints: KeypointSource | None,
+             rng: np.random.Generator) -> tuple[Observation | None, tuple[int, int] | None, int]:
+    """The observation of one stream item, its depth image size and its frame index."""
+    if isinstance(item, PointCloud):
+        cloud, index, size, points_3d = item, position, image_size, None
+    else:
+        frame, calibration = item
+        cloud = person_cloud(frame, calibration)
+        index, size = frame.index, (calibration.depth.width, calibration.depth.height)
+        points_3d = keypoints(frame, calibration, cloud) if keypoints is not None else None
+    return make_observation(cloud, options, device, size, points_3d, rng), size, index
+
+
+class _Tracker:
+    """Collects observations into batches, fits them in order and assembles the track."""
+
+    def __init__(self, fitter: PoseFitter, name: str) -> None:
+        self.fitter, self.name = fitter, name
+        self.pending: list[tuple[int, Observation]] = []
+        self.sizes: list[tuple[int, int] | None] = []
+        self.pinholes: dict[int, np.ndarray] = {}
+        self.fits: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self.last: FitResult | None = None
+        self.before_last: FitResult | None = None
+
+    def add(self, observation: Observation | None, image_size: tuple[int, int] | None) -> None:
+        position = len(self.sizes)
+        self.sizes.append(image_size)
+        if observation is not None:
+            self.pending.append((position, observation))
+            self.pinholes[position] = observation.pinhole.cpu().numpy()
+
+    def ready(self) -> bool:
+        return len(self.pending) >= (1 if self.last is None else self.fitter.options.batch_frames)
+
+    def flush(self) -> None:
+        """Fit what is pending: the first observation alone (shape and start), then batches."""
+        while self.pending:
+            if self.last is None:
+                position, observation = self.pending.pop(0)
+                result = self.fitter.fit_first(observation)
+                self._store([position], result)
+                continue
+            batch, self.pending = self.pending[: self.fitter.options.batch_frames], self.pending[self.fitter.options.batch_frames:]
+            result = self.fitter.track([o for _, o in batch], self.last, self.before_last)
+            self._store([p for p, _ in batch], result)
+
+    def _store(self, positions: list[int], result: FitResult) -> None:
+        self.before_last, self.last = self.last, result
+        for row, position in enumerate(positions):
+            self.fits[position] = (result.pose[row].cpu().numpy(), result.trans[row].cpu().numpy(),
+                                   float(result.residual_mm[row]))
+
+    def result(self, indices: np.ndarray) -> PoseTrack:
+        """The track: fitted frames, flagged frames interpolated from their valid neighbours."""
+        count = len(indices)
+        if not self.fits:
+            raise PoseInitError(f"No frame of {self.name} shows a person the pose fit can use "
+                                f"(each needs {self.fitter.options.min_points} person points).")
+        poses = np.zeros((count, NUM_JOINTS, 3), np.float32)
+        trans = np.zeros((count, 3), np.float32)
+        residual = np.full(count, np.nan, np.float32)
+        status = np.full(count, FrameStatus.NO_PERSON, np.uint8)
+        for position, (pose, translation, error) in self.fits.items():
+            poses[position], trans[position], residual[position] = pose, translation, error
+            status[position] = FrameStatus.FITTED
+        status[_bad_fits(residual, status)] = FrameStatus.BAD_FIT
+        status[self._out_of_view(poses, trans, status)] = FrameStatus.OUT_OF_VIEW
+        if not (status == FrameStatus.FITTED).any():
+            raise PoseInitError(f"No frame of {self.name} could be fitted with the body in view.")
+        poses, trans = interpolate_invalid(poses, trans, status == FrameStatus.FITTED)
+        phenotype = self.fitter.phenotype.cpu().numpy().astype(np.float32)
+        return PoseTrack(poses, trans, phenotype, status, residual, indices)
+
+    def _out_of_view(self, poses: np.ndarray, trans: np.ndarray, status: np.ndarray) -> np.ndarray:
+        """(N,) bool: fitted frames with more than a quarter of the body's joints outside the image."""
+        flagged = np.zeros(len(poses), bool)
+        rows = [row for row in np.flatnonzero(status == FrameStatus.FITTED) if self.sizes[row] is not None]
+        if not rows:
+            return flagged
+        fitter = self.fitter
+        with torch.no_grad():
+            output = fitter.body(torch.as_tensor(poses[rows], device=fitter.device),
+                                 torch.as_tensor(trans[rows], device=fitter.device), fitter.phenotype)
+        joints = output.joints.cpu().numpy()
+        for row, row_joints in zip(rows, joints):
+            pinhole = self.pinholes[row]
+            width, height = self.sizes[row]
+            z = np.maximum(row_joints[:, 2], 1e-3)
+            u = pinhole[0] * row_joints[:, 0] / z + pinhole[2]
+            v = pinhole[1] * row_joints[:, 1] / z + pinhole[3]
+            outside = (u < 0) | (u >= width) | (v < 0) | (v >= height) | (row_joints[:, 2] <= 0)
+            flagged[row] = outside.mean() > 0.25
+        return flagged
+
+
+def _bad_fits(residual: np.ndarray, status: np.ndarray) -> np.ndarray:
+    """(N,) bool: fitted frames whose residual exceeds 2.5× the clip's median and the median + 15 mm."""
+    fitted = status == FrameStatus.FITTED
+    if fitted.sum() < 3:
+        return np.zeros(len(residual), bool)
+    median = float(np.median(residual[fitted]))
+    return fitted & (residual > max(2.5 * median, median + 15.0))
+
+
+def interpolate_invalid(poses: np.ndarray, trans: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N, 24, 3) and trans (N, 3) with invalid frames replaced: rotations slerped and
+    translations interpolated linearly between the nearest valid frames, held beyond the ends."""
+    if valid.all():
+        return poses, trans
+    known = np.flatnonzero(valid)
+    times = np.arange(len(poses), dtype=np.float64)
+    clamped = np.clip(times, known[0], known[-1])
+    poses, trans = poses.copy(), trans.copy()
+    for axis in range(3):
+        trans[:, axis] = np.interp(clamped, known, trans[known, axis])
+    if len(known) == 1:
+        poses[:] = poses[known[0]]
+        return poses, trans
+    for joint in range(NUM_JOINTS):
+        slerp = Slerp(known.astype(np.float64), Rotation.from_rotvec(poses[known, joint].astype(np.float64)))
+        poses[:, joint] = slerp(clamped).as_rotvec()
+    return poses, trans

@@ -1,0 +1,125 @@
+"""Pose initialisation on a short synthetic clip whose true poses are known exactly."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from capture.frames import CaptureError, RGBDFrame
+from capture.mkv_writer import MkvWriter
+from capture.subjects import BodySubject
+from capture.synthetic import SyntheticSource
+from core.body import BodyModel
+from core.pointcloud import PointCloud
+from core.pose_init import (FrameStatus, PoseInitError, PoseTrack, fit_pose_track, fit_recording_poses,
+                            interpolate_invalid, load_cached, poses_path)
+
+CLIP_FRAMES = 12
+EMPTY_FRAME = 6  # replaced by a frame without a person
+
+
+@pytest.fixture(scope="module")
+def body() -> BodyModel:
+    return BodyModel.load()
+
+
+@pytest.fixture(scope="module")
+def clip():
+    """12 frames of the capture routine (A-pose, turning, arms and legs moving) on a plain body
+    taller than average, rendered with sensor noise; their true joints in the camera frame."""
+    subject = BodySubject(motion="routine", phenotype={"height": 0.65, "weight": 0.6}, num_frames=CLIP_FRAMES)
+    source = SyntheticSource(subject, render_color=False)
+    frames = [source.frame(index) for index in range(CLIP_FRAMES)]
+    world_to_camera = source.ground_truth(0).world_to_camera
+    joints = np.stack([subject.body_pose(index).transformed(world_to_camera).joints for index in range(CLIP_FRAMES)])
+    return frames, source.calibration, joints
+
+
+def _with_empty_frame(frames: list[RGBDFrame]) -> list[RGBDFrame]:
+    empty = dataclasses.replace(frames[EMPTY_FRAME], depth=np.zeros_like(frames[EMPTY_FRAME].depth))
+    return frames[:EMPTY_FRAME] + [empty] + frames[EMPTY_FRAME + 1:]
+
+
+def _joint_errors_mm(body: BodyModel, track: PoseTrack, true_joints: np.ndarray) -> np.ndarray:
+    with torch.no_grad():
+        joints = body(torch.as_tensor(track.poses), torch.as_tensor(track.trans), torch.as_tensor(track.phenotype)).joints
+    return 1000.0 * np.linalg.norm(joints.numpy() - true_joints, axis=-1)
+
+
+def test_fit_recovers_known_poses_and_interpolates_a_frame_without_person(body, clip):
+    frames, calibration, true_joints = clip
+    reports = []
+    track = fit_pose_track([(frame, calibration) for frame in _with_empty_frame(frames)], count=CLIP_FRAMES,
+                           body=body, progress=lambda done, total: reports.append((done, total)))
+    assert len(track) == CLIP_FRAMES and track.poses.shape == (CLIP_FRAMES, 24, 3)
+    assert track.status[EMPTY_FRAME] == FrameStatus.NO_PERSON and np.isnan(track.residual_mm[EMPTY_FRAME])
+    assert track.valid.sum() == CLIP_FRAMES - 1
+    errors = _joint_errors_mm(body, track, true_joints)
+    assert errors[track.valid].mean() < 30.0
+    assert np.median(errors[track.valid]) < 25.0
+    assert errors[EMPTY_FRAME].mean() < 40.0  # interpolated from its neighbours
+    assert 2.0 < track.mean_residual_mm < 15.0
+    assert track.phenotype[4] > 0.55  # taller than average, from the cloud
+    assert reports[-1] == (CLIP_FRAMES, CLIP_FRAMES)
+
+
+def test_clouds_without_a_person_give_a_clear_error(body):
+    with pytest.raises(PoseInitError, match="No frame of the frames shows a person"):
+        fit_pose_track([PointCloud.empty(), PointCloud.empty()], body=body)
+
+
+def test_interpolation_slerps_rotations_and_holds_the_ends():
+    poses = np.zeros((5, 24, 3))
+    poses[1, 3] = [0.0, 0.4, 0.0]
+    poses[3, 3] = [0.0, 0.8, 0.0]
+    trans = np.arange(15, dtype=float).reshape(5, 3)
+    valid = np.array([False, True, False, True, False])
+    filled_poses, filled_trans = interpolate_invalid(poses, trans, valid)
+    np.testing.assert_allclose(filled_poses[2, 3], [0.0, 0.6, 0.0], atol=1e-9)
+    np.testing.assert_allclose(filled_poses[0], poses[1])
+    np.testing.assert_allclose(filled_poses[4], poses[3])
+    np.testing.assert_allclose(filled_trans[2], (trans[1] + trans[3]) / 2)
+
+
+def test_recording_poses_are_saved_reused_and_refitted_when_the_recording_changes(body, clip, tmp_path, monkeypatch):
+    frames, calibration, _ = clip
+    recording = tmp_path / "take.mkv"
+    with MkvWriter(recording, calibration, 30) as writer:
+        for frame in frames[:3]:
+            writer.write(frame)
+    monkeypatch.setattr(BodyModel, "load", classmethod(lambda cls, device="cpu", dtype=None: body))
+    fits = []
+    first = fit_recording_poses(recording, progress=lambda done, total: fits.append(done))
+    assert poses_path(recording) == tmp_path / "take.poses.npz" and poses_path(recording).is_file()
+    assert fits and len(first) == 3 and first.valid.all()
+
+    fits.clear()
+    again = fit_recording_poses(recording, progress=lambda done, total: fits.append(done))
+    assert not fits  # loaded, not refitted
+    np.testing.assert_array_equal(again.poses, first.poses)
+    np.testing.assert_array_equal(again.phenotype, first.phenotype)
+
+    assert load_cached(recording, range(2)) is None  # other frames: not reused
+    stat = recording.stat()
+    os.utime(recording, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
+    assert load_cached(recording) is None
+    fit_recording_poses(recording, frames=range(1, 3), progress=lambda done, total: fits.append(done))
+    assert fits
+    np.testing.assert_array_equal(load_cached(recording, range(1, 3)).frame_indices, [1, 2])
+
+
+def test_bad_recording_inputs_give_clear_errors(tmp_path):
+    with pytest.raises(PoseInitError, match="does not exist"):
+        fit_recording_poses(tmp_path / "missing.mkv")
+    not_mkv = tmp_path / "notes.mkv"
+    not_mkv.write_text("hello")
+    with pytest.raises(CaptureError):
+        fit_recording_poses(not_mkv)
+    broken = tmp_path / "broken.poses.npz"
+    broken.write_bytes(b"not an npz")
+    with pytest.raises(PoseInitError, match="not a readable poses file"):
+        PoseTrack.load(broken)
