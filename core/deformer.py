@@ -1,0 +1,361 @@
+"""SNARF's forward-skinning deformer: posed → canonical correspondences by root finding.
+
+A canonical point ``x_c`` moves to ``x_d = Σ_j w_j(x_c) B_j x_c`` (``B_j`` the (4, 4)
+canonical→posed transforms of :meth:`core.body.BodyModel.canonical_to_posed`, ``w`` the
+skinning field). For a posed point the deformer finds every canonical ``x_c`` with that
+image: Broyden's method started from ``B_i⁻¹ x_d`` for a few major bones i (multi-start,
+since one posed point may have several canonical preimages where body parts touch), run
+without autograd, then one differentiable correction step restores the gradients by
+implicit differentiation. ``SDF(x_d) = min`` of the canonical SDF over the valid roots.
+
+Two implementations behind :class:`Deformer` (as in Fast-SNARF):
+
+- :class:`ReferenceDeformer` evaluates the skinning MLP at every Broyden iterate.
+- :class:`FastDeformer` samples the MLP once per :meth:`~Deformer.prepare` on a coarse
+  canonical grid and, per frame, pre-blends the transforms of every voxel; Broyden then only
+  interpolates a 12-channel grid trilinearly. Gradients reach the skinning MLP through the grid.
+
+Frames and units: canonical (Da-pose) and posed points in metres, :mod:`core.skeleton`'s frame.
+Shape letters: B frames, N posed points, M canonical points, I initial bones (candidates per
+point), J joints (24), K = B·N·I flattened candidates.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from core.broyden import broyden
+from core.networks import CanonicalBox, SDFNetwork, SkinningNetwork
+from core.skeleton import JOINT_INDEX
+
+# SNARF's nine starting bones: the pelvis and the two proximal bones of each limb.
+DEFAULT_INIT_BONES: tuple[int, ...] = tuple(
+    JOINT_INDEX[name] for name in (
+        "pelvis", "left_hip", "right_hip", "left_knee", "right_knee",
+        "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
+    )
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class DeformerConfig:
+    """Correspondence search and fast-grid settings (Fast-SNARF: 10 steps, tol 1e-4)."""
+
+    kind: Literal["fast", "reference"] = "fast"
+    init_bones: tuple[int, ...] = DEFAULT_INIT_BONES  # joints whose B_i⁻¹ x_d start a search (I of them)
+    max_steps: int = 20  # Broyden updates per candidate
+    tolerance: float = 1e-5  # metres: a root's residual |Σ w B x_c − x_d| must be below this to be valid
+    divergence: float = 1.0  # metres: candidates whose residual exceeds this are abandoned
+    duplicate_distance: float = 2e-3  # metres: a root this close to an earlier valid one is dropped
+    exact_jacobian: bool = True  # implicit gradients with the exact ∂x_d/∂x_c (else Broyden's estimate)
+    grid_resolution: tuple[int, int, int] = (64, 64, 16)  # fast deformer's grid samples along x, y, z
+
+
+@dataclasses.dataclass(frozen=True)
+class Correspondences:
+    """Canonical candidates of posed points.
+
+    xc (B, N, I, 3) canonical metres, one per initial bone (differentiable w.r.t. the posed
+    points, the transforms and the skinning network where grad is enabled); valid (B, N, I)
+    bool: converged, inside the canonical box, and not a duplicate of an earlier valid root.
+    Invalid entries hold finite values that must be ignored.
+    """
+
+    xc: Tensor
+    valid: Tensor
+
+
+@dataclasses.dataclass(frozen=True)
+class PosedSDF:
+    """SDF of posed points: sdf (B, N) metres (min over valid roots; ``invalid_sdf`` where
+    none), xc (B, N, 3) the root attaining the min (first candidate where invalid), valid (B, N)."""
+
+    sdf: Tensor
+    xc: Tensor
+    valid: Tensor
+
+
+class Deformer(abc.ABC):
+    """Forward LBS with a canonical skinning field, and its inverse by root finding.
+
+    Call :meth:`prepare` once per optimisation step (after the skinning network or the
+    transforms change), then any of the other methods with the same transforms.
+    """
+
+    def __init__(self, config: DeformerConfig, low: Tensor, high: Tensor) -> None:
+        """``low``, ``high`` (3,) metres: the canonical box (roots outside it are invalid)."""
+        self.config = config
+        self.box = CanonicalBox(low, high)
+        self._skinning: SkinningNetwork | None = None
+
+    @abc.abstractmethod
+    def prepare(self, skinning: SkinningNetwork, tfs: Tensor) -> None:
+        """Adopt the skinning network and the (B, J, 4, 4) canonical→posed transforms of this step."""
+
+    @abc.abstractmethod
+    def skinning_weights(self, xc: Tensor) -> Tensor:
+        """(..., 3) canonical metres → (..., J) skinning weights (differentiable)."""
+
+    @abc.abstractmethod
+    def _search_transforms(self, xc: Tensor, batch: Tensor, tfs: Tensor) -> Tensor:
+        """(k, 3) canonical points of frames ``batch`` (k,) → (k, 3, 4) blended transforms, no grad needed."""
+
+    def forward_skin(self, xc: Tensor, tfs: Tensor) -> Tensor:
+        """(B, M, 3) canonical metres → (B, M, 3) posed metres: ``Σ_j w_j(x_c) B_j x_c``."""
+        blended = torch.einsum("bmj,bjrc->bmrc", self.skinning_weights(xc), tfs[:, :, :3, :])
+        return _apply(blended, xc)
+
+    def skin_normals(self, xc: Tensor, nc: Tensor, tfs: Tensor) -> Tensor:
+        """(B, M, 3) canonical normals at ``xc`` → (B, M, 3) unit posed normals ``Σ_j w_j R_j n_c``."""
+        blended = torch.einsum("bmj,bjrc->bmrc", self.skinning_weights(xc), tfs[:, :, :3, :3])
+        normals = (blended @ nc[..., None])[..., 0]
+        return torch.nn.functional.normalize(normals, dim=-1)
+
+    def find_correspondences(self, xd: Tensor, tfs: Tensor) -> Correspondences:
+        """Canonical roots of (B, N, 3) posed points under (B, J, 4, 4) transforms.
+
+        Multi-start Broyden (no autograd) from ``B_i⁻¹ x_d`` for each of the I initial bones,
+        then, where grad is enabled, the implicit-differentiation correction.
+        """
+        self._check_transforms(tfs)
+        batch_size, num_points, _ = xd.shape
+        num_init = len(self.config.init_bones)
+        with torch.no_grad():
+            start = _initial_candidates(xd.detach(), tfs.detach(), self.config.init_bones).reshape(-1, 3)
+            batch = torch.arange(batch_size, device=xd.device).repeat_interleave(num_points * num_init)
+            target = xd.detach().repeat_interleave(num_init, dim=1).reshape(-1, 3)
+            start_inverse = torch.linalg.inv(self._search_transforms(start, batch, tfs.detach())[..., :3])
+
+            def residual(points: Tensor, index: Tensor) -> Tensor:
+                return _apply(self._search_transforms(points, batch[index], tfs.detach()), points) - target[index]
+
+            result = broyden(
+                residual, start, start_inverse, self.config.max_steps, self.config.tolerance, self.config.divergence
+            )
+            roots = result.root.reshape(batch_size, num_points, num_init, 3)
+            valid = (result.residual_norm < self.config.tolerance).reshape(roots.shape[:-1])
+            valid &= self.box.contains(roots)
+            valid &= ~_duplicates(roots, valid, self.config.duplicate_distance)
+        xc = roots
+        if torch.is_grad_enabled() and (xd.requires_grad or tfs.requires_grad or self._skinning_requires_grad()):
+            xc = self._implicit_correction(roots, valid, xd, tfs, result.inverse_jacobian)
+        return Correspondences(xc=xc, valid=valid)
+
+    def _check_transforms(self, tfs: Tensor) -> None:
+        """Raise where ``tfs`` cannot be used with what :meth:`prepare` cached (nothing to check here)."""
+        self._require_prepared()
+
+    def _skinning_requires_grad(self) -> bool:
+        return self._skinning is not None and any(p.requires_grad for p in self._skinning.parameters())
+
+    def _implicit_correction(
+        self, roots: Tensor, valid: Tensor, xd: Tensor, tfs: Tensor, broyden_inverse: Tensor
+    ) -> Tensor:
+        """Roots carrying implicit gradients: ``x_c* = x_c − J⁻¹ (r − sg(r))``, r = f(x_c) − x_d.
+
+        ``sg`` is stop-gradient, J = ∂f/∂x_c at the root (detached), so the value stays the
+        root while ``∂x_c*/∂θ = −J⁻¹ ∂f/∂θ`` and ``∂x_c*/∂x_d = J⁻¹`` (implicit function
+        theorem). Only valid roots are corrected; the others stay detached.
+        """
+        batch_size, num_points, num_init, _ = roots.shape
+        flat_roots = roots.reshape(-1, 3)
+        index = valid.reshape(-1).nonzero()[:, 0]
+        batch = index // (num_points * num_init)
+        points = flat_roots[index]
+        posed = _apply(self._blended_transforms(points, batch, tfs), points)
+        residual = posed - xd.repeat_interleave(num_init, dim=1).reshape(-1, 3)[index]
+        if self.config.exact_jacobian:
+            inverse = torch.linalg.inv(self._jacobian(points, batch, tfs.detach()))
+        else:
+            inverse = broyden_inverse[index]
+        step = (inverse @ (residual - residual.detach())[..., None])[..., 0]
+        corrected = flat_roots.index_put((index,), points - step)
+        return corrected.reshape(roots.shape)
+
+    def _blended_transforms(self, xc: Tensor, batch: Tensor, tfs: Tensor) -> Tensor:
+        """(k, 3) points of frames ``batch`` → (k, 3, 4) ``Σ_j w_j B_j``, differentiable in w and tfs."""
+        weights = self.skinning_weights(xc)
+        per_frame = torch.einsum("kj,bjc->kbc", weights, tfs[:, :, :3, :].flatten(-2))
+        return per_frame[torch.arange(xc.shape[0], device=xc.device), batch].unflatten(-1, (3, 4))
+
+    def _jacobian(self, xc: Tensor, batch: Tensor, tfs: Tensor) -> Tensor:
+        """(k, 3, 3) exact ∂(Σ w(x) B x)/∂x at (k, 3) points, detached (three backward passes)."""
+        with torch.enable_grad():
+            points = xc.detach().requires_grad_(True)
+            posed = _apply(self._search_transforms(points, batch, tfs), points)
+            rows = [
+                torch.autograd.grad(posed[:, axis].sum(), points, retain_graph=axis < 2)[0]
+                for axis in range(3)
+            ]
+        return torch.stack(rows, dim=1).detach()
+
+    def _require_prepared(self) -> SkinningNetwork:
+        if self._skinning is None:
+            raise RuntimeError("call Deformer.prepare(skinning, tfs) before using the deformer")
+        return self._skinning
+
+
+class ReferenceDeformer(Deformer):
+    """Evaluates the skinning MLP directly at every Broyden iterate (exact, slow: SNARF)."""
+
+    def prepare(self, skinning: SkinningNetwork, tfs: Tensor) -> None:
+        self._skinning = skinning
+
+    def skinning_weights(self, xc: Tensor) -> Tensor:
+        return self._require_prepared()(xc)
+
+    def _search_transforms(self, xc: Tensor, batch: Tensor, tfs: Tensor) -> Tensor:
+        return self._blended_transforms(xc, batch, tfs)
+
+
+class FastDeformer(Deformer):
+    """Fast-SNARF: skinning weights baked on a canonical grid, per-voxel blended transforms.
+
+    :meth:`prepare` evaluates the skinning MLP at the ``grid_resolution`` grid points spanning
+    the canonical box (keeping the graph when grad is enabled, so losses reach the MLP) and
+    blends the frames' transforms per grid point. Inside Broyden a candidate's blended
+    transform is the trilinear interpolation of that (B, 12)-channel grid — identical to
+    blending the interpolated weights, at half the channels and no MLP.
+    """
+
+    def __init__(self, config: DeformerConfig, low: Tensor, high: Tensor) -> None:
+        super().__init__(config, low, high)
+        self._weight_grid: Tensor | None = None  # (J, Rx, Ry, Rz) weights, graph to the MLP kept
+        self._transform_grid: Tensor | None = None  # (12, B·(Rx+1), Ry, Rz) blended 3×4, detached
+        self._prepared_tfs: Tensor | None = None
+        self._baked_for: tuple | None = None
+
+    def grid_points(self) -> Tensor:
+        """(Rx, Ry, Rz, 3) canonical metres: the grid's sample points, corners on the box's corners."""
+        axes = [
+            torch.linspace(float(low), float(high), count, device=self.box.centre.device, dtype=self.box.centre.dtype)
+            for low, high, count in zip(self.box.low, self.box.high, self.config.grid_resolution)
+        ]
+        return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
+
+    def prepare(self, skinning: SkinningNetwork, tfs: Tensor) -> None:
+        """Bake the skinning weights on the grid and blend each frame's transforms per grid point.
+
+        The bake is skipped when the skinning network has not changed since the last one and
+        no gradient is wanted through it (meshing, pose-only steps): see :func:`_parameter_versions`.
+        Frames are stacked along x, each followed by a copy of its last x-slice, so that one
+        trilinear lookup serves every frame without bleeding into the next one.
+        """
+        self._skinning = skinning
+        key = _parameter_versions(skinning)
+        if key is None or key != self._baked_for:
+            self._weight_grid = skinning(self.grid_points()).permute(3, 0, 1, 2)  # (J, Rx, Ry, Rz)
+            self._baked_for = key
+        weights = self._weight_grid.permute(1, 2, 3, 0)
+        self._prepared_tfs = tfs.detach().clone()
+        flat_tfs = self._prepared_tfs[:, :, :3, :].flatten(-2)  # (B, J, 12)
+        blended = torch.einsum("xyzj,bjc->cbxyz", weights.detach(), flat_tfs)
+        blended = torch.cat([blended, blended[:, :, -1:]], dim=2)
+        self._transform_grid = blended.flatten(1, 2).contiguous()
+
+    def skinning_weights(self, xc: Tensor) -> Tensor:
+        self._require_prepared()
+        weights = _sample_grid(self._weight_grid, self._grid_coordinates(xc.reshape(-1, 3)))
+        return weights.reshape(*xc.shape[:-1], -1)
+
+    def _check_transforms(self, tfs: Tensor) -> None:
+        self._require_prepared()
+        if tfs.shape != self._prepared_tfs.shape or not torch.equal(tfs.detach(), self._prepared_tfs):
+            raise ValueError("FastDeformer was prepared with other transforms: call prepare(skinning, tfs) again")
+
+    def _search_transforms(self, xc: Tensor, batch: Tensor, tfs: Tensor) -> Tensor:
+        coordinates = self._grid_coordinates(xc)
+        shift = batch.to(xc.dtype) * (self.config.grid_resolution[0] + 1)
+        stacked = torch.cat([coordinates[:, :1] + shift[:, None], coordinates[:, 1:]], dim=-1)
+        return _sample_grid(self._transform_grid, stacked).unflatten(-1, (3, 4))
+
+    def _grid_coordinates(self, xc: Tensor) -> Tensor:
+        """(k, 3) canonical metres → (k, 3) continuous grid indices, clamped to the grid."""
+        resolution = torch.tensor(self.config.grid_resolution, device=xc.device, dtype=xc.dtype)
+        unit = (xc - self.box.low) / (self.box.high - self.box.low)
+        return (unit * (resolution - 1)).clamp(min=torch.zeros_like(resolution), max=resolution - 1)
+
+
+def make_deformer(config: DeformerConfig, low: Tensor, high: Tensor) -> Deformer:
+    """The deformer ``config.kind`` names (``"fast"`` or ``"reference"``)."""
+    kinds = {"fast": FastDeformer, "reference": ReferenceDeformer}
+    if config.kind not in kinds:
+        raise ValueError(f"unknown deformer kind {config.kind!r}; known: {sorted(kinds)}")
+    return kinds[config.kind](config, low, high)
+
+
+def posed_sdf(
+    sdf_net: SDFNetwork, deformer: Deformer, xd: Tensor, tfs: Tensor, pose_cond: Tensor, invalid_sdf: float = 1.0
+) -> PosedSDF:
+    """``SDF(x_d) = min over valid canonical roots of f_sdf(x_c, p)`` for (B, N, 3) posed points.
+
+    tfs (B, J, 4, 4) as prepared in ``deformer``; pose_cond (B or 1, P) per frame. Points with
+    no valid root get ``invalid_sdf`` metres (a constant, "far outside") and ``valid`` False:
+    mask them out of losses. Differentiable through the roots (implicit gradients).
+    """
+    correspondences = deformer.find_correspondences(xd, tfs)
+    batch_size, num_points, num_init, _ = correspondences.xc.shape
+    flat_xc = correspondences.xc.reshape(-1, 3)
+    index = correspondences.valid.reshape(-1).nonzero()[:, 0]
+    frame_cond = pose_cond.expand(batch_size, -1)[index // (num_points * num_init)]
+    values = sdf_net(flat_xc[index], frame_cond)
+    candidates = torch.full((flat_xc.shape[0],), torch.inf, dtype=values.dtype, device=values.device)
+    candidates = candidates.index_put((index,), values).reshape(batch_size, num_points, num_init)
+    best, argmin = candidates.min(dim=-1)
+    valid = correspondences.valid.any(dim=-1)
+    sdf = torch.where(valid, best, torch.full_like(best, invalid_sdf))
+    xc = torch.gather(correspondences.xc, 2, argmin[..., None, None].expand(-1, -1, 1, 3))[:, :, 0]
+    return PosedSDF(sdf=sdf, xc=xc, valid=valid)
+
+
+def _apply(transforms: Tensor, points: Tensor) -> Tensor:
+    """(..., 3, 4) affine transforms applied to (..., 3) points."""
+    return (transforms[..., :3] @ points[..., None])[..., 0] + transforms[..., 3]
+
+
+def _initial_candidates(xd: Tensor, tfs: Tensor, init_bones: tuple[int, ...]) -> Tensor:
+    """(B, N, I, 3) starting points ``B_i⁻¹ x_d`` for (B, N, 3) posed points and each initial bone."""
+    inverse = torch.linalg.inv(tfs[:, list(init_bones)])  # (B, I, 4, 4)
+    rotated = torch.einsum("birc,bnc->bnir", inverse[:, :, :3, :3], xd)
+    return rotated + inverse[:, None, :, :3, 3]
+
+
+def _duplicates(roots: Tensor, valid: Tensor, distance: float) -> Tensor:
+    """(B, N, I) bool: valid roots within ``distance`` of a valid root of a lower candidate index."""
+    gaps = torch.cdist(roots, roots)  # (B, N, I, I)
+    num_init = roots.shape[2]
+    earlier = torch.ones(num_init, num_init, dtype=torch.bool, device=roots.device).tril(-1)
+    close = (gaps < distance) & earlier & valid[..., None, :]
+    return close.any(dim=-1) & valid
+
+
+def _parameter_versions(network: torch.nn.Module) -> tuple | None:
+    """Identity of a network's current weights: each parameter's in-place version counter.
+
+    None (always re-bake) when autograd would need a fresh graph to the parameters, since
+    a graph reused across steps is freed by the first backward.
+    """
+    parameters = list(network.parameters())
+    if torch.is_grad_enabled() and any(p.requires_grad for p in parameters):
+        return None
+    return (id(network),) + tuple((id(p), p._version) for p in parameters)
+
+
+def _sample_grid(volume: Tensor, coordinates: Tensor) -> Tensor:
+    """Trilinear samples of a (C, Sx, Sy, Sz) grid at (k, 3) continuous indices (x, y, z) → (k, C).
+
+    ``grid_sample`` with aligned corners (index i ↔ normalised 2i/(S−1) − 1); differentiable
+    in the volume and in the coordinates.
+    """
+    sizes = torch.tensor(volume.shape[1:], device=coordinates.device, dtype=coordinates.dtype)
+    normalised = coordinates * (2 / (sizes - 1)) - 1
+    grid = normalised.flip(-1).reshape(1, -1, 1, 1, 3)  # grid_sample wants (z, y, x) order
+    samples = torch.nn.functional.grid_sample(
+        volume[None], grid, mode="bilinear", padding_mode="border", align_corners=True
+    )
+    return samples[0, :, :, 0, 0].T

@@ -1,0 +1,122 @@
+"""Network tests: geometric init is a sphere SDF with unit gradients, pose conditioning is
+learnable from a pose-independent start, skinning weights are a partition of unity."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from core.networks import (
+    CanonicalBox,
+    PositionalEncoding,
+    SDFConfig,
+    SDFNetwork,
+    SkinningConfig,
+    SkinningNetwork,
+    pose_condition,
+)
+
+
+@pytest.fixture()
+def box() -> CanonicalBox:
+    """A body-like canonical box (metres): 1.4 m wide, 1.7 m tall, 0.5 m deep, off the origin."""
+    return CanonicalBox(low=torch.tensor([-0.7, -0.8, -0.21]), high=torch.tensor([0.7, 0.9, 0.29]))
+
+
+def shell_points(box: CanonicalBox, radius_fraction: float, count: int = 2000) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(0)
+    direction = torch.nn.functional.normalize(torch.randn(count, 3, generator=generator), dim=-1)
+    return box.centre + direction * radius_fraction * box.scale
+
+
+def test_geometric_init_is_a_sphere_sdf(box: CanonicalBox) -> None:
+    torch.manual_seed(0)
+    config = SDFConfig()
+    network = SDFNetwork(config, box.low, box.high)
+    pose = torch.zeros(1, config.pose_dim)
+    radius = config.init_radius * box.scale
+    on_sphere = shell_points(box, config.init_radius)
+    with torch.no_grad():
+        assert network(on_sphere, pose).abs().mean() < 0.05 * box.scale
+        assert (network(shell_points(box, 0.25), pose) < 0).all()
+        assert (network(shell_points(box, 0.9), pose) > 0).all()
+        far = shell_points(box, 0.8)
+        expected = (far - box.centre).norm(dim=-1) - radius
+        assert (network(far, pose) - expected).abs().mean() < 0.08 * box.scale
+
+
+def test_gradient_has_unit_norm_at_init_and_keeps_a_graph(box: CanonicalBox) -> None:
+    torch.manual_seed(0)
+    network = SDFNetwork(SDFConfig(), box.low, box.high)
+    points = shell_points(box, 0.5)
+    sdf, gradient = network.gradient(points, torch.zeros(1, 69))
+    norms = gradient.norm(dim=-1)
+    assert sdf.shape == (2000,) and gradient.shape == (2000, 3)
+    assert 0.85 < norms.mean() < 1.15 and norms.min() > 0.5 and norms.max() < 1.5
+    outward = torch.nn.functional.normalize(points - box.centre, dim=-1)
+    assert (torch.nn.functional.cosine_similarity(gradient, outward, dim=-1) > 0.8).float().mean() > 0.95
+    eikonal = ((norms - 1) ** 2).mean()
+    eikonal.backward()
+    assert network.layers[0].weight.grad.abs().sum() > 0
+
+
+def test_gradient_works_under_no_grad(box: CanonicalBox) -> None:
+    network = SDFNetwork(SDFConfig(width=32, depth=3, skip_layer=1), box.low, box.high)
+    with torch.no_grad():
+        result = network.gradient(shell_points(box, 0.5, 10), torch.zeros(1, 69), create_graph=False)
+    assert not result.sdf.requires_grad and result.gradient.norm(dim=-1).min() > 0.3
+
+
+def test_pose_conditioning_starts_neutral_and_learns(box: CanonicalBox) -> None:
+    torch.manual_seed(0)
+    network = SDFNetwork(SDFConfig(width=64, depth=4, skip_layer=2), box.low, box.high)
+    points = shell_points(box, 0.5, 200)
+    pose_a = pose_condition(torch.randn(1, 24, 3) * 0.5)
+    pose_b = pose_condition(torch.randn(1, 24, 3) * 0.5)
+    with torch.no_grad():
+        assert torch.allclose(network(points, pose_a), network(points, pose_b))
+    optimiser = torch.optim.Adam(network.parameters(), lr=1e-3)
+    loss = (network(points, pose_a) - 0.1).abs().mean()
+    loss.backward()
+    optimiser.step()
+    with torch.no_grad():
+        assert (network(points, pose_a) - network(points, pose_b)).abs().max() > 1e-4
+
+
+def test_sdf_broadcasts_frames_and_returns_features(box: CanonicalBox) -> None:
+    network = SDFNetwork(SDFConfig(width=32, depth=3, skip_layer=1, feature_dim=4), box.low, box.high)
+    points = shell_points(box, 0.5, 30).reshape(2, 15, 3)
+    output = network.evaluate(points, torch.zeros(2, 1, 69))
+    assert output.sdf.shape == (2, 15) and output.feature.shape == (2, 15, 4)
+
+
+def test_pose_condition_drops_the_global_orientation() -> None:
+    pose = torch.zeros(3, 24, 3)
+    pose[:, 0] = 1.0
+    assert torch.equal(pose_condition(pose), torch.zeros(3, 69))
+
+
+def test_positional_encoding_layout() -> None:
+    encoding = PositionalEncoding(num_freqs=2)
+    x = torch.tensor([[0.5, -0.25, 1.0]])
+    encoded = encoding(x)
+    assert encoded.shape == (1, encoding.output_dim(3)) == (1, 15)
+    assert torch.equal(encoded[:, :3], x)
+    assert torch.allclose(encoded[:, 3:9], torch.sin(torch.cat([x, 2 * x], dim=-1)))
+    assert torch.equal(PositionalEncoding(0)(x), x)
+
+
+def test_skinning_weights_are_a_partition_of_unity(box: CanonicalBox) -> None:
+    network = SkinningNetwork(SkinningConfig(width=64, depth=4, num_freqs=2), box.low, box.high)
+    weights = network(shell_points(box, 0.7, 500).reshape(5, 100, 3))
+    assert weights.shape == (5, 100, 24)
+    assert (weights >= 0).all()
+    assert torch.allclose(weights.sum(-1), torch.ones(5, 100), atol=1e-5)
+
+
+def test_canonical_box_from_points_and_containment() -> None:
+    points = torch.tensor([[-1.0, 0.0, 0.0], [1.0, 2.0, 0.5]])
+    box = CanonicalBox.from_points(points, margin=0.1)
+    assert torch.allclose(box.low, torch.tensor([-1.1, -0.1, -0.1]))
+    assert torch.allclose(box.scale, torch.tensor(1.1))
+    assert box.contains(torch.tensor([[0.0, 1.0, 0.2], [0.0, 2.2, 0.2]])).tolist() == [True, False]
