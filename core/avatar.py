@@ -1,0 +1,154 @@
+"""The avatar folder: one self-describing file that holds a fitted PINA avatar.
+
+``AVATAR/avatar.pt`` (torch, loadable with ``weights_only=True``) holds the network
+weights, the configuration, the subject's canonical body (vertices, faces, skinning
+weights, joints, phenotype), the per-frame optimised poses with the recording frame each
+belongs to, and the format version; ``AVATAR/avatar.json`` repeats the metadata for
+people and other tools. Nothing needs the recording to load it. The file is written under
+a temporary name and renamed, so a crash never leaves a half avatar behind.
+
+Poses are in the recording's depth-camera frame (metres); the canonical space is
+:mod:`core.skeleton`'s with the body in the Da-pose.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import typing
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from core.fit import FitConfig, FitData, build_model, save_atomic
+from core.meshing import extract_mesh
+from core.networks import pose_condition
+from core.pina import CanonicalBody, PinaModel
+
+AVATAR_FILE = "avatar.pt"
+FORMAT_VERSION = 1
+
+
+class AvatarError(Exception):
+    """An avatar folder that cannot be used (missing, truncated, another version)."""
+
+
+def config_from_dict(values: dict) -> FitConfig:
+    """Rebuild a (nested) :class:`FitConfig` from ``asdict`` output."""
+    return _dataclass_from_dict(FitConfig, values)
+
+
+def _dataclass_from_dict(cls, values: dict):
+    types = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, value in values.items():
+        field_type = types.get(name)
+        if field_type is None:
+            continue  # a field this version no longer has
+        nested = dataclasses.is_dataclass(field_type) and isinstance(value, dict)
+        kwargs[name] = _dataclass_from_dict(field_type, value) if nested else value
+    return cls(**kwargs)
+
+
+class Avatar:
+    """A fitted avatar: the model, the body model it skins with, and its training poses."""
+
+    def __init__(self, model: PinaModel, body_model, config: FitConfig, frame_indices: np.ndarray,
+                 meta: dict) -> None:
+        self.model = model.eval()
+        self.body_model = body_model
+        self.config = config
+        self.frame_indices = frame_indices
+        self.meta = meta
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.box_min.device
+
+    # ------------------------------------------------------------------ files
+    @staticmethod
+    def save(model: PinaModel, data: FitData, config: FitConfig, folder: str | Path, *,
+             recording: str | None = None, preset: str | None = None) -> Path:
+        """Write ``folder/avatar.pt`` and ``folder/avatar.json`` (atomically)."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        body = {f.name: getattr(data.body, f.name).detach().cpu() for f in dataclasses.fields(CanonicalBody)}
+        meta = {"format": "pina-studio avatar", "version": FORMAT_VERSION, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "recording": recording, "preset": preset, "frames": int(len(data.frames))}
+        payload = {"meta": meta, "config": asdict(config), "state": {k: v.cpu() for k, v in model.state_dict().items()},
+                   "body": body, "frame_indices": torch.from_numpy(data.frameset.frame_indices[data.frames])}
+        save_atomic(payload, folder / AVATAR_FILE)
+        (folder / "avatar.json").write_text(json.dumps({**meta, "config": asdict(config)}, indent=2))
+        return folder / AVATAR_FILE
+
+    @staticmethod
+    def load(folder: str | Path, body_model, device: str | torch.device = "cpu") -> "Avatar":
+        """Load an avatar folder (or its ``avatar.pt``); raises AvatarError with one sentence."""
+        path = Path(folder)
+        path = path / AVATAR_FILE if path.is_dir() else path
+        if not path.exists():
+            raise AvatarError(f"There is no avatar at {folder}: run `pina-studio fit` first.")
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+            meta = payload["meta"]
+        except Exception:  # torch raises many types for a damaged file
+            raise AvatarError(f"{path} is damaged or not a PINA Studio avatar; fit it again.") from None
+        if meta.get("version") != FORMAT_VERSION:
+            raise AvatarError(f"{path} was written by another version of PINA Studio "
+                              f"(format {meta.get('version')}, this one reads {FORMAT_VERSION}); fit it again.")
+        config = config_from_dict(payload["config"])
+        body = CanonicalBody(**payload["body"])
+        state = payload["state"]
+        data = FitData(frameset=None, frames=np.zeros(0, int), poses=state["base_poses"], trans=state["base_trans"],
+                       body=body)
+        model = build_model(data, config, body_model)
+        model.load_state_dict(state)
+        return Avatar(model.to(device), body_model, config, payload["frame_indices"].numpy(), meta)
+
+    # ------------------------------------------------------------------ poses
+    def frame_pose(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Optimised (pose (24, 3), trans (3,)) of training frame ``k`` (camera frame)."""
+        pose, trans = self.model.poses(torch.tensor([k], device=self.device))
+        return pose[0].detach(), trans[0].detach()
+
+    def mean_pose(self) -> torch.Tensor:
+        """(24, 3) mean training pose: the conditioning of the canonical mesh."""
+        pose, _ = self.model.poses()
+        return pose.mean(0).detach()
+
+    # ------------------------------------------------------------------ meshes
+    def canonical_mesh(self, resolution: int = 256, pose: torch.Tensor | None = None) -> trimesh.Trimesh:
+        """The canonical (Da-pose) surface by MISE, conditioned on ``pose`` (mean if None)."""
+        pose = self.mean_pose() if pose is None else pose.to(self.device)
+        condition = pose_condition(pose[None])
+
+        def sdf(points: torch.Tensor) -> torch.Tensor:
+            return self.model.sdf(points, condition.expand(len(points), -1))
+
+        bounds = (self.model.box_min.cpu().numpy(), self.model.box_max.cpu().numpy())
+        with torch.no_grad():
+            return extract_mesh(sdf, bounds, resolution=resolution, device=self.device, band=1.5)
+
+    def posed_mesh(self, pose: torch.Tensor, trans: torch.Tensor, resolution: int = 256) -> trimesh.Trimesh:
+        """The surface in a pose (camera frame) by correspondence search on a posed grid:
+        keeps the pose-dependent shape (PINA's animation, paper sec. 3.3)."""
+        pose, trans = pose.to(self.device).reshape(1, 24, 3), trans.to(self.device).reshape(1, 3)
+        with torch.no_grad():
+            body = self.body_model.forward(pose, trans, self.model_phenotype()).vertices[0]
+        margin = self.config.model.box_margin_m
+        bounds = ((body.min(0).values - margin).cpu().numpy(), (body.max(0).values + margin).cpu().numpy())
+
+        def sdf(points: torch.Tensor) -> torch.Tensor:
+            result = self.model.posed_sdf(points[None], pose, trans)
+            return torch.where(result.valid[0], result.sdf[0], torch.ones_like(result.sdf[0]))
+
+        with torch.no_grad():
+            return extract_mesh(sdf, bounds, resolution=resolution, device=self.device, band=1.5)
+
+    def model_phenotype(self) -> torch.Tensor:
+        return self.model.body.phenotype.to(self.device)
+

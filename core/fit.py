@@ -1,0 +1,387 @@
+"""The PINA fit: stage 1 canonical pretraining, stage 2 joint optimisation, checkpoints.
+
+A pure function of (FrameSet, poses, config, device) → avatar folder, run as a generator
+that yields :class:`FitProgress` after every iteration, so the CLI can draw a progress
+bar, the GUI can plot losses, and either can stop it (``should_stop``) between iterations.
+
+Checkpoints (``checkpoint.pt`` in the output folder) are written atomically every
+``checkpoint_every`` iterations and at the end of each stage; a fit started again on the
+same data resumes from the last one with the same random stream, so an interrupted and a
+straight run end in the same state. A non-finite or exploding loss rolls back to the last
+good state with half the learning rate, at most ``max_retries`` times; then the fit stops
+with a :class:`FitError` that says so.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import hashlib
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import torch
+
+from core.body_sdf import BodySDF
+from core.frameset import FrameSet
+from core.pina import CanonicalBody, ModelConfig, PinaModel
+
+CHECKPOINT = "checkpoint.pt"
+
+
+class FitError(Exception):
+    """The fit cannot go on; the message says why and what to do (one sentence)."""
+
+
+@dataclass
+class LossWeights:
+    """λ of each named loss term (SDF terms are in metres, hence the large weights)."""
+
+    sdf: float = 100.0
+    normal: float = 1.0
+    off: float = 10.0
+    eikonal: float = 0.1
+    skinning: float = 10.0
+    smooth: float = 10.0
+
+
+@dataclass
+class FitConfig:
+    """Everything that decides a fit's result (presets: :data:`PRESETS`)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+    max_frames: int = 100            # training frames, evenly spread over the capture
+    pretrain_iterations: int = 300
+    iterations: int = 2000
+    lr: float = 1e-3
+    pose_lr: float = 1e-4
+    optimise_pose: bool = True
+    frames_per_step: int = 4
+    points_per_frame: int = 1024     # observed points per frame per step
+    off_points_per_frame: int = 256
+    off_pool_per_frame: int = 2048   # precomputed off-surface samples per frame
+    off_margin_m: float = 0.05       # "far from the body": |SDF_body| above this
+    eikonal_points: int = 1024
+    body_points: int = 1024          # canonical body samples for the skinning regulariser
+    pretrain_points: int = 4096
+    skinning_until: float = 0.3      # skinning regulariser for this fraction of stage 2
+    checkpoint_every: int = 100
+    max_retries: int = 3
+    divergence_factor: float = 20.0  # loss above this × its running mean: diverged
+    seed: int = 0
+    threads: int = 0                 # CPU threads for torch; 0 = all cores but one (2 cores: 1)
+
+
+def _preset(**changes) -> FitConfig:
+    return replace(FitConfig(), **changes)
+
+
+PRESETS: dict[str, FitConfig] = {
+    "tiny": _preset(max_frames=4, pretrain_iterations=2, iterations=2, frames_per_step=2, points_per_frame=64,
+                    off_points_per_frame=32, off_pool_per_frame=128, eikonal_points=64, body_points=64,
+                    pretrain_points=256, checkpoint_every=1),
+    "fast": _preset(max_frames=40, pretrain_iterations=200, iterations=600, frames_per_step=2, points_per_frame=512),
+    "standard": _preset(),
+    "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048),
+}
+
+
+@dataclass(frozen=True)
+class FitProgress:
+    """One iteration's report: stage ("pretrain" | "fit" | "done"), 1-based iteration
+    within the stage, the stage's total, each loss term (unweighted), seconds elapsed in
+    this run and the estimated seconds left for the whole fit."""
+
+    stage: str
+    iteration: int
+    total: int
+    losses: dict[str, float]
+    elapsed_s: float
+    eta_s: float
+    message: str = ""
+
+
+@dataclass
+class FitData:
+    """The training frames: their FrameSet rows, poses and the subject's canonical body.
+
+    ``frames`` selects training frames of ``frameset`` (indices into it); ``poses``
+    (F, 24, 3) and ``trans`` (F, 3) are their initial poses (camera frame).
+    """
+
+    frameset: FrameSet
+    frames: np.ndarray
+    poses: torch.Tensor
+    trans: torch.Tensor
+    body: CanonicalBody
+
+    def fingerprint(self) -> str:
+        """A short hash of the data, so a checkpoint is only resumed on the same data."""
+        digest = hashlib.sha256()
+        for array in (self.frames, self.poses.cpu().numpy(), self.trans.cpu().numpy(),
+                      self.frameset.offsets, self.frameset.points[:: max(1, len(self.frameset.points) // 1000)]):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        return digest.hexdigest()[:16]
+
+
+def select_frames(valid: np.ndarray, max_frames: int) -> np.ndarray:
+    """Indices of at most ``max_frames`` valid frames, evenly spread over the capture."""
+    candidates = np.flatnonzero(valid)
+    if len(candidates) <= max_frames:
+        return candidates
+    return candidates[np.round(np.linspace(0, len(candidates) - 1, max_frames)).astype(int)]
+
+
+# ---------------------------------------------------------------------- sampling
+class _Sampler:
+    """Draws training batches on ``device`` from fixed pools, with its own seeded stream."""
+
+    def __init__(self, data: FitData, model: PinaModel, config: FitConfig, body_model, device: torch.device) -> None:
+        self.config, self.device = config, device
+        self.generator = torch.Generator().manual_seed(config.seed)
+        fs = data.frameset
+        self.points = torch.from_numpy(fs.points).to(device)
+        self.normals = torch.from_numpy(fs.normals).to(device)
+        self.start = torch.from_numpy(fs.offsets[data.frames]).to(device)
+        self.count = torch.from_numpy(fs.offsets[data.frames + 1] - fs.offsets[data.frames]).to(device)
+        self.off_points, self.off_sdf = _off_surface_pools(data, body_model, config, self.generator)
+        self.off_points, self.off_sdf = self.off_points.to(device), self.off_sdf.to(device)
+        self.canonical = _canonical_pool(data.body, model, config.pretrain_points * 16, self.generator)
+        self.canonical = {k: v.to(device) for k, v in self.canonical.items()}
+        self.poses = data.poses.to(device)
+        self.num_frames = len(data.frames)
+
+    def _randint(self, high: int | torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
+        return (torch.rand(size, generator=self.generator).to(self.device) * high).long()
+
+    def pretrain_batch(self) -> dict[str, torch.Tensor]:
+        n = self.config.pretrain_points
+        rows = self._randint(len(self.canonical["points"]), (n,))
+        frames = self._randint(self.num_frames, (n,))
+        return {"points": self.canonical["points"][rows].clone(), "sdf_body": self.canonical["sdf"][rows],
+                "weights_body": self.canonical["weights"][rows], "pose": self.poses[frames]}
+
+    def batch(self) -> dict[str, torch.Tensor]:
+        c = self.config
+        frames = self._randint(self.num_frames, (c.frames_per_step,))
+        offset = (torch.rand((c.frames_per_step, c.points_per_frame), generator=self.generator).to(self.device)
+                  * self.count[frames, None]).long()
+        rows = self.start[frames, None] + offset
+        off_rows = self._randint(self.off_points.shape[1], (c.frames_per_step, c.off_points_per_frame))
+        eik = self._randint(len(self.canonical["points"]), (c.eikonal_points,))
+        body = self._randint(len(self.canonical["surface"]), (c.body_points,))
+        return {
+            "frames": frames, "points": self.points[rows], "normals": self.normals[rows],
+            "off_points": torch.gather(self.off_points[frames], 1, off_rows[..., None].expand(-1, -1, 3)),
+            "off_sdf": torch.gather(self.off_sdf[frames], 1, off_rows),
+            "eik_points": self.canonical["uniform"][eik % len(self.canonical["uniform"])],
+            "body_points": self.canonical["surface"][body], "body_weights": self.canonical["surface_weights"][body],
+        }
+
+    def state(self) -> torch.Tensor:
+        return self.generator.get_state()
+
+    def set_state(self, state: torch.Tensor) -> None:
+        self.generator.set_state(state)
+
+
+def _off_surface_pools(data: FitData, body_model, config: FitConfig,
+                       generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(F, P, 3) posed-space samples far from each frame's fitted body and (F, P) their body
+    SDF (the paper's pseudo ground truth), computed once before the fit."""
+    pool = config.off_pool_per_frame
+    points = torch.zeros(len(data.frames), pool, 3)
+    sdf = torch.zeros(len(data.frames), pool)
+    with torch.no_grad():
+        for k in range(len(data.frames)):
+            posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0].cpu()
+            low, high = posed.min(0).values - 0.3, posed.max(0).values + 0.3
+            candidates = low + (high - low) * torch.rand(pool * 4, 3, generator=generator)
+            distance = BodySDF(posed, data.body.faces).signed_distance(candidates)
+            keep = torch.nonzero(distance.abs() > config.off_margin_m)[:, 0]
+            keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
+            points[k], sdf[k] = candidates[keep], distance[keep]
+    return points, sdf
+
+
+def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
+                    generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Canonical-space samples for pretraining and regularisers: near-surface and uniform
+    points with the body's SDF and (closest-point) skinning weights; surface points."""
+    vertices, faces, weights = body.vertices.cpu(), body.faces.cpu(), body.weights.cpu()
+    surface_rows = torch.randint(len(vertices), (count,), generator=generator)
+    surface = vertices[surface_rows]
+    near = torch.cat([surface[: count // 2] + 0.01 * torch.randn(count // 2, 3, generator=generator),
+                      surface[count // 2:] + 0.05 * torch.randn(count - count // 2, 3, generator=generator)])
+    low, high = model.box_min.cpu(), model.box_max.cpu()
+    uniform = low + (high - low) * torch.rand(count // 2, 3, generator=generator)
+    points = torch.cat([near, uniform])
+    sdf_scene = BodySDF(vertices, faces)
+    closest = sdf_scene.closest(points)
+    corner_weights = weights[faces[closest.triangles]]  # (N, 3, 24)
+    point_weights = (closest.barycentric[..., None] * corner_weights).sum(1)
+    return {"points": points, "sdf": sdf_scene.signed_distance(points), "weights": point_weights,
+            "uniform": uniform, "surface": surface, "surface_weights": weights[surface_rows]}
+
+
+# ---------------------------------------------------------------------- checkpoints
+def save_atomic(obj: object, path: Path) -> None:
+    """torch.save to a temporary file beside ``path``, then rename: never a half file."""
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(obj, temporary)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class _RunState:
+    stage: str = "pretrain"
+    iteration: int = 0    # iterations done in the current stage
+    lr_scale: float = 1.0
+    retries: int = 0
+
+
+def _checkpoint(model, optimizer, sampler, state: _RunState, fingerprint: str, config: FitConfig) -> dict:
+    return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "rng": sampler.state(),
+            "run": asdict(state), "fingerprint": fingerprint, "config": asdict(config)}
+
+
+def _make_optimizer(model: PinaModel, config: FitConfig, stage: str, lr_scale: float) -> torch.optim.Optimizer:
+    if stage == "pretrain":
+        groups = model.param_groups(config.lr * lr_scale, 0.0, optimise_pose=False)
+    else:
+        groups = model.param_groups(config.lr * lr_scale, config.pose_lr * lr_scale, config.optimise_pose)
+    return torch.optim.Adam(groups)
+
+
+# ---------------------------------------------------------------------- the loop
+def fit(data: FitData, config: FitConfig, body_model, out_dir: str | Path, *, device: str | torch.device = "cpu",
+        resume: bool = True, should_stop: Callable[[], bool] | None = None) -> Iterator[FitProgress]:
+    """Run the fit, yielding progress; the trained model is in ``checkpoint.pt`` at the end.
+
+    ``body_model``: :class:`core.body.BodyModel` on ``device``. Stops between iterations
+    when ``should_stop()`` is true (after writing a checkpoint, so it can resume).
+    Raises FitError when the loss diverges beyond recovery.
+    """
+    device = torch.device(device)
+    with _cpu_threads(config.threads if device.type == "cpu" else None):
+        yield from _fit(data, config, body_model, Path(out_dir), device, resume, should_stop)
+
+
+@contextlib.contextmanager
+def _cpu_threads(threads: int | None) -> Iterator[None]:
+    """Run with ``threads`` torch CPU threads (0: all cores but one, so a GUI stays live)."""
+    if threads is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads or max(1, (os.cpu_count() or 2) - 1))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.device, resume: bool,
+         should_stop: Callable[[], bool] | None) -> Iterator[FitProgress]:
+    """The loop behind :func:`fit`."""
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    model = build_model(data, config, body_model).to(device)
+    sampler = _Sampler(data, model, config, body_model, device)
+    fingerprint = data.fingerprint()
+    state = _RunState()
+    optimizer = _make_optimizer(model, config, state.stage, state.lr_scale)
+    checkpoint_path = out / CHECKPOINT
+    if resume and checkpoint_path.exists():
+        saved = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        if saved.get("fingerprint") == fingerprint and saved.get("config") == asdict(config):
+            state = _RunState(**saved["run"])
+            model.load_state_dict(saved["model"])
+            optimizer = _make_optimizer(model, config, state.stage, state.lr_scale)
+            optimizer.load_state_dict(saved["optimizer"])
+            sampler.set_state(saved["rng"])
+    good = copy.deepcopy(_checkpoint(model, optimizer, sampler, state, fingerprint, config))
+    totals = {"pretrain": config.pretrain_iterations, "fit": config.iterations}
+    start = time.perf_counter()
+    done_this_run = 0
+    running = None
+    while state.stage != "done":
+        total = totals[state.stage]
+        if state.iteration >= total:
+            state = _RunState("fit" if state.stage == "pretrain" else "done", 0, state.lr_scale, state.retries)
+            if state.stage == "fit":
+                optimizer = _make_optimizer(model, config, state.stage, state.lr_scale)
+            good = _checkpoint(model, optimizer, sampler, state, fingerprint, config)
+            save_atomic(good, checkpoint_path)
+            good = copy.deepcopy(good)
+            continue
+        if should_stop is not None and should_stop():
+            save_atomic(_checkpoint(model, optimizer, sampler, state, fingerprint, config), checkpoint_path)
+            return
+        losses, total_loss = _step(model, optimizer, sampler, config, state)
+        value = total_loss.item()
+        if not math.isfinite(value) or (running is not None and value > config.divergence_factor * running):
+            state, optimizer = _roll_back(model, sampler, good, config, state)
+            running = None
+            continue
+        running = value if running is None else 0.95 * running + 0.05 * value
+        state.iteration += 1
+        done_this_run += 1
+        if state.iteration % config.checkpoint_every == 0:
+            good = _checkpoint(model, optimizer, sampler, state, fingerprint, config)
+            save_atomic(good, checkpoint_path)
+            good = copy.deepcopy(good)
+        elapsed = time.perf_counter() - start
+        remaining = (total - state.iteration) + (config.iterations if state.stage == "pretrain" else 0)
+        yield FitProgress(state.stage, state.iteration, total, losses, elapsed,
+                          elapsed / done_this_run * remaining)
+    yield FitProgress("done", 0, 0, {}, time.perf_counter() - start, 0.0)
+
+
+def _step(model: PinaModel, optimizer, sampler: _Sampler, config: FitConfig,
+          state: _RunState) -> tuple[dict[str, float], torch.Tensor]:
+    """One optimisation step; returns the unweighted terms and the weighted total."""
+    optimizer.zero_grad(set_to_none=True)
+    if state.stage == "pretrain":
+        terms = model.pretrain_loss_dict(sampler.pretrain_batch())
+    else:
+        terms = model.loss_dict(sampler.batch())
+        if state.iteration >= config.skinning_until * config.iterations:
+            terms.pop("skinning")
+    weights = asdict(config.weights)
+    total = sum(weights[name] * value for name, value in terms.items())
+    if torch.isfinite(total):
+        total.backward()
+        optimizer.step()
+    return {name: float(value.detach()) for name, value in terms.items()}, total.detach()
+
+
+def _roll_back(model: PinaModel, sampler: _Sampler, good: dict, config: FitConfig,
+               state: _RunState) -> tuple[_RunState, torch.optim.Optimizer]:
+    """Restore the last good state with half the learning rate, or give up."""
+    if state.retries >= config.max_retries:
+        raise FitError(f"The fit diverged {config.max_retries + 1} times even at a lower learning rate; "
+                       "check the recording's poses (pina-studio poses) or try another preset.")
+    restored = _RunState(**good["run"])
+    restored.retries = state.retries + 1
+    restored.lr_scale = state.lr_scale * 0.5
+    model.load_state_dict(good["model"])
+    sampler.set_state(good["rng"])
+    return restored, _make_optimizer(model, config, restored.stage, restored.lr_scale)
+
+
+def build_model(data: FitData, config: FitConfig, body_model) -> PinaModel:
+    """A fresh PinaModel for the data (its networks at their geometric initialisation)."""
+    return PinaModel(config.model, data.body, data.poses, data.trans, body_model.skinning_transforms)

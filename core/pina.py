@@ -1,0 +1,207 @@
+"""The PINA avatar: canonical pose-conditioned SDF + skinning field + per-frame poses.
+
+Frames and units: the canonical space is :mod:`core.skeleton`'s (metres, y up, facing
++z) with the body in the Da-pose; posed points are in the depth-camera frame of the
+recording (metres, x right, y down, z forward), because that is where the observed points
+live. ``B_j`` (``tfs``, (B, 24, 4, 4)) maps canonical points to posed points for frame b.
+
+The model exposes its named loss terms (:meth:`PinaModel.loss_dict`) and its parameter
+groups; the fit loop (:mod:`core.fit`) only weighs, sums and steps. Loss terms (paper,
+eq. 9–12, per frame i):
+
+* ``sdf``      ``|SDF(x_d)|`` on observed points (on-surface),
+* ``normal``   ``‖n_obs − n_d‖`` with ``n_d = Σ w_j R_j ∇f_sdf(x_c)`` normalised,
+* ``off``      ``|SDF(x_d) − SDF_body(x_d)|`` on points far from the fitted body,
+* ``eikonal``  ``(‖∇f_sdf(x_c)‖ − 1)²`` in canonical space,
+* ``skinning`` ``‖f_w(v) − w_body(v)‖²`` at the body's canonical surface (early only),
+* ``smooth``   ``‖δ_i − δ_{i+1}‖²`` between consecutive frames' pose corrections.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from core import skeleton
+from core.deformer import DeformerConfig, make_deformer, posed_sdf
+from core.networks import SDFConfig, SDFNetwork, SkinningConfig, SkinningNetwork, pose_condition
+
+
+@dataclass
+class ModelConfig:
+    """Networks and deformer of a PINA avatar."""
+
+    sdf: SDFConfig = field(default_factory=SDFConfig)
+    skinning: SkinningConfig = field(default_factory=SkinningConfig)
+    deformer: DeformerConfig = field(default_factory=DeformerConfig)
+    box_margin_m: float = 0.15  # canonical box = body's box grown by this (loose clothes)
+
+
+@dataclass(frozen=True)
+class CanonicalBody:
+    """The fitted body in the canonical Da-pose: what the avatar is built around.
+
+    vertices (V, 3) m, faces (F, 3), weights (V, 24) the body model's skinning weights,
+    bind_joints (24, 3) m the body's joints in its bind pose, canonical_tfs (24, 4, 4) the
+    bind→Da-pose joint transforms, phenotype (6,).
+    """
+
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    weights: torch.Tensor
+    bind_joints: torch.Tensor
+    canonical_tfs: torch.Tensor
+    phenotype: torch.Tensor
+
+    def box(self, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The canonical bounding box (min, max), grown by ``margin`` metres."""
+        return self.vertices.min(0).values - margin, self.vertices.max(0).values + margin
+
+
+class PinaModel(nn.Module):
+    """Shape network, skinning network, deformer and per-frame pose corrections.
+
+    ``base_poses`` (F, 24, 3) and ``base_trans`` (F, 3) are the pose initialisation of the
+    F training frames (camera frame); ``pose_delta``/``trans_delta`` are the learned
+    corrections (zero at the start; frozen when pose optimisation is off).
+    """
+
+    def __init__(self, config: ModelConfig, body: CanonicalBody, base_poses: torch.Tensor,
+                 base_trans: torch.Tensor, skinning_transforms) -> None:
+        super().__init__()
+        self.config = config
+        self.body = body
+        self._skinning_transforms = skinning_transforms  # BodyModel.skinning_transforms
+        low, high = body.box(config.box_margin_m)
+        self.register_buffer("box_min", low)
+        self.register_buffer("box_max", high)
+        self.sdf = SDFNetwork(config.sdf, low, high)
+        self.skinning = SkinningNetwork(config.skinning, low, high)
+        self.deformer = make_deformer(config.deformer, low, high)
+        self.register_buffer("bind_joints", body.bind_joints.clone())
+        self.register_buffer("canonical_inverse", torch.linalg.inv(body.canonical_tfs))
+        self.register_buffer("base_poses", base_poses.clone())
+        self.register_buffer("base_trans", base_trans.clone())
+        self.pose_delta = nn.Parameter(torch.zeros_like(base_poses))
+        self.trans_delta = nn.Parameter(torch.zeros_like(base_trans))
+
+    @property
+    def num_frames(self) -> int:
+        return self.base_poses.shape[0]
+
+    def poses(self, frames: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Optimised (pose (B, 24, 3), trans (B, 3)) of training frames (all when None)."""
+        index = slice(None) if frames is None else frames
+        return self.base_poses[index] + self.pose_delta[index], self.base_trans[index] + self.trans_delta[index]
+
+    def transforms(self, pose: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
+        """(B, 24, 4, 4) canonical → posed transforms for poses in the camera frame."""
+        posed, _ = self._skinning_transforms(pose, trans, self.bind_joints[None])
+        return posed @ self.canonical_inverse[None]
+
+    # ------------------------------------------------------------------ queries
+    def canonical_sdf(self, xc: torch.Tensor, pose: torch.Tensor | None = None) -> torch.Tensor:
+        """f_sdf at canonical points (N, 3) for one pose (24, 3) (rest conditioning if None)."""
+        pose = torch.zeros(1, 24, 3, device=xc.device, dtype=xc.dtype) if pose is None else pose.reshape(1, 24, 3)
+        return self.sdf(xc, pose_condition(pose).expand(len(xc), -1))
+
+    def posed_sdf(self, xd: torch.Tensor, pose: torch.Tensor, trans: torch.Tensor):
+        """SDF at posed points xd (B, N, 3) for poses (B, 24, 3), (B, 3): min over the
+        canonical correspondences (see :func:`core.deformer.posed_sdf`)."""
+        tfs = self.transforms(pose, trans)
+        self.deformer.prepare(self.skinning, tfs)
+        return posed_sdf(self.sdf, self.deformer, xd, tfs, pose_condition(pose).detach())
+
+    # ------------------------------------------------------------------ losses
+    def pretrain_loss_dict(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Stage 1, canonical space: match the fitted body's SDF and skinning weights.
+
+        batch: ``points`` (N, 3) canonical samples, ``sdf_body`` (N,) their body SDF,
+        ``weights_body`` (N, 24) the body's weights at their closest surface point,
+        ``pose`` (N, 24, 3) random training poses (so the shape learns to ignore the
+        conditioning until the data says otherwise).
+        """
+        points = batch["points"].requires_grad_(True)
+        sdf, gradient = self.sdf.gradient(points, pose_condition(batch["pose"]))
+        weights = self.skinning(points)
+        return {
+            "off": (sdf - batch["sdf_body"]).abs().mean(),
+            "eikonal": ((gradient.norm(dim=-1) - 1) ** 2).mean(),
+            "skinning": ((weights - batch["weights_body"]) ** 2).sum(-1).mean(),
+        }
+
+    def loss_dict(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Stage 2 terms for a batch of B frames (see the module doc).
+
+        batch: ``frames`` (B,) long training-frame indices; ``points``/``normals`` (B, N, 3)
+        observed points and normals (camera frame); ``off_points`` (B, M, 3) and
+        ``off_sdf`` (B, M) off-surface samples with their body SDF; ``eik_points`` (K, 3)
+        canonical samples; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
+        surface samples with the body model's weights.
+        """
+        pose, trans = self.poses(batch["frames"])
+        tfs = self.transforms(pose, trans)
+        self.deformer.prepare(self.skinning, tfs)
+        condition = pose_condition(pose).detach()
+        on = posed_sdf(self.sdf, self.deformer, batch["points"], tfs, condition)
+        off = posed_sdf(self.sdf, self.deformer, batch["off_points"], tfs, condition)
+        losses = {
+            "sdf": _masked_mean(on.sdf.abs(), on.valid),
+            "normal": self._normal_loss(on, batch["normals"], tfs, condition),
+            "off": _masked_mean((off.sdf - batch["off_sdf"]).abs(), off.valid),
+        }
+        eik_points = torch.cat([batch["eik_points"], on.xc[on.valid].detach()[: len(batch["eik_points"])]])
+        eik_points.requires_grad_(True)
+        pose_index = torch.arange(len(eik_points), device=eik_points.device) % len(pose)  # each frame's pose in turn
+        _, gradient = self.sdf.gradient(eik_points, condition[pose_index])
+        losses["eikonal"] = ((gradient.norm(dim=-1) - 1) ** 2).mean()
+        weights = self.skinning(batch["body_points"])
+        losses["skinning"] = ((weights - batch["body_weights"]) ** 2).sum(-1).mean()
+        losses["smooth"] = self.smoothness()
+        return losses
+
+    def _normal_loss(self, on, observed: torch.Tensor, tfs: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        """‖n_obs − n_d‖ with n_d the canonical SDF gradient skinned into the posed frame."""
+        batch, count = on.xc.shape[:2]
+        xc = on.xc.reshape(-1, 3)
+        if not xc.requires_grad:
+            xc = xc.requires_grad_(True)
+        cond = condition[:, None].expand(-1, count, -1).reshape(batch * count, -1)
+        _, gradient = self.sdf.gradient(xc, cond)
+        nd = self.deformer.skin_normals(on.xc, gradient.reshape(batch, count, 3), tfs)
+        return _masked_mean((nd - observed).norm(dim=-1), on.valid)
+
+    def smoothness(self) -> torch.Tensor:
+        """Temporal smoothness of the pose corrections between consecutive training frames."""
+        if self.num_frames < 2:
+            return self.pose_delta.sum() * 0
+        return ((self.pose_delta[1:] - self.pose_delta[:-1]) ** 2).sum((1, 2)).mean() + \
+            ((self.trans_delta[1:] - self.trans_delta[:-1]) ** 2).sum(1).mean()
+
+    def param_groups(self, lr: float, pose_lr: float, optimise_pose: bool) -> list[dict]:
+        """Optimizer groups: networks at ``lr``, pose corrections at ``pose_lr`` (or frozen)."""
+        groups = [{"params": list(self.sdf.parameters()) + list(self.skinning.parameters()), "lr": lr, "name": "networks"}]
+        if optimise_pose:
+            groups.append({"params": [self.pose_delta, self.trans_delta], "lr": pose_lr, "name": "pose"})
+        return groups
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` where ``mask``; zero (with a graph) where nothing is valid."""
+    if mask.any():
+        return values[mask].mean()
+    return values.sum() * 0
+
+
+def canonical_body(body_model, phenotype: torch.Tensor) -> CanonicalBody:
+    """The :class:`CanonicalBody` of a subject from :class:`core.body.BodyModel`."""
+    with torch.no_grad():
+        bind = body_model.bind_shape(phenotype)
+        da_pose = skeleton.canonical_pose().to(body_model.device, body_model.dtype)[None]
+        canonical = body_model.forward(da_pose, None, phenotype)
+    return CanonicalBody(
+        vertices=canonical.vertices[0], faces=body_model.faces, weights=body_model.skinning_weights,
+        bind_joints=bind.joints[0], canonical_tfs=canonical.joint_transforms[0], phenotype=phenotype,
+    )

@@ -1,0 +1,133 @@
+"""The PINA fit: a 2-iteration smoke test of the whole pipeline, checkpoint/resume,
+cancel, divergence handling, and the avatar file."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from capture.synthetic import SyntheticSource, write_synthetic_capture
+from core.avatar import AVATAR_FILE, Avatar, AvatarError
+from core.body import BodyModel
+from core.fit import CHECKPOINT, PRESETS, FitData, FitError, fit
+from core.frameset import build_frameset
+from core.pina import PinaModel, canonical_body
+from core.pipeline import CANONICAL_MESH, fit_recording
+
+TINY = PRESETS["tiny"]
+
+
+@pytest.fixture(scope="module")
+def body_model():
+    return BodyModel.load()
+
+
+@pytest.fixture(scope="module")
+def data(body_model):
+    """Four synthetic frames with their true body poses (no pose fit: fast and exact)."""
+    with SyntheticSource(num_frames=4, seed=3) as source:
+        frameset = build_frameset(source, source.calibration, max_points=800)
+        truths = [source.ground_truth(i).body for i in range(len(source))]
+    poses = torch.tensor(np.stack([t.pose for t in truths]), dtype=torch.float32)
+    trans = torch.tensor(np.stack([t.trans for t in truths]), dtype=torch.float32)
+    phenotype = torch.tensor(truths[0].phenotype, dtype=torch.float32)
+    return FitData(frameset, np.arange(4), poses, trans, canonical_body(body_model, phenotype))
+
+
+def run(data, body_model, out, config=TINY, **kwargs):
+    return list(fit(data, config, body_model, out, **kwargs))
+
+
+def test_whole_pipeline_smoke_on_a_tiny_capture(tmp_path):
+    recording = tmp_path / "tiny.mkv"
+    write_synthetic_capture(recording, subject="body", motion="turn", num_frames=4)
+    stages = []
+    avatar_dir = fit_recording(recording, tmp_path / "avatar", preset="tiny", mesh_resolution=32,
+                               report=lambda p: stages.append(p.stage))
+    assert {"preprocess", "poses", "pretrain", "fit", "mesh", "done"} <= set(stages)
+    assert (avatar_dir / AVATAR_FILE).exists() and (avatar_dir / CANONICAL_MESH).exists()
+    avatar = Avatar.load(avatar_dir, BodyModel.load())
+    assert avatar.meta["preset"] == "tiny" and len(avatar.frame_indices) == 4
+    pose, trans = avatar.frame_pose(0)
+    assert pose.shape == (24, 3) and trans.shape == (3,)
+
+
+def test_resuming_from_a_checkpoint_gives_the_same_state(data, body_model, tmp_path):
+    config = replace(TINY, pretrain_iterations=2, iterations=3)
+    run(data, body_model, tmp_path / "straight", config)
+    calls = []
+
+    def stop_after_three() -> bool:
+        calls.append(1)
+        return len(calls) > 3
+
+    interrupted = run(data, body_model, tmp_path / "resumed", config, should_stop=stop_after_three)
+    assert interrupted[-1].stage != "done"
+    run(data, body_model, tmp_path / "resumed", config)
+    straight = torch.load(tmp_path / "straight" / CHECKPOINT, weights_only=False)
+    resumed = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=False)
+    assert straight["run"] == resumed["run"]
+    for name, value in straight["model"].items():
+        assert torch.equal(value, resumed["model"][name]), name
+
+
+def test_cancel_stops_within_one_iteration(data, body_model, tmp_path):
+    config = replace(TINY, pretrain_iterations=50, iterations=50)
+    reports = []
+    for progress in fit(data, config, body_model, tmp_path, should_stop=lambda: len(reports) >= 1):
+        reports.append(progress)
+    assert len(reports) == 1
+    assert torch.load(tmp_path / CHECKPOINT, weights_only=False)["run"]["iteration"] == 1
+
+
+def test_one_bad_step_rolls_back_with_a_lower_learning_rate(data, body_model, tmp_path, monkeypatch):
+    original = PinaModel.loss_dict
+    calls = []
+
+    def nan_once(self, batch):
+        calls.append(1)
+        losses = original(self, batch)
+        if len(calls) == 1:
+            losses["sdf"] = losses["sdf"] * float("nan")
+        return losses
+
+    monkeypatch.setattr(PinaModel, "loss_dict", nan_once)
+    reports = run(data, body_model, tmp_path, replace(TINY, iterations=3))
+    assert reports[-1].stage == "done"
+    assert torch.load(tmp_path / CHECKPOINT, weights_only=False)["run"]["lr_scale"] == 0.5
+
+
+def test_a_fit_that_keeps_diverging_stops_with_a_clear_message(data, body_model, tmp_path, monkeypatch):
+    def always_nan(self, batch):
+        return {"sdf": self.pose_delta.sum() * float("nan")}
+
+    monkeypatch.setattr(PinaModel, "loss_dict", always_nan)
+    with pytest.raises(FitError, match="diverged"):
+        run(data, body_model, tmp_path)
+
+
+def test_avatar_round_trip_and_bad_files(data, body_model, tmp_path):
+    run(data, body_model, tmp_path)
+    model = PinaModel(TINY.model, data.body, data.poses, data.trans, body_model.skinning_transforms)
+    model.load_state_dict(torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"])
+    Avatar.save(model, data, TINY, tmp_path / "avatar", recording="x.mkv", preset="tiny")
+    avatar = Avatar.load(tmp_path / "avatar", body_model)
+    for name, value in model.state_dict().items():
+        assert torch.equal(value, avatar.model.state_dict()[name])
+    assert avatar.config == TINY
+
+    with pytest.raises(AvatarError, match="no avatar"):
+        Avatar.load(tmp_path / "missing", body_model)
+    truncated = tmp_path / "truncated"
+    truncated.mkdir()
+    payload = (tmp_path / "avatar" / AVATAR_FILE).read_bytes()
+    (truncated / AVATAR_FILE).write_bytes(payload[: len(payload) // 2])
+    with pytest.raises(AvatarError, match="damaged"):
+        Avatar.load(truncated, body_model)
+    other = torch.load(tmp_path / "avatar" / AVATAR_FILE, weights_only=True)
+    other["meta"]["version"] = 99
+    (tmp_path / "other").mkdir()
+    torch.save(other, tmp_path / "other" / AVATAR_FILE)
+    with pytest.raises(AvatarError, match="another version"):
+        Avatar.load(tmp_path / "other", body_model)
