@@ -20,7 +20,10 @@ EXIT_INTERRUPTED = 130
 
 def _user_errors() -> tuple[type[Exception], ...]:
     """Exception types whose message is meant for the user (printed without traceback)."""
-    return (CaptureError,)
+    from core.avatar import AvatarError
+    from core.fit import FitError
+
+    return (CaptureError, AvatarError, FitError)
 
 
 # ----------------------------------------------------------------------- commands
@@ -137,6 +140,93 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+class _FitBar:
+    """A tqdm bar per fit stage, fed by :class:`core.fit.FitProgress` reports."""
+
+    LABELS = {"preprocess": "preprocessing", "poses": "fitting poses", "pretrain": "pretraining",
+              "fit": "fitting avatar", "mesh": "meshing"}
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet, self.stage, self.bar = quiet, None, None
+
+    def __call__(self, progress) -> None:
+        from tqdm import tqdm
+
+        if self.quiet or progress.stage == "done":
+            return self.close()
+        if progress.stage != self.stage:
+            self.close()
+            self.stage = progress.stage
+            self.bar = tqdm(total=progress.total, desc=self.LABELS.get(progress.stage, progress.stage), unit="it")
+        self.bar.total = progress.total
+        self.bar.n = progress.iteration
+        if progress.losses:
+            self.bar.set_postfix({name: f"{value:.3g}" for name, value in progress.losses.items()}, refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    """Fit an avatar to a recording (poses are computed first if missing); Ctrl-C keeps a checkpoint."""
+    from core.fit import PRESETS
+    from core.pipeline import CANONICAL_MESH, fit_recording
+
+    config = PRESETS[args.preset]
+    if args.no_pose_opt:
+        from dataclasses import replace
+
+        config = replace(config, optimise_pose=False)
+    bar = _FitBar(args.quiet)
+    try:
+        out = fit_recording(args.file, args.out, preset=args.preset, config=config, device=args.device,
+                            resume=not args.restart, report=bar)
+    finally:
+        bar.close()
+    print(f"wrote the avatar to {out} (canonical mesh: {out / CANONICAL_MESH})")
+    return 0
+
+
+def _load_avatar(folder: Path, device: str):
+    from core.avatar import Avatar
+    from core.body import BodyModel
+
+    return Avatar.load(folder, BodyModel.load(device), device)
+
+
+def cmd_mesh(args: argparse.Namespace) -> int:
+    """Write the avatar's canonical mesh, or its posed mesh at one training frame."""
+    avatar = _load_avatar(args.avatar, args.device)
+    if args.frame is None:
+        mesh = avatar.canonical_mesh(args.resolution)
+    else:
+        if not 0 <= args.frame < len(avatar.frame_indices):
+            raise CaptureError(f"{args.avatar} was fitted on {len(avatar.frame_indices)} frames; "
+                               f"--frame must be between 0 and {len(avatar.frame_indices) - 1}.")
+        mesh = avatar.posed_mesh(*avatar.frame_pose(args.frame), args.resolution)
+    mesh.export(args.out)
+    print(f"wrote {args.out}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """IoU, Chamfer-L2 and NC of the avatar's posed meshes against a capture's ground truth."""
+    from capture.synthetic import load_ground_truth
+    from core.evaluation import evaluate_avatar
+
+    avatar = _load_avatar(args.avatar, args.device)
+    metrics = evaluate_avatar(avatar, load_ground_truth(args.gt), count=args.frames, resolution=args.resolution)
+    for k, frame in enumerate(metrics.frames):
+        print(f"  frame {k}: IoU {frame.iou:.3f}  Chamfer-L2 {frame.chamfer_l2_cm:.2f} cm  NC {frame.normal_consistency:.3f}")
+    mean = metrics.mean
+    print(f"mean over {len(metrics.frames)} frames: IoU {mean.iou:.3f}  Chamfer-L2 {mean.chamfer_l2_cm:.2f} cm  "
+          f"NC {mean.normal_consistency:.3f}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """The main job on a shipped default: record a synthetic capture and summarise it."""
     from capture.mkv_reader import MkvReader
@@ -199,6 +289,32 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--out", type=Path, required=True)
     synth.add_argument("--quiet", action="store_true")
     synth.set_defaults(run=cmd_synth)
+
+    fit_cmd = sub.add_parser("fit", help="fit a PINA avatar to a recording")
+    fit_cmd.add_argument("file", type=Path)
+    fit_cmd.add_argument("--preset", choices=("fast", "standard", "best", "tiny"), default="standard")
+    fit_cmd.add_argument("--out", type=Path, required=True, help="avatar folder")
+    fit_cmd.add_argument("--device", default="cpu", help="cpu or cuda")
+    fit_cmd.add_argument("--restart", action="store_true", help="ignore a checkpoint in the avatar folder")
+    fit_cmd.add_argument("--no-pose-opt", action="store_true", help="keep the initial poses (ablation)")
+    fit_cmd.add_argument("--quiet", action="store_true")
+    fit_cmd.set_defaults(run=cmd_fit)
+
+    mesh = sub.add_parser("mesh", help="write an avatar's canonical (or posed) mesh")
+    mesh.add_argument("avatar", type=Path)
+    mesh.add_argument("--out", type=Path, required=True, help=".ply, .obj or .glb")
+    mesh.add_argument("--frame", type=int, default=None, help="posed at this training frame instead")
+    mesh.add_argument("--resolution", type=int, default=256)
+    mesh.add_argument("--device", default="cpu")
+    mesh.set_defaults(run=cmd_mesh)
+
+    ev = sub.add_parser("eval", help="compare an avatar's posed meshes with a capture's ground truth")
+    ev.add_argument("avatar", type=Path)
+    ev.add_argument("--gt", type=Path, required=True, help="ground-truth folder (or its .mkv)")
+    ev.add_argument("--frames", type=int, default=10)
+    ev.add_argument("--resolution", type=int, default=256)
+    ev.add_argument("--device", default="cpu")
+    ev.set_defaults(run=cmd_eval)
 
     demo = sub.add_parser("demo", help="run the main job on the shipped synthetic default")
     demo.add_argument("--out", type=Path, default=Path("demo"))

@@ -10,18 +10,29 @@ the global orientation and ``trans`` (B, 3) the pelvis position, both in the dep
 frame, so that ``BodyModel.forward(pose, trans, phenotype)`` puts the body where the camera
 saw it.
 
-Energy per frame (:meth:`PoseFitter.energy`), minimised with Adam, correspondences
-refreshed every few steps by KD-tree (ICP style):
+Two optimisers share the terms below:
 
-* observed → body: each observed point to the tangent plane of its nearest body point
-  (plus a little of the tangential offset), Geman–McClure robust, so that loose clothing
-  and sensor outliers cannot drag the body;
-* body → observed: each body point that faces the camera and projects inside the person's
-  silhouette to its nearest observed point, robust likewise (partial views: the back of the
-  body and anything outside the image ask for nothing);
+* the first frame (root, pose, then the phenotype once for the clip) starts from an upright
+  A-pose facing the camera and is fitted by :class:`GaussNewtonTracker` plus a short Adam
+  fit of the phenotype (:meth:`PoseFitter.fit`, shape linearised by finite differences);
+* every later frame is fitted by :class:`GaussNewtonTracker`: Gauss–Newton with closed-form
+  skinning Jacobians, from a constant-velocity prediction, in a handful of iterations.
+
+Terms (Gauss–Newton; the Adam energy :meth:`PoseFitter.energy` has the first three in an
+older, symmetric form):
+
+* observed → body: each observed point to the tangent plane of its nearest body point,
+  Geman–McClure robust, with a smaller scale for observed points outside the body (clothing,
+  which a plain body cannot explain) than inside it;
+* body → observed, projective: a body point facing the camera to the observed point at its
+  own pixel, where their depths and normals agree — occluded body points (behind clothing or
+  another limb) ask for nothing;
+* free space: body points in front of the observed surface, or projecting onto background
+  beside the person's silhouette, are pushed back;
 * pose prior: weighted L2 towards zero for joints the depth barely sees (spine, neck,
   collars, wrists, hands, feet) and a hinge beyond per-joint angle bounds;
-* temporal smoothness to the previous frame (the one before a batch is held fixed);
+* temporal smoothness to the previous frame, per joint stiffer where the camera does not see
+  the joint's body part now (a hidden limb holds its pose instead of drifting);
 * optional 3-D keypoints (e.g. a 2-D detector lifted by depth), robust, where given.
 """
 
@@ -34,6 +45,7 @@ import cv2
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from core import skeleton
 from core.body import BodyModel
@@ -73,13 +85,25 @@ class PoseFitOptions:
         body_points: body vertices used by the fit (fixed, area-weighted subset).
         first_iterations: Adam steps fitting the first frame's root and pose.
         shape_iterations: Adam steps then fitting the phenotype jointly with that pose.
-        track_iterations: Adam steps per batch of later frames.
+        gauss_newton_iterations: Gauss–Newton iterations per later frame.
+        first_gauss_newton_iterations: Gauss–Newton iterations of each first-frame pose fit.
+        damping: Levenberg–Marquardt damping (share of the normal equations' diagonal).
         correspondence_every: steps between nearest-neighbour refreshes.
         batch_frames: frames fitted together (sharing the smoothness term).
         robust_scale_m: Geman–McClure scale σ (metres) of the data terms.
+        outside_scale_m: the scale for observed points outside the body (clothing), metres.
+        outside_weight: the weight of those points relative to the points inside the body.
+        match_scale_m: Geman–McClure scale of the distance between an observed point and its
+            nearest body point (metres): far pairs (tangent planes of another part) count little.
+        occlusion_gap_m: a body point and the observed point at its pixel further apart in
+            depth than this (metres) are not matched (occluded, or clothing in front).
+        free_space_margin_m: body points more than this in front of the observed surface are
+            pushed back (metres).
+        hidden_stiffness: smoothness multiplier of joints whose body part the camera does not see.
         tangential_weight: share of the tangential offset in a point's distance.
         learning_rate: Adam step for rotations (radians) and translations (metres).
-        body_to_points_weight, prior_weight, smooth_weight, keypoint_weight: term weights.
+        body_to_points_weight, free_space_weight, silhouette_weight, prior_weight, smooth_weight,
+            keypoint_weight: term weights.
         smooth_scale_rad, smooth_scale_m: expected frame-to-frame change (30 fps).
         min_points: frames with fewer person points are not fitted (flagged).
         silhouette_margin_px: the silhouette is dilated by this much before testing body points.
@@ -92,15 +116,25 @@ class PoseFitOptions:
     body_points: int = 1200
     first_iterations: int = 150
     shape_iterations: int = 60
-    track_iterations: int = 30
+    gauss_newton_iterations: int = 6
+    first_gauss_newton_iterations: int = 30
+    damping: float = 0.1
     correspondence_every: int = 5
     batch_frames: int = 8
     robust_scale_m: float = 0.03
+    outside_scale_m: float = 0.015
+    outside_weight: float = 1.0
+    match_scale_m: float = 0.05
+    occlusion_gap_m: float = 0.05
+    free_space_margin_m: float = 0.02
+    hidden_stiffness: float = 10.0
     tangential_weight: float = 0.1
     learning_rate: float = 0.01
     body_to_points_weight: float = 0.5
+    free_space_weight: float = 0.5
+    silhouette_weight: float = 0.5
     prior_weight: float = 0.01
-    smooth_weight: float = 0.02
+    smooth_weight: float = 0.0005
     smooth_scale_rad: float = 0.05
     smooth_scale_m: float = 0.02
     keypoint_weight: float = 0.2
@@ -123,6 +157,10 @@ class Observation:
         point_count: points in the whole cloud.
         height_m: the cloud's extent along the camera's "up" (−y), metres.
         keypoints: (24, 3) metres, NaN where unknown, or None.
+        cloud_points, cloud_normals: (P, 3) float32 numpy, the whole cloud (all its points), for
+            the projective terms of :class:`GaussNewtonTracker`.
+        pixel_index: (H, W) int32 numpy, the ``cloud_points`` row seen at each depth pixel
+            (−1 where none); same size as ``silhouette``.
     """
 
     points: torch.Tensor
@@ -132,6 +170,9 @@ class Observation:
     point_count: int
     height_m: float
     keypoints: torch.Tensor | None = None
+    cloud_points: np.ndarray | None = None
+    cloud_normals: np.ndarray | None = None
+    pixel_index: np.ndarray | None = None
 
 
 def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.device | str = "cpu",
@@ -151,13 +192,18 @@ def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.d
     rng = rng or np.random.default_rng(options.seed)
     pick = rng.choice(len(cloud), options.observed_points, replace=len(cloud) < options.observed_points)
     as_tensor = lambda array: torch.as_tensor(np.asarray(array, np.float32), device=device)  # noqa: E731
+    silhouette = _silhouette(cloud.pixels, image_size, options.silhouette_margin_px)
+    pixel_index = np.full(silhouette.shape, -1, np.int32)
+    inside = (cloud.pixels[:, 0] < silhouette.shape[1]) & (cloud.pixels[:, 1] < silhouette.shape[0])
+    pixel_index[cloud.pixels[inside, 1], cloud.pixels[inside, 0]] = np.flatnonzero(inside)
     return Observation(
         points=as_tensor(cloud.points[pick]), normals=as_tensor(cloud.normals[pick]),
-        silhouette=torch.as_tensor(_silhouette(cloud.pixels, image_size, options.silhouette_margin_px),
-                                   device=device),
+        silhouette=torch.as_tensor(silhouette, device=device),
         pinhole=as_tensor(_fit_pinhole(cloud.points, cloud.pixels)), point_count=len(cloud),
         height_m=float(np.ptp(cloud.points[:, 1])),
         keypoints=None if keypoints is None else as_tensor(keypoints),
+        cloud_points=np.asarray(cloud.points, np.float32), cloud_normals=np.asarray(cloud.normals, np.float32),
+        pixel_index=pixel_index,
     )
 
 
@@ -249,6 +295,7 @@ class PoseFitter:
         self.weights = body.skinning_weights[self.vertex_subset]
         self.prior_weights, self.angle_bounds = _prior_tables(body.device, body.dtype)
         self.set_phenotype(body.default_phenotype())
+        self._tracker: GaussNewtonTracker | None = None
 
     # ------------------------------------------------------------------ shape
     def set_phenotype(self, phenotype: torch.Tensor) -> None:
@@ -430,18 +477,34 @@ class PoseFitter:
             return 1000.0 * along.clamp_max(0.1).mean(1)
 
     def fit_first(self, observation: Observation) -> FitResult:
-        """First frame: root from the points (upright, facing the camera, A-pose), then root and
-        pose, then the phenotype jointly with them. A residual above
-        ``bad_start_residual_mm`` retries from four headings × three arm poses and keeps the best."""
+        """First frame: root from the points (upright, facing the camera, A-pose); root and pose by
+        Gauss–Newton held near that A-pose where the camera sees nothing (e.g. legs under a
+        skirt); then the phenotype jointly with the pose (Adam); then the pose again. A residual
+        above ``bad_start_residual_mm`` retries from four headings × three arm poses (Adam)."""
         options = self.options
         self.set_phenotype(self.stature_phenotype(observation.height_m + HIDDEN_SOLE_M))
         root, local_pose, trans = initial_guesses(observation, headings=(0.0,), arm_drops=(A_POSE_ARM_DROP,))
-        result = self.fit([observation], root, local_pose, trans, options.first_iterations, learning_rate=0.03)
+        result = self._gauss_newton_first(observation, FitResult(
+            torch.cat([skeleton.matrix_to_axis_angle(root)[:, None], local_pose], 1), trans, trans.new_zeros(1)))
         if float(result.residual_mm[0]) > options.bad_start_residual_mm:
             result = self._fit_from_candidates(observation)
         root = skeleton.axis_angle_to_matrix(result.pose[:, 0])
-        return self.fit([observation], root, result.pose[:, 1:], result.trans, options.shape_iterations,
-                        fit_shape=True)
+        shaped = self.fit([observation], root, result.pose[:, 1:], result.trans, options.shape_iterations,
+                          fit_shape=True)
+        return self._gauss_newton_first(observation, FitResult(result.pose, result.trans, result.residual_mm),
+                                        start=shaped)
+
+    def _gauss_newton_first(self, observation: Observation, anchor: FitResult,
+                            start: FitResult | None = None) -> FitResult:
+        """Gauss–Newton fit of one frame from ``start`` (default: the anchor), smoothed towards ``anchor``."""
+        if self._tracker is None:
+            self._tracker = GaussNewtonTracker(self)
+        anchor_state = FrameState.of(anchor, 0)
+        begin = anchor_state if start is None else FrameState.of(start, 0)
+        state, residual_mm = self._tracker.fit_frame(observation, anchor_state, None, start=begin,
+                                                     iterations=self.options.first_gauss_newton_iterations)
+        as_tensor = lambda values: torch.as_tensor(np.asarray(values), dtype=self.body.dtype, device=self.device)  # noqa: E731
+        return FitResult(as_tensor(state.pose()[None]), as_tensor(state.trans[None]), as_tensor([residual_mm]))
 
     def stature_phenotype(self, stature_m: float) -> torch.Tensor:
         """The average phenotype with its ``height`` parameter set so that the bind body (standing)
@@ -466,23 +529,351 @@ class PoseFitter:
         return FitResult(result.pose[best:best + 1], result.trans[best:best + 1], result.residual_mm[best:best + 1])
 
     def track(self, observations: list[Observation], previous: FitResult, before_previous: FitResult | None) -> FitResult:
-        """Fit a batch of consecutive later frames, initialised by extrapolating the last two fitted
-        frames at constant velocity (root rotation, trans; local pose held) and anchored to the last."""
-        root_last = skeleton.axis_angle_to_matrix(previous.pose[-1:, 0])
-        steps = torch.arange(1, len(observations) + 1, dtype=root_last.dtype, device=self.device)
+        """Fit a batch of consecutive later frames one after the other with :class:`GaussNewtonTracker`,
+        each initialised from the two frames before it (constant velocity of root and trans)."""
+        if self._tracker is None:
+            self._tracker = GaussNewtonTracker(self)
+        history = [FrameState.of(previous, -1)]
         earlier = previous if len(previous.pose) > 1 else before_previous
-        row = -2 if len(previous.pose) > 1 else -1
-        if earlier is None:
-            velocity, trans_velocity = torch.zeros(1, 3, device=self.device), torch.zeros(1, 3, device=self.device)
-        else:
-            root_before = skeleton.axis_angle_to_matrix(earlier.pose[row:][:1, 0])
-            velocity = skeleton.matrix_to_axis_angle(root_last @ root_before.transpose(1, 2))
-            trans_velocity = previous.trans[-1:] - earlier.trans[row:][:1]
-        root = skeleton.axis_angle_to_matrix(steps[:, None] * velocity) @ root_last
-        trans = previous.trans[-1:] + steps[:, None] * trans_velocity
-        local_pose = previous.pose[-1:, 1:].expand(len(observations), -1, -1)
-        anchor = (previous.pose[-1:, 1:], root_last, previous.trans[-1:])
-        return self.fit(observations, root, local_pose, trans, self.options.track_iterations, previous=anchor)
+        if earlier is not None:
+            history.insert(0, FrameState.of(earlier, -2 if earlier is previous else -1))
+        poses, translations, residuals = [], [], []
+        for observation in observations:
+            state, residual_mm = self._tracker.fit_frame(observation, history[-1], history[-2] if len(history) > 1 else None)
+            history = [history[-1], state]
+            poses.append(state.pose())
+            translations.append(state.trans)
+            residuals.append(residual_mm)
+        as_tensor = lambda values: torch.as_tensor(np.stack(values), dtype=self.body.dtype, device=self.device)  # noqa: E731
+        return FitResult(as_tensor(poses), as_tensor(translations), as_tensor(residuals))
+
+
+@dataclasses.dataclass
+class FrameState:
+    """One frame's pose as the Gauss–Newton tracker holds it (numpy, float64, depth-camera frame):
+    root (3, 3) pelvis orientation, local (23, 3) axis-angle of joints 1..23, trans (3,) metres."""
+
+    root: np.ndarray
+    local: np.ndarray
+    trans: np.ndarray
+
+    @classmethod
+    def of(cls, result: FitResult, row: int) -> "FrameState":
+        pose = result.pose[row].detach().cpu().double().numpy()
+        return cls(Rotation.from_rotvec(pose[0]).as_matrix(), pose[1:].copy(),
+                   result.trans[row].detach().cpu().double().numpy().copy())
+
+    def pose(self) -> np.ndarray:
+        """(24, 3) axis-angle, joint 0 the root orientation in the depth-camera frame."""
+        return np.concatenate([Rotation.from_matrix(self.root).as_rotvec()[None], self.local])
+
+
+@dataclasses.dataclass
+class _PosedFrame:
+    """The body points of one state with their Jacobians (numpy, depth-camera frame).
+
+    points, normals (M, 3); joints (24, 3); jacobian (M, 3, 75): d point / d (24 world-frame
+    rotation increments about each joint, each turning the joint's subtree about the joint, then
+    the pelvis translation); local_jacobian (23, 3, 3): d local axis-angle / d world increment
+    of joints 1..23 (first order)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    joints: np.ndarray
+    jacobian: np.ndarray
+    local_jacobian: np.ndarray
+
+
+class _Normal:
+    """Accumulates weighted linearised residuals into Gauss–Newton normal equations (75 unknowns)."""
+
+    def __init__(self) -> None:
+        self.hessian = np.zeros((_PARAMS, _PARAMS))
+        self.gradient = np.zeros(_PARAMS)
+
+    def add(self, jacobian: np.ndarray, residual: np.ndarray, weight: np.ndarray | float) -> None:
+        """Rows jacobian (R, 75), residuals (R,), per-row weights (R,) or one weight."""
+        weighted = jacobian * np.broadcast_to(weight, residual.shape)[:, None]
+        self.hessian += weighted.T @ jacobian
+        self.gradient += weighted.T @ residual
+
+
+_PARAMS = 3 * NUM_JOINTS + 3
+_SEEN_WHEN_VISIBLE = 0.3  # share of a body part's points the camera sees when the part is in plain view
+
+
+class GaussNewtonTracker:
+    """Per-frame pose tracking by Gauss–Newton (iteratively reweighted least squares).
+
+    Unknowns per frame: a world-frame rotation increment about each of the 24 joints (moving
+    that joint's subtree) and the pelvis translation, whose Jacobians follow in closed form from
+    linear blend skinning (no autograd): 75 × 75 normal equations, a few iterations per frame.
+    The phenotype is the fitter's (fixed after the first frame). Terms, each robust
+    (Geman–McClure weights recomputed every iteration):
+
+    * observed → body, point-to-plane at the nearest body point; asymmetric: observed points
+      outside the body (clothing) count with a smaller scale than points inside it;
+    * body → observed, projective: a body point facing the camera meets the observed point at
+      its own pixel when their depths and normals agree (occluded body points — behind
+      clothing or another limb — meet nothing);
+    * free space: body points in front of the observed surface at their pixel, or projecting
+      onto the background beside the person (silhouette), are pushed back;
+    * joint-angle prior and bounds, smoothness to the previous frame per joint, stiffer for
+      joints the camera barely sees now (hidden limbs hold their pose instead of drifting).
+    """
+
+    def __init__(self, fitter: "PoseFitter") -> None:
+        self.fitter = fitter
+        self.options = fitter.options
+        body = fitter.body
+        self.weights = fitter.weights.detach().cpu().double().numpy()
+        self.subtree = _subtree_matrix()
+        self.subtree_weights = self.weights @ self.subtree.T
+        self.rest_world = _rest_world(body.tpose_corrections.detach().cpu().double().numpy())
+        self.prior_weights = fitter.prior_weights.detach().cpu().double().numpy()
+        self.angle_bounds = fitter.angle_bounds.detach().cpu().double().numpy()
+
+    def _bind(self) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+        """The fitter's bind joints (torch, for FK) and bind points and normals (numpy)."""
+        joints, points, normals = self.fitter._bind
+        return joints, points.detach().cpu().double().numpy(), normals.detach().cpu().double().numpy()
+
+    def posed(self, state: FrameState) -> _PosedFrame:
+        """Body points, normals, joints and Jacobians of a state."""
+        bind_joints, bind_points, bind_normals = self._bind()
+        pose = torch.zeros(1, NUM_JOINTS, 3, dtype=bind_joints.dtype, device=bind_joints.device)
+        pose[0, 1:] = torch.as_tensor(state.local, dtype=pose.dtype, device=pose.device)
+        with torch.no_grad():
+            transforms, joints_canonical = self.fitter.body.skinning_transforms(pose, torch.zeros_like(pose[:, 0]), bind_joints[None])
+        transforms = transforms[0].cpu().double().numpy()
+        rotations = state.root @ transforms[:, :3, :3]
+        offsets = transforms[:, :3, 3] @ state.root.T + state.trans
+        joints = joints_canonical[0].cpu().double().numpy() @ state.root.T + state.trans
+        per_joint = np.einsum("jrc,mc->mjr", rotations, bind_points) + offsets
+        contributions = self.weights[..., None] * per_joint
+        points = contributions.sum(1)
+        normals = np.einsum("mj,jrc,mc->mr", self.weights, rotations, bind_normals)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
+        lever = np.einsum("kj,mjc->mkc", self.subtree, contributions) - self.subtree_weights[..., None] * joints
+        jacobian = np.zeros((len(points), 3, _PARAMS))
+        jacobian[:, :, : 3 * NUM_JOINTS] = -_skew(lever).transpose(0, 2, 1, 3).reshape(len(points), 3, -1)
+        jacobian[:, :, 3 * NUM_JOINTS:] = np.eye(3)
+        parents = list(skeleton.PARENTS[1:])
+        local_jacobian = self.rest_world[parents] @ rotations[parents].transpose(0, 2, 1)
+        return _PosedFrame(points, normals, joints, jacobian, local_jacobian)
+
+    def fit_frame(self, observation: Observation, previous: FrameState, before: FrameState | None,
+                  start: FrameState | None = None, iterations: int | None = None) -> tuple[FrameState, float]:
+        """One frame's state and residual (mm), smoothed towards ``previous`` (local pose) and the
+        constant-velocity prediction from ``before`` and ``previous`` (root, trans), starting from
+        ``start`` (default: the prediction)."""
+        predicted = _predict(previous, before)
+        state = predicted if start is None else start
+        view = _ProjectiveView(observation)
+        stiffness = np.ones(NUM_JOINTS - 1)
+        for iteration in range(iterations or self.options.gauss_newton_iterations):
+            posed = self.posed(state)
+            normal = _Normal()
+            seen = self._data_terms(normal, posed, observation, view)
+            if iteration == 0:
+                stiffness = self._hidden_stiffness(seen)
+            self._pose_terms(normal, posed, state, previous, predicted, stiffness)
+            if observation.keypoints is not None:
+                self._keypoint_terms(normal, posed, observation.keypoints.detach().cpu().double().numpy())
+            step = _solve(normal, self.options.damping)
+            state = apply_step(state, step, posed.local_jacobian)
+        return state, self._residual_mm(self.posed(state), observation)
+
+    def _data_terms(self, normal: _Normal, posed: _PosedFrame, observation: Observation,
+                    view: "_ProjectiveView") -> np.ndarray:
+        """Adds the data terms; returns (M,) bool: body points facing the camera and not occluded
+        (no observed surface more than ``occlusion_gap_m`` in front of them)."""
+        options = self.options
+        observed = observation.points.detach().cpu().double().numpy()
+        nearest = cKDTree(posed.points).query(observed)[1]
+        along = np.einsum("nc,nc->n", posed.normals[nearest], observed - posed.points[nearest])
+        scale = np.where(along > 0.0, options.outside_scale_m, options.robust_scale_m)
+        rows = np.einsum("nc,ncp->np", posed.normals[nearest], posed.jacobian[nearest])
+        distance = np.linalg.norm(observed - posed.points[nearest], axis=1)
+        share = np.where(along > 0.0, options.outside_weight, 1.0) * _gm_weight(distance, options.match_scale_m)
+        normal.add(rows, -along, share * _gm_weight(along, scale) / (len(observed) * scale**2))
+
+        pixels, in_image = view.project(posed.points)
+        index = np.full(len(posed.points), -1)
+        index[in_image] = view.pixel_index[pixels[in_image, 1], pixels[in_image, 0]]
+        has_depth = index >= 0
+        target = view.points[np.maximum(index, 0)]
+        target_normal = view.normals[np.maximum(index, 0)]
+        gap = posed.points[:, 2] - target[:, 2]  # > 0: the body point lies behind the observed surface
+        facing = np.einsum("mc,mc->m", posed.normals, posed.points) < -0.1 * np.linalg.norm(posed.points, axis=1)
+        agree = np.einsum("mc,mc->m", posed.normals, target_normal) > 0.3
+        matched = has_depth & facing & agree & (np.abs(gap) < options.occlusion_gap_m)
+        if matched.any():
+            offset = np.einsum("mc,mc->m", target_normal[matched], posed.points[matched] - target[matched])
+            rows = np.einsum("mc,mcp->mp", target_normal[matched], posed.jacobian[matched])
+            weight = options.body_to_points_weight / max(int(facing.sum()), 1) / options.robust_scale_m**2
+            normal.add(rows, offset, weight * _gm_weight(offset, options.robust_scale_m))
+
+        in_front = has_depth & (gap < -options.free_space_margin_m)
+        if in_front.any():
+            violation = gap[in_front] + options.free_space_margin_m
+            weight = options.free_space_weight / len(posed.points) / options.robust_scale_m**2
+            normal.add(posed.jacobian[in_front, 2], violation, weight * _gm_weight(violation, options.robust_scale_m))
+
+        outside = in_image & ~view.silhouette[pixels[:, 1].clip(0, view.height - 1), pixels[:, 0].clip(0, view.width - 1)]
+        if outside.any():
+            nearest_pixel = view.nearest_silhouette_pixel(pixels[outside])
+            depth = posed.points[outside, 2]
+            target_xy = (nearest_pixel - view.centre) / view.focal * depth[:, None]
+            offset = posed.points[outside, :2] - target_xy
+            weight = options.silhouette_weight / len(posed.points) / options.robust_scale_m**2
+            for axis in range(2):
+                normal.add(posed.jacobian[outside, axis], offset[:, axis],
+                           weight * _gm_weight(offset[:, axis], options.robust_scale_m))
+        return facing & in_image & ~(has_depth & (gap > options.occlusion_gap_m))
+
+    def _hidden_stiffness(self, seen: np.ndarray) -> np.ndarray:
+        """(23,) smoothness multipliers of joints 1..23: 1 for joints whose body part (their
+        subtree's skinning weight) faces the camera unoccluded, up to ``hidden_stiffness``
+        for joints the camera does not see now (behind clothing or turned away)."""
+        seen_weight = self.subtree_weights[seen].sum(0)[1:]
+        total = np.maximum(self.subtree_weights.sum(0)[1:], 1e-9)
+        fraction = np.clip(seen_weight / (_SEEN_WHEN_VISIBLE * total), 0.0, 1.0)
+        return 1.0 + (self.options.hidden_stiffness - 1.0) * (1.0 - fraction)
+
+    def _pose_terms(self, normal: _Normal, posed: _PosedFrame, state: FrameState, previous: FrameState,
+                    predicted: FrameState, stiffness: np.ndarray) -> None:
+        """Adds the prior (towards zero, angle bounds) and smoothness (to the previous local pose,
+        to the predicted root and trans) terms."""
+        options = self.options
+        local_rows = np.zeros((NUM_JOINTS - 1, 3, _PARAMS))
+        for joint in range(1, NUM_JOINTS):
+            local_rows[joint - 1, :, 3 * joint: 3 * joint + 3] = posed.local_jacobian[joint - 1]
+        prior = options.prior_weight * np.repeat(self.prior_weights, 3)
+        normal.add(local_rows.reshape(-1, _PARAMS), state.local.reshape(-1), prior)
+        smooth = options.smooth_weight / options.smooth_scale_rad**2 * np.repeat(stiffness, 3)
+        normal.add(local_rows.reshape(-1, _PARAMS), (state.local - previous.local).reshape(-1), smooth)
+        angles = np.linalg.norm(state.local, axis=1)
+        beyond = angles > self.angle_bounds
+        if beyond.any():
+            direction = state.local[beyond] / angles[beyond, None]
+            rows = np.einsum("jc,jcp->jp", direction, local_rows[beyond])
+            normal.add(rows, angles[beyond] - self.angle_bounds[beyond], 100.0 * options.prior_weight)
+        root_rows = np.zeros((3, _PARAMS))
+        root_rows[:, :3] = np.eye(3)
+        turn = Rotation.from_matrix(state.root @ predicted.root.T).as_rotvec()
+        normal.add(root_rows, turn, options.smooth_weight / options.smooth_scale_rad**2)
+        trans_rows = np.zeros((3, _PARAMS))
+        trans_rows[:, 3 * NUM_JOINTS:] = np.eye(3)
+        normal.add(trans_rows, state.trans - predicted.trans, options.smooth_weight / options.smooth_scale_m**2)
+
+    def _keypoint_terms(self, normal: _Normal, posed: _PosedFrame, keypoints: np.ndarray) -> None:
+        """Adds robust joint-to-keypoint offsets for the known (24, 3) keypoints (metres)."""
+        known = np.flatnonzero(np.isfinite(keypoints).all(1))
+        options = self.options
+        for joint in known:
+            rows = np.zeros((3, _PARAMS))
+            rows[:, 3 * NUM_JOINTS:] = np.eye(3)
+            ancestor = skeleton.PARENTS[joint]
+            while ancestor >= 0:
+                rows[:, 3 * ancestor: 3 * ancestor + 3] = -_skew(posed.joints[joint] - posed.joints[ancestor])
+                ancestor = skeleton.PARENTS[ancestor]
+            offset = posed.joints[joint] - keypoints[joint]
+            weight = options.keypoint_weight / options.robust_scale_m**2 * _gm_weight(
+                np.linalg.norm(offset), options.robust_scale_m)
+            normal.add(rows, offset, weight)
+
+    def _residual_mm(self, posed: _PosedFrame, observation: Observation) -> float:
+        """Mean distance (mm, each capped at 100) of the observed points to the body's tangent planes."""
+        observed = observation.points.detach().cpu().double().numpy()
+        nearest = cKDTree(posed.points).query(observed)[1]
+        along = np.abs(np.einsum("nc,nc->n", posed.normals[nearest], observed - posed.points[nearest]))
+        return float(1000.0 * np.minimum(along, 0.1).mean())
+
+
+class _ProjectiveView:
+    """Per-pixel lookups of one observation (numpy): pinhole projection, the observed point and
+    normal at a pixel, the silhouette and each background pixel's nearest silhouette pixel."""
+
+    def __init__(self, observation: Observation) -> None:
+        fx, fy, cx, cy = observation.pinhole.detach().cpu().double().numpy()
+        self.focal, self.centre = np.array([fx, fy]), np.array([cx, cy])
+        self.pixel_index = observation.pixel_index
+        self.points = observation.cloud_points.astype(np.float64)
+        self.normals = observation.cloud_normals.astype(np.float64)
+        self.silhouette = observation.silhouette.detach().cpu().numpy()
+        self.height, self.width = self.silhouette.shape
+        self._nearest: np.ndarray | None = None
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 2) int pixels ``(u, v)`` and (M,) bool: in the image and in front of the camera."""
+        z = np.maximum(points[:, 2], 1e-3)
+        pixels = np.rint(points[:, :2] / z[:, None] * self.focal + self.centre).astype(np.int64)
+        inside = ((pixels[:, 0] >= 0) & (pixels[:, 0] < self.width) & (pixels[:, 1] >= 0)
+                  & (pixels[:, 1] < self.height) & (points[:, 2] > 0))
+        return pixels, inside
+
+    def nearest_silhouette_pixel(self, pixels: np.ndarray) -> np.ndarray:
+        """(K, 2) float ``(u, v)`` of the silhouette pixel nearest each of (K, 2) pixels in the image."""
+        if self._nearest is None:
+            _, labels = cv2.distanceTransformWithLabels((~self.silhouette).astype(np.uint8), cv2.DIST_L2, 5,
+                                                        labelType=cv2.DIST_LABEL_PIXEL)
+            rows, cols = np.nonzero(self.silhouette)
+            lookup = np.zeros((labels.max() + 1, 2))
+            lookup[labels[rows, cols]] = np.stack([cols, rows], 1)
+            self._nearest = lookup[labels]
+        return self._nearest[pixels[:, 1], pixels[:, 0]]
+
+
+def _gm_weight(residual: np.ndarray, scale: np.ndarray | float) -> np.ndarray:
+    """IRLS weight of Geman–McClure ``r²/(r²+σ²)``, normalised to 1 at r = 0."""
+    return (scale**2 / (residual**2 + scale**2)) ** 2
+
+
+def _solve(normal: _Normal, damping: float) -> np.ndarray:
+    """Levenberg–Marquardt step (75,) of the accumulated normal equations."""
+    hessian = normal.hessian + damping * np.diag(np.diag(normal.hessian)) + 1e-9 * np.eye(_PARAMS)
+    return -np.linalg.solve(hessian, normal.gradient)
+
+
+def apply_step(state: FrameState, step: np.ndarray, local_jacobian: np.ndarray) -> FrameState:
+    """The state moved by a step: world increments mapped into each joint's local frame."""
+    increments = step[: 3 * NUM_JOINTS].reshape(NUM_JOINTS, 3)
+    root = Rotation.from_rotvec(increments[0]).as_matrix() @ state.root
+    local_increments = np.einsum("jrc,jc->jr", local_jacobian, increments[1:])
+    local = (Rotation.from_rotvec(local_increments) * Rotation.from_rotvec(state.local)).as_rotvec()
+    return FrameState(root, local, state.trans + step[3 * NUM_JOINTS:])
+
+
+def _predict(previous: FrameState, before: FrameState | None) -> FrameState:
+    """Constant-velocity prediction of root and trans; the local pose held."""
+    if before is None:
+        return dataclasses.replace(previous)
+    turn = Rotation.from_matrix(previous.root @ before.root.T).as_matrix()
+    return FrameState(turn @ previous.root, previous.local.copy(), 2.0 * previous.trans - before.trans)
+
+
+def _skew(vectors: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) cross-product matrices ``[v]×`` of (..., 3) vectors."""
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    zero = np.zeros_like(x)
+    return np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], -2)
+
+
+def _subtree_matrix() -> np.ndarray:
+    """(24, 24) float: [k, j] = 1 where joint j lies in the subtree of joint k (k itself included)."""
+    subtree = np.eye(NUM_JOINTS)
+    for joint in range(NUM_JOINTS - 1, 0, -1):
+        subtree[skeleton.PARENTS[joint]] += subtree[joint]
+    return (subtree > 0).astype(np.float64)
+
+
+def _rest_world(corrections: np.ndarray) -> np.ndarray:
+    """(24, 3, 3) T-pose world orientations of the joints from their (24, 3, 3) bind corrections."""
+    world = [corrections[0]]
+    for joint in range(1, NUM_JOINTS):
+        world.append(world[skeleton.PARENTS[joint]] @ corrections[joint])
+    return np.stack(world)
 
 
 def initial_guesses(observation: Observation, headings: tuple[float, ...],

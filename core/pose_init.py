@@ -9,7 +9,8 @@ the body where the camera saw it; ``phenotype`` (6,) is shared by all frames.
 How (see :mod:`core.pose_fit` for the energy): the first frame with a person is expected to
 show them facing the camera in roughly an A-pose (the capture routine); its root comes from
 the points, the height from the cloud's extent, then root, pose and phenotype are fitted.
-Later frames are fitted in small batches, each initialised from the previous fit. Frames
+Later frames are tracked one after the other (Gauss–Newton from a constant-velocity
+prediction), handed over in batches of ``batch_frames`` for progress reports. Frames
 that cannot be fitted — no person or too few points, a residual far above the clip's median,
 the body half out of view — are flagged and their poses interpolated from valid neighbours.
 

@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from capture.frames import CaptureError, RGBDFrame
 from capture.mkv_writer import MkvWriter
@@ -15,6 +16,7 @@ from capture.subjects import BodySubject
 from capture.synthetic import SyntheticSource
 from core.body import BodyModel
 from core.pointcloud import PointCloud
+from core.pose_fit import GaussNewtonTracker, PoseFitOptions, PoseFitter, apply_step, FrameState
 from core.pose_init import (FrameStatus, PoseInitError, PoseTrack, fit_pose_track, fit_recording_poses,
                             interpolate_invalid, load_cached, poses_path)
 
@@ -59,12 +61,30 @@ def test_fit_recovers_known_poses_and_interpolates_a_frame_without_person(body, 
     assert track.status[EMPTY_FRAME] == FrameStatus.NO_PERSON and np.isnan(track.residual_mm[EMPTY_FRAME])
     assert track.valid.sum() == CLIP_FRAMES - 1
     errors = _joint_errors_mm(body, track, true_joints)
-    assert errors[track.valid].mean() < 30.0
-    assert np.median(errors[track.valid]) < 25.0
-    assert errors[EMPTY_FRAME].mean() < 40.0  # interpolated from its neighbours
+    assert errors[track.valid].mean() < 15.0  # ~8 mm on this clip
+    assert np.median(errors[track.valid]) < 12.0
+    assert errors[EMPTY_FRAME].mean() < 20.0  # interpolated from its neighbours
     assert 2.0 < track.mean_residual_mm < 15.0
     assert track.phenotype[4] > 0.55  # taller than average, from the cloud
     assert reports[-1] == (CLIP_FRAMES, CLIP_FRAMES)
+
+
+def test_gauss_newton_jacobians_match_finite_differences(body):
+    """The closed-form skinning Jacobians (world increments about each joint, pelvis translation)
+    predict how the body points move when a step is applied to the pose."""
+    tracker = GaussNewtonTracker(PoseFitter(body))
+    rng = np.random.default_rng(1)
+    state = FrameState(Rotation.from_rotvec([0.1, 2.0, 0.3]).as_matrix(), rng.normal(0.0, 0.3, (23, 3)),
+                        np.array([0.1, 0.2, 2.5]))
+    posed = tracker.posed(state)
+    step = 1e-3
+    for column in (0, 5, 3 * 16 + 2, 3 * 20 + 1, 73):  # root, left hip, shoulder, wrist, trans y
+        increment = np.zeros(posed.jacobian.shape[-1])
+        increment[column] = step
+        moved = tracker.posed(apply_step(state, increment, posed.local_jacobian))
+        change = (moved.points - posed.points) / step
+        np.testing.assert_allclose(change, posed.jacobian[:, :, column], atol=2e-3)
+        assert np.abs(change).max() > 0.01  # the step moves the body
 
 
 def test_clouds_without_a_person_give_a_clear_error(body):
@@ -93,12 +113,13 @@ def test_recording_poses_are_saved_reused_and_refitted_when_the_recording_change
             writer.write(frame)
     monkeypatch.setattr(BodyModel, "load", classmethod(lambda cls, device="cpu", dtype=None: body))
     fits = []
-    first = fit_recording_poses(recording, progress=lambda done, total: fits.append(done))
+    quick = PoseFitOptions(shape_iterations=10, first_gauss_newton_iterations=10)  # caching, not accuracy
+    first = fit_recording_poses(recording, progress=lambda done, total: fits.append(done), options=quick)
     assert poses_path(recording) == tmp_path / "take.poses.npz" and poses_path(recording).is_file()
     assert fits and len(first) == 3 and first.valid.all()
 
     fits.clear()
-    again = fit_recording_poses(recording, progress=lambda done, total: fits.append(done))
+    again = fit_recording_poses(recording, progress=lambda done, total: fits.append(done), options=quick)
     assert not fits  # loaded, not refitted
     np.testing.assert_array_equal(again.poses, first.poses)
     np.testing.assert_array_equal(again.phenotype, first.phenotype)
@@ -107,7 +128,7 @@ def test_recording_poses_are_saved_reused_and_refitted_when_the_recording_change
     stat = recording.stat()
     os.utime(recording, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
     assert load_cached(recording) is None
-    fit_recording_poses(recording, frames=range(1, 3), progress=lambda done, total: fits.append(done))
+    fit_recording_poses(recording, frames=range(1, 3), progress=lambda done, total: fits.append(done), options=quick)
     assert fits
     np.testing.assert_array_equal(load_cached(recording, range(1, 3)).frame_indices, [1, 2])
 
