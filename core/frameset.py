@@ -12,6 +12,10 @@ Layout: all frames' points are concatenated; frame ``k``'s points are the rows
 * ``offsets`` ``(F + 1,)`` int64; ``frame_indices`` ``(F,)`` index of each frame in the
   recording; ``timestamps_us`` ``(F,)`` device time.
 
+Normals come from a 9×9 pixel window (``NORMAL_WINDOW``): at 2 m the sensor's noise makes
+5×5 PCA normals ~30° wrong (median, measured on synthetic frames against the true
+surface), 9×9 ones ~11°; the fit's normal term needs the latter.
+
 Every frame keeps at most ``max_points`` points (a seeded uniform subsample): the fit
 samples a few thousand points per frame per step, so more would only cost memory (a
 3-minute capture at 4,000 points a frame is 5400 × 4000 × 27 B ≈ 0.6 GB).
@@ -31,8 +35,9 @@ from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
 from core.pointcloud import person_cloud
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MIN_PERSON_POINTS = 200  # fewer points than this in a frame: no usable person in it
+NORMAL_WINDOW = 9  # pixels (see the module doc)
 
 
 @dataclass(eq=False)
@@ -93,7 +98,7 @@ def build_frameset(frames: Iterable[RGBDFrame], calibration: Calibration, *, max
     for done, frame in enumerate(frames, start=1):
         if should_stop is not None and should_stop():
             break
-        cloud = person_cloud(frame, calibration)
+        cloud = person_cloud(frame, calibration, normal_window=NORMAL_WINDOW)
         keep = np.arange(len(cloud))
         if len(keep) > max_points:
             keep = np.sort(rng.choice(len(keep), max_points, replace=False))
@@ -149,7 +154,7 @@ def frameset_for_recording(recording: str | Path, *, max_points: int = 4000, reu
     from capture.mkv_reader import MkvReader
 
     path = Path(recording)
-    key = recording_key(path, max_points=max_points)
+    key = recording_key(path, max_points=max_points, normal_window=NORMAL_WINDOW)
     cached = load_cached_frameset(frameset_path(path), key) if reuse else None
     if cached is not None:
         return cached

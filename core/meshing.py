@@ -64,7 +64,7 @@ def extract_mesh(
     sdf: SDF,
     bounds: tuple[Sequence[float], Sequence[float]],
     resolution: int = 256,
-    coarse_resolution: int = 32,
+    coarse_resolution: int | None = None,
     chunk: int = 262_144,
     device: torch.device | str = "cpu",
     keep_largest: bool = True,
@@ -73,8 +73,9 @@ def extract_mesh(
 ) -> trimesh.Trimesh:
     """Mesh of the zero level of ``sdf`` inside ``bounds = (min xyz, max xyz)`` (metres).
 
-    ``resolution`` cells per axis at the finest level, ``coarse_resolution`` at the first;
-    their ratio must be a power of two (equal: a dense grid). ``chunk`` points per SDF call
+    ``resolution`` cells per axis at the finest level, ``coarse_resolution`` at the first
+    (default: :func:`default_coarse_resolution`); their ratio must be a power of two
+    (equal: a dense grid). ``chunk`` points per SDF call
     (memory), evaluated under ``torch.no_grad`` on ``device``. ``keep_largest`` keeps the
     connected component of largest area. Vertex normals are the normalised ``gradient``
     when one is given (see :func:`autograd_gradient`), else trimesh's angle-weighted face
@@ -86,6 +87,8 @@ def extract_mesh(
     shape or with non-finite values, and a field without a zero level in the box.
     """
     low, high = _checked_bounds(bounds)
+    if coarse_resolution is None:
+        coarse_resolution = default_coarse_resolution(resolution)
     levels = _checked_levels(resolution, coarse_resolution)
     grid = _SparseGrid(sdf, low, (high - low) / resolution, resolution, chunk, torch.device(device))
     grid.evaluate_coarse(2**levels)
@@ -291,6 +294,15 @@ def _checked_bounds(bounds: tuple[Sequence[float], Sequence[float]]) -> tuple[np
     if low.shape != (3,) or high.shape != (3,) or not (low < high).all():
         raise ValueError(f"bounds must be (min xyz, max xyz) with min < max on every axis, got {low} and {high}")
     return low, high
+
+
+def default_coarse_resolution(resolution: int, largest: int = 32) -> int:
+    """The coarse grid for ``resolution``: halve it while it stays even and above ``largest``
+    (256 → 32, 128 → 32, 96 → 24), so any even-ish resolution works."""
+    coarse = resolution
+    while coarse > largest and coarse % 2 == 0:
+        coarse //= 2
+    return coarse
 
 
 def _checked_levels(resolution: int, coarse_resolution: int) -> int:

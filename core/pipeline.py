@@ -31,8 +31,8 @@ Report = Callable[[FitProgress], None]
 
 
 def pose_step(frame_count: int, max_frames: int) -> int:
-    """Fit poses on every k-th frame: about four pose fits per training frame, at most every frame."""
-    return max(1, frame_count // (4 * max_frames))
+    """Fit poses on every k-th frame: about two pose fits per training frame, at most every frame."""
+    return max(1, frame_count // (2 * max_frames))
 
 
 def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "standard",

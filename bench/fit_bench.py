@@ -1,0 +1,83 @@
+"""Benchmark the whole PINA pipeline on synthetic clothed captures; prints figures.
+
+For each subject (skirt, thick top, trousers by default) a capture of the capture routine
+(turning around while moving arms and legs, sensor noise on) is rendered once and cached;
+then for each preset the pipeline runs end to end (preprocessing, pose initialisation,
+fit, canonical mesh) and the paper's reconstruction protocol is applied: the posed mesh at
+each of 10 evenly spaced training frames' optimised pose against that frame's ground-truth
+mesh — IoU, Chamfer-L2 (cm), normal consistency — plus wall time and peak memory. With
+``--ablation`` the same preset runs again with pose optimisation off.
+
+Targets on the 2-core CPU (issue 4): standard IoU >= 0.90, Chamfer-L2 <= 1.0 cm,
+NC >= 0.93 in under 15 minutes; fast under 3 minutes with IoU >= 0.85; pose optimisation
+on beats off on every metric.
+
+    .venv/bin/python bench/fit_bench.py --presets fast --subjects skirt --frames 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from capture.synthetic import load_ground_truth, write_synthetic_capture
+from core.avatar import Avatar
+from core.body import BodyModel, cache_dir
+from core.evaluation import evaluate_avatar
+from core.fit import PRESETS
+from core.pipeline import fit_recording
+
+SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
+
+
+def capture(subject: str, frames: int, folder: Path) -> Path:
+    """The cached benchmark capture of ``subject`` (rendered on first use)."""
+    path = folder / f"{subject}_{frames}.mkv"
+    if not path.exists():
+        started = time.perf_counter()
+        write_synthetic_capture(path, subject=subject, motion="routine", num_frames=frames, fps=30, seed=0)
+        print(f"  rendered {path.name} in {time.perf_counter() - started:.0f} s")
+    return path
+
+
+def peak_rss_gib() -> float:
+    """Peak resident memory of this process so far (GiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int) -> str:
+    config = replace(PRESETS[preset], optimise_pose=optimise_pose)
+    started = time.perf_counter()
+    fit_recording(recording, out, preset=preset, config=config, resume=False, mesh_resolution=resolution)
+    wall = time.perf_counter() - started
+    avatar = Avatar.load(out, BodyModel.load())
+    metrics = evaluate_avatar(avatar, load_ground_truth(recording), count=10, resolution=resolution).mean
+    return (f"IoU {metrics.iou:.3f}  Chamfer-L2 {metrics.chamfer_l2_cm:5.2f} cm  NC {metrics.normal_consistency:.3f}  "
+            f"fit {wall / 60:5.1f} min  peak RSS {peak_rss_gib():.1f} GiB")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--subjects", nargs="+", default=list(SUBJECTS), choices=list(SUBJECTS))
+    parser.add_argument("--presets", nargs="+", default=["fast", "standard"], choices=list(PRESETS))
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--ablation", action="store_true", help="also run each preset without pose optimisation")
+    parser.add_argument("--resolution", type=int, default=256, help="meshing resolution for the metrics")
+    parser.add_argument("--work", type=Path, default=cache_dir() / "bench")
+    args = parser.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
+    for subject in args.subjects:
+        recording = capture(subject, args.frames, args.work)
+        for preset in args.presets:
+            for optimise_pose in (True, False) if args.ablation else (True,):
+                label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
+                out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}"
+                print(f"{label}  {run(recording, preset, optimise_pose, out, args.resolution)}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
