@@ -1,10 +1,13 @@
-"""PINA Studio's main window, capture side: pick a source, watch it live, record, replay.
+"""PINA Studio's main window: pick a source, watch it live, record, replay, fit an avatar.
 
 The window holds no maths: frames, clouds and recordings come from ``capture``/``core``
 through the workers in :mod:`app.workers`, whose signals the window subscribes to. At
 most one frame stream (live preview or replay) and one recorder run at a time; a new
 source replaces the old one only after the old worker has stopped (a Kinect can be
-opened once). Every worker error is shown in the red banner, the status bar and the log.
+opened once). One fit runs at a time (:class:`~app.workers.FitTask`, on the open
+recording); its reports fold into a :class:`~app.models.FitMonitor` that the Fit panel
+draws, and its canonical mesh replaces the live cloud in the viewport when it finishes.
+Every worker error is shown in the red banner, the status bar and the log.
 """
 
 from __future__ import annotations
@@ -15,22 +18,30 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QCloseEvent, QDragEnterEvent, QDropEvent, QKeySequence
 from PySide6.QtWidgets import (QApplication, QFileDialog, QFrame, QHBoxLayout, QLabel, QMainWindow, QPushButton,
-                               QSplitter, QVBoxLayout, QWidget)
+                               QSplitter, QTabWidget, QVBoxLayout, QWidget)
 
-from app.models import Countdown, RateMeter, RecordingInfo, RecordingProgress, ReplayState, SourceKind
+from app.models import (USER_PRESETS, Countdown, FitFolderState, FitMonitor, RateMeter, RecordingInfo,
+                        RecordingProgress, ReplayState, SourceKind, canonical_to_view, default_avatar_folder,
+                        fit_folder_state)
 from app.settings import StudioSettings
+from app.views.fit_panel import FitPanel
 from app.views.images import ColorView, DepthView
 from app.views.record_panel import RecordPanel
 from app.views.replay_bar import ReplayBar
 from app.views.source_panel import SourcePanel
 from app.views.viewport import Open3DViewport
-from app.workers import CloudTask, FramePacket, FrameStream, RecordTask, ReplayTask, SourceFactory, Task
+from app.workers import (CloudTask, FitResult, FitTask, FramePacket, FrameStream, RecordTask, ReplayTask,
+                         SourceFactory, Task)
 from capture.kinect import kinect_status
 from capture.recording import RecordingSummary
+
+if TYPE_CHECKING:  # core.fit loads torch: the fit worker imports it, the window never needs to
+    from core.fit import FitConfig
 
 log = logging.getLogger(__name__)
 
@@ -78,19 +89,25 @@ class ErrorBanner(QFrame):
 
 
 class MainWindow(QMainWindow):
-    """The capture side of PINA Studio (Fit, Animate and Export join later).
+    """PINA Studio: capture and fit (Animate and Export join later).
 
     Signals for whoever drives the window (tests, the screenshot script, the bench):
     ``frame_shown(int)`` after a frame's images are on screen (its index), ``cloud_shown(int)``
     after its person cloud is in the viewport, ``recording_opened(object)``
     with a :class:`RecordingInfo`, ``recording_finished(object)`` with the
-    :class:`~capture.recording.RecordingSummary`, ``error_shown(str)``.
+    :class:`~capture.recording.RecordingSummary`, ``fit_progressed()`` after the Fit panel
+    redrew, ``fit_finished(object)`` with the :class:`~app.workers.FitResult` once its mesh
+    is in the viewport, ``fit_stopped(bool)`` when the fit worker ended (True: cancelled),
+    ``error_shown(str)``.
     """
 
     frame_shown = Signal(int)
     cloud_shown = Signal(int)
     recording_opened = Signal(object)
     recording_finished = Signal(object)
+    fit_progressed = Signal()
+    fit_finished = Signal(object)
+    fit_stopped = Signal(bool)
     error_shown = Signal(str)
 
     def __init__(self, settings: StudioSettings | None = None) -> None:
@@ -110,6 +127,11 @@ class MainWindow(QMainWindow):
         self._countdown_timer = QTimer(self, interval=1000)
         self._countdown_timer.timeout.connect(self._on_countdown_tick)
         self._progress: RecordingProgress | None = None
+        self._recording: Path | None = None  # the recording being replayed: what Fit fits
+        self._fit: FitTask | None = None
+        self._fit_monitor: FitMonitor | None = None
+        self._fit_cancelled = False
+        self._avatar_on_view = False  # the fitted mesh holds the viewport until the user asks for frames
         self._build_views()
         self._build_menus()
         self._restore_settings()
@@ -123,6 +145,7 @@ class MainWindow(QMainWindow):
         available, reason = kinect_status()
         self.source_panel = SourcePanel(available, reason)
         self.record_panel = RecordPanel()
+        self.fit_panel = FitPanel()
         self.color_view = ColorView()
         self.depth_view = DepthView()
         self.viewport = Open3DViewport()
@@ -131,12 +154,16 @@ class MainWindow(QMainWindow):
         self.fps_label = QLabel()
         self.statusBar().addPermanentWidget(self.fps_label)
 
-        side = QWidget()
-        side_layout = QVBoxLayout(side)
-        side_layout.addWidget(self.source_panel)
-        side_layout.addWidget(self.record_panel)
-        side_layout.addStretch(1)
-        side.setFixedWidth(320)
+        capture_tab = QWidget()
+        capture_layout = QVBoxLayout(capture_tab)
+        capture_layout.addWidget(self.source_panel)
+        capture_layout.addWidget(self.record_panel)
+        capture_layout.addStretch(1)
+        self.side_tabs = QTabWidget()
+        self.side_tabs.addTab(capture_tab, "Capture")
+        self.side_tabs.addTab(self.fit_panel, "Fit")
+        side = self.side_tabs
+        side.setFixedWidth(340)
         images = QSplitter(Qt.Orientation.Vertical)
         images.addWidget(self.color_view)
         images.addWidget(self.depth_view)
@@ -163,6 +190,10 @@ class MainWindow(QMainWindow):
         self.record_panel.stop_requested.connect(self.stop_recording)
         self.replay_bar.seek_requested.connect(self._on_seek_requested)
         self.replay_bar.play_requested.connect(self._on_play_requested)
+        self.fit_panel.fit_requested.connect(self.start_fit)
+        self.fit_panel.cancel_requested.connect(self.cancel_fit)
+        self.fit_panel.folder_changed.connect(lambda _: self._sync_fit_panel())
+        self.fit_panel.preset_changed.connect(self._on_preset_changed)
 
     def _build_menus(self) -> None:
         file_menu = self.menuBar().addMenu("&File")
@@ -186,6 +217,7 @@ class MainWindow(QMainWindow):
         settings = self.settings
         self.record_panel.set_choices(settings.record_seconds, settings.record_fps, settings.countdown_s)
         self.source_panel.set_recent(settings.recent_files)
+        self.fit_panel.set_presets(list(USER_PRESETS), settings.preset)
         geometry = settings.window_geometry
         if geometry is not None:
             self.restoreGeometry(geometry)
@@ -220,6 +252,8 @@ class MainWindow(QMainWindow):
         """Stop the current stream, then start ``make()``'s once the old thread has ended."""
         self.banner.hide()
         self._generation += 1
+        self._avatar_on_view = False
+        self._set_fit_recording(None)
         self.source_kind = kind
         self.source_panel.set_current(text)
         self._set_replay(None)
@@ -272,12 +306,12 @@ class MainWindow(QMainWindow):
         if packet is None:
             return
         self.show_images(packet)
-        if stream is self._stream:  # not while recording: the recorder gets the CPU
+        if stream is self._stream and not self._avatar_on_view:  # not while recording: the recorder gets the CPU
             self._clouds.submit(dataclasses.replace(packet, generation=self._generation))
 
     def _on_cloud_ready(self) -> None:
         packet = self._clouds.slot.take()
-        if packet is not None and packet.generation == self._generation:
+        if packet is not None and packet.generation == self._generation and not self._avatar_on_view:
             self.show_cloud(packet)
 
     def show_images(self, packet: FramePacket) -> None:
@@ -319,16 +353,19 @@ class MainWindow(QMainWindow):
         self.source_panel.set_current(f"{info.path.name}: {info.frame_count} frames at {info.fps} fps, "
                                       f"{info.duration_s:.1f} s, {info.depth_mode}, {colour}.")
         self.source_panel.set_recent(self.settings.add_recent_file(info.path))
+        self._set_fit_recording(info.path)
         self._stream.seek(0)
         self.recording_opened.emit(info)
 
     def _on_seek_requested(self, index: int) -> None:
+        self._avatar_on_view = False
         if isinstance(self._stream, ReplayTask):
             self._stream.seek(index)
 
     def _on_play_requested(self, play: bool) -> None:
         if not isinstance(self._stream, ReplayTask):
             return
+        self._avatar_on_view = False
         self._stream.play() if play else self._stream.pause()
         self.replay_state.playing = play
         self.replay_bar.sync()
@@ -423,6 +460,132 @@ class MainWindow(QMainWindow):
         self._progress = None
         self.record_panel.set_can_record(self.source_kind.is_live)
 
+    # ------------------------------------------------------------------ fit
+    @property
+    def fit_monitor(self) -> FitMonitor | None:
+        """The progress of the current (or last) fit, or None before the first."""
+        return self._fit_monitor
+
+    def fit_is_running(self) -> bool:
+        return self._fit is not None
+
+    @property
+    def fit_cancelling(self) -> bool:
+        """True from Cancel until the fit worker has stopped."""
+        return self._fit is not None and self._fit_cancelled
+
+    def _set_fit_recording(self, path: Path | None) -> None:
+        """The recording Fit works on (None: none open); its default folder is ``NAME_avatar/``."""
+        if path != self._recording and path is not None:
+            self.fit_panel.set_folder(default_avatar_folder(path))
+        self._recording = path
+        if self._fit is None:
+            self.fit_panel.show_status("Open a recording to fit an avatar to it." if path is None
+                                       else f"Ready to fit {path.name}.")
+        self._sync_fit_panel()
+
+    def _fit_folder(self) -> Path | None:
+        folder = self.fit_panel.folder()
+        if folder is None and self._recording is not None:
+            folder = default_avatar_folder(self._recording)
+        return folder
+
+    def _sync_fit_panel(self) -> None:
+        """Fit enabled on an open recording while no fit runs; Resume where a checkpoint waits."""
+        folder = self._fit_folder()
+        state = fit_folder_state(folder) if folder is not None else FitFolderState.NEW
+        self.fit_panel.set_running(self._fit is not None, can_fit=self._recording is not None, label=state.value)
+
+    def _on_preset_changed(self, name: str) -> None:
+        self.settings.preset = name
+
+    def start_fit(self, config: FitConfig | None = None) -> None:
+        """Fit the open recording with the chosen preset (``config``, a ``core.fit.FitConfig``,
+        overrides it), resuming from the folder's checkpoint unless the folder holds a finished fit."""
+        folder = self._fit_folder()
+        if self._recording is None or self._fit is not None or folder is None:
+            return
+        self.banner.hide()
+        self.settings.preset = self.fit_panel.preset()
+        state = fit_folder_state(folder)
+        resume = state is not FitFolderState.FINISHED
+        self._fit_monitor, self._fit_cancelled = None, False
+        self.fit_panel.show_monitor(None)
+        self._fit = FitTask(self._recording, folder, preset=self.settings.preset, config=config,
+                            device=self.settings.device, resume=resume,
+                            mesh_resolution=self.settings.mesh_resolution)
+        self._fit.configured.connect(self._on_fit_configured)
+        self._fit.progressed.connect(self._on_fit_progressed)
+        self._fit.done.connect(self._on_fit_done)
+        self._fit.errored.connect(self._on_fit_error)
+        self._fit.stopped.connect(self._on_fit_stopped)
+        self._sync_fit_panel()
+        verb = "Resuming" if state is FitFolderState.RESUMABLE else "Fitting"
+        self.fit_panel.show_status(f"{verb} {self._recording.name} "
+                                   f"({self.settings.preset}) into {folder}…")
+        self.side_tabs.setCurrentWidget(self.fit_panel)
+        self._fit.start()
+
+    def cancel_fit(self) -> None:
+        """Stop the fit at its next iteration; its checkpoint lets Resume continue it."""
+        if self._fit is not None:
+            self._fit_cancelled = True
+            self._fit.cancel()
+            self._take_fit_reports()  # the panel shows where the fit stops (at most one iteration on)
+            self.fit_panel.show_status("Cancelling at the next iteration…")
+
+    def _on_fit_configured(self, config: FitConfig) -> None:
+        if self.sender() is self._fit:
+            self._fit_monitor = FitMonitor(pretrain_iterations=config.pretrain_iterations)
+
+    def _on_fit_progressed(self) -> None:
+        if self.sender() is self._fit:
+            self._take_fit_reports()
+
+    def _take_fit_reports(self) -> None:
+        """Fold every waiting report into the monitor and redraw the panel once."""
+        if self._fit is None or self._fit_monitor is None:
+            return
+        for progress in self._fit.mailbox.take_all():
+            self._fit_monitor.add(progress)
+        self.fit_panel.show_monitor(self._fit_monitor)
+        self.fit_progressed.emit()
+
+    def _on_fit_done(self, result: FitResult | None) -> None:
+        self._take_fit_reports()
+        if result is None:
+            self.fit_panel.show_status("Fit cancelled; Resume continues from its checkpoint.")
+            return
+        self._fit_cancelled = False  # a Cancel that came too late (while meshing) did not stop it
+        if self._fit_monitor is not None:
+            self._fit_monitor.finish()
+            self.fit_panel.show_monitor(self._fit_monitor)
+        self.show_avatar_mesh(result.mesh)
+        self.fit_panel.show_status(f"Avatar written to {result.folder}.")
+        self.fit_finished.emit(result)
+
+    def show_avatar_mesh(self, mesh) -> None:
+        """Show a canonical-frame ``trimesh.Trimesh`` upright in the viewport, in place of the live cloud."""
+        self._avatar_on_view = True
+        self.viewport.clear()
+        self.viewport.show_mesh(canonical_to_view(mesh.vertices), mesh.faces)
+
+    def _on_fit_error(self, message: str) -> None:
+        self._take_fit_reports()
+        self.fit_panel.show_status("The fit stopped with an error (see above).")
+        self.show_error(message)
+
+    def _on_fit_stopped(self) -> None:
+        task = self.sender()
+        if isinstance(task, Task):
+            task.stop()
+        if task is not self._fit:
+            return
+        self._take_fit_reports()
+        self._fit = None
+        self._sync_fit_panel()
+        self.fit_stopped.emit(self._fit_cancelled)
+
     # ------------------------------------------------------------------ errors
     def show_error(self, message: str) -> None:
         """Show a worker's or a file's problem: banner, status bar and log."""
@@ -444,12 +607,13 @@ class MainWindow(QMainWindow):
 
     # ------------------------------------------------------------------ closing
     def closeEvent(self, event: QCloseEvent) -> None:
-        """Stop every worker (a recording keeps its frames), release the viewport, save settings."""
+        """Stop every worker (a recording keeps its frames, a fit its checkpoint), release the
+        viewport, save settings."""
         self._countdown_timer.stop()
-        for task in (self._recorder, self._stream, self._clouds):
+        for task in (self._fit, self._recorder, self._stream, self._clouds):
             if task is not None:
-                task.stop()
-        self._recorder = self._stream = None
+                task.stop(timeout_ms=60_000)  # a fit stops at its next iteration, after a checkpoint
+        self._fit = self._recorder = self._stream = None
         self._after_stream_stops = None
         self.settings.window_geometry = self.saveGeometry()
         self.viewport.close_renderer()

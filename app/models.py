@@ -1,4 +1,4 @@
-"""Plain, Qt-free state of the capture side of the window (napari's model/view split).
+"""Plain, Qt-free state of the window's capture and fit sides (napari's model/view split).
 
 The Qt views in :mod:`app.views` display these objects and the window mutates them; they
 hold no widgets and import no Qt, so their rules are tested without a display.
@@ -10,6 +10,8 @@ import enum
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from capture.recording import DROP_GAP_PERIODS
 
@@ -148,3 +150,142 @@ class RateMeter:
         if len(self.times) < 2:
             return 0.0
         return (len(self.times) - 1) / (self.times[-1] - self.times[0])
+
+
+# ---------------------------------------------------------------------- fit
+FIT_STAGES = ("preprocess", "poses", "pretrain", "fit", "mesh")
+"""The stages of :func:`core.pipeline.fit_recording` in the order they run (``done`` ends it)."""
+FIT_STAGE_LABELS = {"preprocess": "Preprocess", "poses": "Poses", "pretrain": "Pretrain", "fit": "Fit",
+                    "mesh": "Mesh"}
+USER_PRESETS = ("fast", "standard", "best")
+"""Presets offered in the window (``tiny`` exists for tests; a settings file may still name it)."""
+CHECKPOINT_FILE = "checkpoint.pt"
+"""The fit's checkpoint in the avatar folder (``core.fit.CHECKPOINT``; a test keeps the two equal)."""
+
+
+def default_avatar_folder(recording: str | Path) -> Path:
+    """Where a recording's avatar goes by default: ``NAME_avatar/`` beside ``NAME.mkv``."""
+    recording = Path(recording)
+    return recording.parent / f"{recording.stem}_avatar"
+
+
+CANONICAL_MESH_FILE = "canonical.ply"
+"""The finished fit's canonical mesh in the avatar folder (``core.pipeline.CANONICAL_MESH``)."""
+
+
+class FitFolderState(enum.Enum):
+    """What an avatar folder holds, which decides the Fit button: Fit, Resume or Refit."""
+
+    NEW = "Fit"              # no checkpoint: a fresh fit
+    RESUMABLE = "Resume"     # an interrupted fit's checkpoint, newer than any finished mesh
+    FINISHED = "Refit"       # a finished fit: its mesh is newer than the checkpoint; fit again from scratch
+
+
+def fit_folder_state(avatar_folder: str | Path) -> FitFolderState:
+    """Classify ``avatar_folder`` by its checkpoint and canonical mesh (file times)."""
+    checkpoint, mesh = Path(avatar_folder) / CHECKPOINT_FILE, Path(avatar_folder) / CANONICAL_MESH_FILE
+    if not checkpoint.is_file():
+        return FitFolderState.NEW
+    if mesh.is_file() and mesh.stat().st_mtime_ns >= checkpoint.stat().st_mtime_ns:
+        return FitFolderState.FINISHED
+    return FitFolderState.RESUMABLE
+
+
+def canonical_to_view(vertices: np.ndarray) -> np.ndarray:
+    """Canonical-frame points (metres, y up, facing +z) in the viewport's camera convention
+    (x right, y down, z forward, looking along +z): a half turn about x, so the avatar
+    stands upright facing the viewer."""
+    return np.asarray(vertices, dtype=np.float64) * np.array([1.0, -1.0, -1.0])
+
+
+def format_duration(seconds: float) -> str:
+    """``1:05`` (minutes:seconds) or ``1:02:05``; ``?`` for an unknown (NaN or negative) duration."""
+    if not seconds >= 0:
+        return "?"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
+
+
+@dataclass
+class StageProgress:
+    """One stage's bar: steps done of ``total`` and the estimated seconds left (NaN: unknown)."""
+
+    done: int = 0
+    total: int = 0
+    eta_s: float = float("nan")
+    started_at_s: float | None = None  # the run's elapsed seconds when the stage began
+
+    @property
+    def fraction(self) -> float:
+        return 0.0 if self.total <= 0 else min(1.0, self.done / self.total)
+
+    def label(self, name: str) -> str:
+        """``Fit 120 / 600   ETA 2:10``; ``Fit done`` when complete; ``Fit`` before it starts."""
+        title = FIT_STAGE_LABELS[name]
+        if self.total > 0 and self.done >= self.total:
+            return f"{title} done"
+        if self.started_at_s is None:
+            return title
+        return f"{title} {self.done} / {self.total}   ETA {format_duration(self.eta_s)}"
+
+
+@dataclass
+class FitMonitor:
+    """What the Fit panel shows, folded from :class:`core.fit.FitProgress` reports.
+
+    ``stages`` holds each stage's bar; ``losses`` each named loss term's curve as
+    ``(step, value)`` pairs, ``step`` counting pretraining then fitting iterations (so a
+    resumed fit continues its curves where the checkpoint left off). The ETA of the
+    pretrain and fit stages is the fit's own (whole remaining training); preprocess and
+    poses report none, so theirs is extrapolated from the stage's rate so far.
+    """
+
+    pretrain_iterations: int
+    stages: dict[str, StageProgress] = field(default_factory=lambda: {s: StageProgress() for s in FIT_STAGES})
+    losses: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
+    current: str | None = None
+    last_elapsed_s: float = 0.0  # the previous report's elapsed time: when the current stage began
+
+    def add(self, progress) -> None:
+        """Account for one ``FitProgress`` (stage, iteration, total, losses, elapsed_s, eta_s)."""
+        if progress.stage == "done":
+            self._complete_through(self.current)
+            return
+        stage = self.stages[progress.stage]
+        if progress.stage != self.current:
+            stage.started_at_s = self.last_elapsed_s if self.last_elapsed_s <= progress.elapsed_s else 0.0
+        self.last_elapsed_s = progress.elapsed_s
+        self._complete_through(_previous_stage(progress.stage))
+        self.current = progress.stage
+        stage.done, stage.total = progress.iteration, max(progress.total, progress.iteration)
+        stage.eta_s = progress.eta_s if progress.eta_s == progress.eta_s else self._extrapolated_eta(stage, progress)
+        step = progress.iteration + (self.pretrain_iterations if progress.stage == "fit" else 0)
+        for name, value in progress.losses.items():
+            self.losses.setdefault(name, []).append((step, float(value)))
+
+    def finish(self) -> None:
+        """The fit returned its avatar: every bar is full."""
+        self._complete_through(FIT_STAGES[-1])
+
+    @staticmethod
+    def _extrapolated_eta(stage: StageProgress, progress) -> float:
+        if progress.iteration <= 0 or stage.started_at_s is None:
+            return float("nan")
+        per_step = (progress.elapsed_s - stage.started_at_s) / progress.iteration
+        return per_step * (stage.total - stage.done)
+
+    def _complete_through(self, last: str | None) -> None:
+        """Mark ``last`` and every stage before it complete (a later stage has begun)."""
+        if last is None:
+            return
+        for name in FIT_STAGES[: FIT_STAGES.index(last) + 1]:
+            stage = self.stages[name]
+            stage.total = max(stage.total, 1)
+            stage.done = stage.total
+            stage.eta_s = 0.0
+
+
+def _previous_stage(stage: str) -> str | None:
+    index = FIT_STAGES.index(stage)
+    return FIT_STAGES[index - 1] if index > 0 else None

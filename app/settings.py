@@ -72,7 +72,7 @@ class StudioSettings:
     # ------------------------------------------------------------------ capture and fit choices
     @property
     def preset(self) -> str:
-        """Fit preset name (``fast``, ``standard``, ``best``)."""
+        """Fit preset name (``fast``, ``standard``, ``best``; ``tiny`` in tests)."""
         return str(self._get("fit/preset", "standard"))
 
     @preset.setter
@@ -87,6 +87,15 @@ class StudioSettings:
     @device.setter
     def device(self, name: str) -> None:
         self._set("fit/device", name)
+
+    @property
+    def mesh_resolution(self) -> int:
+        """Marching-cubes cells per axis of the avatar's box for the fitted canonical mesh (256 default)."""
+        return int(self._get("fit/mesh_resolution", 256))
+
+    @mesh_resolution.setter
+    def mesh_resolution(self, cells: int) -> None:
+        self._set("fit/mesh_resolution", int(cells))
 
     @property
     def record_seconds(self) -> float:

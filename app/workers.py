@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -48,9 +49,22 @@ def running_tasks() -> list[Task]:
     return list(_TASKS)
 
 
+def _user_errors() -> tuple[type[Exception], ...]:
+    """Errors whose text is already the user's sentence (capture, fit, avatar); no traceback
+    is logged for them. ``core.fit``/``core.avatar`` load torch, so they are imported only
+    where already loaded: an error of theirs cannot exist before."""
+    errors: list[type[Exception]] = [CaptureError]
+    for module_name, name in (("core.fit", "FitError"), ("core.avatar", "AvatarError")):
+        module = sys.modules.get(module_name)
+        if module is not None:
+            errors.append(getattr(module, name))
+    return tuple(errors)
+
+
 def user_message(error: BaseException) -> str:
-    """The sentence the window shows for ``error``: CaptureError's own text, else its type and text."""
-    if isinstance(error, CaptureError):
+    """The sentence the window shows for ``error``: a CaptureError's, FitError's or
+    AvatarError's own text, else its type and text."""
+    if isinstance(error, _user_errors()):
         return str(error)
     return f"Unexpected {type(error).__name__}: {error}. Details are in the log."
 
@@ -126,11 +140,11 @@ class Task(QObject):
     def _run(self) -> None:
         try:
             result = self.work()
-        except CaptureError as error:  # the user's problem, said in a sentence: no traceback
-            log.warning("%s: %s", type(self).__name__, error)
-            self.errored.emit(user_message(error))
-        except Exception as error:  # every other failure becomes a message too, never a dead window
-            log.exception("%s failed", type(self).__name__)
+        except Exception as error:  # every failure becomes a message, never a dead window
+            if isinstance(error, _user_errors()):  # the user's problem, said in a sentence: no traceback
+                log.warning("%s: %s", type(self).__name__, error)
+            else:
+                log.exception("%s failed", type(self).__name__)
             self.errored.emit(user_message(error))
         else:
             self.done.emit(result)
@@ -359,8 +373,7 @@ class ReplayTask(Task):
 class CallTask(Task):
     """Run one plain function in the background; ``done`` carries its return value.
 
-    For jobs without frames (the benchmark's heavy load; later the fit and export, which
-    will report progress through their own callbacks)."""
+    For jobs without frames or progress (the benchmark's heavy load)."""
 
     def __init__(self, function: Callable[[Callable[[], bool]], object]) -> None:
         super().__init__()
@@ -368,3 +381,93 @@ class CallTask(Task):
 
     def work(self) -> object:
         return self._function(lambda: self.cancelled)
+
+
+FIT_UPDATES_PER_S = 20
+"""At most this many progress signals a second reach the GUI (the fit reports every iteration)."""
+
+
+class ProgressMailbox:
+    """Progress reports from a worker to the GUI: every report is kept, signals are throttled.
+
+    :meth:`put` (worker thread) appends a report and says whether to signal the GUI: not
+    while a signal is still unanswered, otherwise when ``min_interval_s`` has passed since
+    the last one or the report opens a new stage (so a long stage's first report, e.g.
+    meshing, shows at once). :meth:`take_all` (GUI thread) returns every report since the
+    last take; the GUI takes once more when the worker stops, so nothing is lost.
+    """
+
+    def __init__(self, min_interval_s: float = 1.0 / FIT_UPDATES_PER_S) -> None:
+        self._lock = threading.Lock()
+        self._items: list[Any] = []
+        self._signalled = False
+        self._last_signal_s = -float("inf")
+        self._last_stage: str | None = None
+        self._min_interval_s = min_interval_s
+
+    def put(self, report: Any, stage: str, now_s: float | None = None) -> bool:
+        """Keep ``report`` (of ``stage``); True when the caller should emit its signal now."""
+        now_s = time.perf_counter() if now_s is None else now_s
+        with self._lock:
+            self._items.append(report)
+            new_stage, self._last_stage = stage != self._last_stage, stage
+            if self._signalled or not (new_stage or now_s - self._last_signal_s >= self._min_interval_s):
+                return False
+            self._signalled, self._last_signal_s = True, now_s
+            return True
+
+    def take_all(self) -> list[Any]:
+        with self._lock:
+            items, self._items, self._signalled = self._items, [], False
+        return items
+
+
+@dataclass
+class FitResult:
+    """A finished fit: the avatar folder and its canonical mesh (``trimesh.Trimesh``, metres,
+    canonical frame: y up, facing +z)."""
+
+    folder: Path
+    mesh: Any
+
+
+class FitTask(Task):
+    """Fit an avatar to a recording with :func:`core.pipeline.fit_recording` (as ``pina-studio fit``).
+
+    Progress (:class:`core.fit.FitProgress`, every iteration) waits in :attr:`mailbox`;
+    ``progressed`` says there is news, at most :data:`FIT_UPDATES_PER_S` times a second.
+    ``configured(FitConfig)`` comes first, with the preset's or given config.
+    :meth:`cancel` stops the fit at its next iteration (after a checkpoint, so a new
+    FitTask on the same folder with ``resume`` continues it). ``done`` carries a :class:`FitResult`, or None
+    when cancelled. Torch uses all cores but one (``FitConfig.threads``), leaving the GUI one.
+    """
+
+    configured = Signal(object)
+    progressed = Signal()
+
+    def __init__(self, recording: Path, out_dir: Path, *, preset: str, config: Any = None, device: str = "cpu",
+                 resume: bool = True, mesh_resolution: int = 256) -> None:
+        super().__init__()
+        self.recording, self.out_dir = Path(recording), Path(out_dir)
+        self._preset, self._config, self._device, self._resume = preset, config, device, resume
+        self._mesh_resolution = mesh_resolution
+        self.mailbox = ProgressMailbox()
+
+    def work(self) -> FitResult | None:
+        import trimesh
+
+        from core import pipeline
+        from core.fit import PRESETS
+
+        config = self._config or PRESETS[self._preset]
+        self.configured.emit(config)  # torch loads here, in the worker: the GUI never waits for it
+        folder = pipeline.fit_recording(self.recording, self.out_dir, preset=self._preset, config=config,
+                                        device=self._device, resume=self._resume, report=self._report,
+                                        should_stop=lambda: self.cancelled, mesh_resolution=self._mesh_resolution)
+        if folder is None:
+            return None
+        return FitResult(Path(folder), trimesh.load(Path(folder) / pipeline.CANONICAL_MESH, force="mesh"))
+
+    def _report(self, progress: Any) -> None:
+        if self.mailbox.put(progress, progress.stage):
+            self.progressed.emit()

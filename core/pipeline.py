@@ -69,7 +69,8 @@ def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "
     body_model = BodyModel.load(device)
     data = fit_data(frameset, track, config, body_model)
     for progress in fit(data, config, body_model, out, device=device, resume=resume, should_stop=stopped):
-        report(progress)
+        if progress.stage != "done":  # the pipeline's own "done" comes after the mesh
+            report(progress)
     if stopped():
         return None
     model = build_model(data, config, body_model).to(device)

@@ -6,7 +6,10 @@ Stages: ``01-live.png`` (synthetic live capture with the person's point cloud),
 ``02-recording.png`` (a recording in progress: countdown over, figures counting),
 ``03-replay.png`` (the new recording replayed, scrubbed to its middle),
 ``04-orbit.png`` (the viewport after a mouse orbit and the wireframe toggle),
-``05-error.png`` (a corrupt ``.mkv`` opened: the error banner). Without ``DISPLAY`` the
+``05-error.png`` (a corrupt ``.mkv`` opened: the error banner), ``06-fitting.png`` (the
+recording being fitted: stage bars and live loss curves; a ``tiny`` fit lengthened to
+100 + 30 iterations), ``07-mesh.png`` (its canonical mesh in the viewport, 64-cell
+grid). Without ``DISPLAY`` the
 script starts its own ``Xvfb`` (Debian package ``xvfb``) and runs Qt on ``xcb``.
 Settings and recordings go to a temporary folder, never the user's.
 """
@@ -119,10 +122,34 @@ def take_screenshots(out: Path) -> int:
     window.open_recording(corrupt)
     wait(window.error_shown)
     save("05-error.png")
+
+    fit_stages(window, wait, save, recording=work / "recordings", avatar=work / "avatar")
     print(f"stages took {time.perf_counter() - started:.1f} s")
     window.close()
     shutil.rmtree(work, ignore_errors=True)
     return 0
+
+
+def fit_stages(window, wait, save, recording: Path, avatar: Path) -> None:
+    """Fit the screenshot session's recording: a shot mid-fit, one of the finished mesh."""
+    import dataclasses
+
+    from core.fit import PRESETS
+
+    take = sorted(recording.glob("*.mkv"))[-1]
+    window.open_recording(take)
+    wait(window.recording_opened)
+    window.settings.mesh_resolution = 64
+    window.wireframe_action.setChecked(False)
+    window.fit_panel.set_presets(["fast", "standard", "best"], "tiny")
+    window.fit_panel.set_folder(avatar)
+    config = dataclasses.replace(PRESETS["tiny"], pretrain_iterations=100, iterations=30, checkpoint_every=10)
+    window.start_fit(config)
+    wait(window.fit_progressed, lambda: window.fit_monitor is not None and window.fit_monitor.stages["fit"].done >= 12,
+         timeout_s=600.0)
+    save("06-fitting.png")
+    wait(window.fit_finished, timeout_s=600.0)
+    save("07-mesh.png")
 
 
 if __name__ == "__main__":
