@@ -12,8 +12,10 @@ Two implementations behind :class:`Deformer` (as in Fast-SNARF):
 
 - :class:`ReferenceDeformer` evaluates the skinning MLP at every Broyden iterate.
 - :class:`FastDeformer` samples the MLP once per :meth:`~Deformer.prepare` on a coarse
-  canonical grid and, per frame, pre-blends the transforms of every voxel; Broyden then only
-  interpolates a 12-channel grid trilinearly. Gradients reach the skinning MLP through the grid.
+  canonical grid (no autograd) and, per frame, pre-blends the transforms of every voxel;
+  Broyden then only interpolates a 12-channel grid trilinearly. Its valid roots are polished
+  by Newton steps on the MLP itself, which also gives the gradients: the found roots and
+  their gradients are the exact field's, at the cost of the MLP at the roots only.
 
 Frames and units: canonical (Da-pose) and posed points in metres, :mod:`core.skeleton`'s frame.
 Shape letters: B frames, N posed points, M canonical points, I initial bones (candidates per
@@ -48,12 +50,13 @@ class DeformerConfig:
 
     kind: Literal["fast", "reference"] = "fast"
     init_bones: tuple[int, ...] = DEFAULT_INIT_BONES  # joints whose B_i⁻¹ x_d start a search (I of them)
-    max_steps: int = 20  # Broyden updates per candidate
+    max_steps: int = 10  # Broyden updates per candidate (the fast deformer's Newton polish follows)
     tolerance: float = 1e-5  # metres: a root's residual |Σ w B x_c − x_d| must be below this to be valid
     divergence: float = 1.0  # metres: candidates whose residual exceeds this are abandoned
     duplicate_distance: float = 2e-3  # metres: a root this close to an earlier valid one is dropped
-    exact_jacobian: bool = True  # implicit gradients with the exact ∂x_d/∂x_c (else Broyden's estimate)
-    grid_resolution: tuple[int, int, int] = (64, 64, 16)  # fast deformer's grid samples along x, y, z
+    exact_jacobian: bool = True  # exact ∂x_d/∂x_c in implicit gradients (else Broyden's; fast + refine: always exact)
+    grid_resolution: tuple[int, int, int] = (32, 32, 8)  # fast deformer's search grid samples along x, y, z
+    refine_steps: int = 2  # fast deformer: Newton steps on the exact skinning field after the grid search
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,11 +76,14 @@ class Correspondences:
 @dataclasses.dataclass(frozen=True)
 class PosedSDF:
     """SDF of posed points: sdf (B, N) metres (min over valid roots; ``invalid_sdf`` where
-    none), xc (B, N, 3) the root attaining the min (first candidate where invalid), valid (B, N)."""
+    none), xc (B, N, 3) the root attaining the min (first candidate where invalid), valid (B, N);
+    gradient (B, N, 3) the canonical ∇f_sdf at ``xc`` (differentiable; zero where invalid)
+    when asked for, else None."""
 
     sdf: Tensor
     xc: Tensor
     valid: Tensor
+    gradient: Tensor | None = None
 
 
 class Deformer(abc.ABC):
@@ -141,26 +147,38 @@ class Deformer(abc.ABC):
             valid = (result.residual_norm < self.config.tolerance).reshape(roots.shape[:-1])
             valid &= self.box.contains(roots)
             valid &= ~_duplicates(roots, valid, self.config.duplicate_distance)
+            roots, valid, exact_inverse = self._refine(roots, valid, xd.detach(), tfs.detach())
         xc = roots
         if torch.is_grad_enabled() and (xd.requires_grad or tfs.requires_grad or self._skinning_requires_grad()):
-            xc = self._implicit_correction(roots, valid, xd, tfs, result.inverse_jacobian)
+            xc = self._implicit_correction(roots, valid, xd, tfs, result.inverse_jacobian, exact_inverse)
         return Correspondences(xc=xc, valid=valid)
 
     def _check_transforms(self, tfs: Tensor) -> None:
         """Raise where ``tfs`` cannot be used with what :meth:`prepare` cached (nothing to check here)."""
         self._require_prepared()
 
+    def _refine(self, roots: Tensor, valid: Tensor, xd: Tensor, tfs: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Polish the search's (B, N, I, 3) roots where the search used an approximate field.
+
+        Returns the roots, their validity and, where it computed them, the exact inverse
+        Jacobians (B·N·I, 3, 3) at the valid roots (None: nothing to polish here).
+        """
+        return roots, valid, None
+
     def _skinning_requires_grad(self) -> bool:
         return self._skinning is not None and any(p.requires_grad for p in self._skinning.parameters())
 
     def _implicit_correction(
-        self, roots: Tensor, valid: Tensor, xd: Tensor, tfs: Tensor, broyden_inverse: Tensor
+        self, roots: Tensor, valid: Tensor, xd: Tensor, tfs: Tensor, broyden_inverse: Tensor,
+        exact_inverse: Tensor | None,
     ) -> Tensor:
         """Roots carrying implicit gradients: ``x_c* = x_c − J⁻¹ (r − sg(r))``, r = f(x_c) − x_d.
 
         ``sg`` is stop-gradient, J = ∂f/∂x_c at the root (detached), so the value stays the
         root while ``∂x_c*/∂θ = −J⁻¹ ∂f/∂θ`` and ``∂x_c*/∂x_d = J⁻¹`` (implicit function
-        theorem). Only valid roots are corrected; the others stay detached.
+        theorem). Only valid roots are corrected; the others stay detached. J⁻¹ is
+        ``exact_inverse`` where :meth:`_refine` already computed it, else the exact one (or
+        Broyden's estimate, per ``config.exact_jacobian``).
         """
         batch_size, num_points, num_init, _ = roots.shape
         flat_roots = roots.reshape(-1, 3)
@@ -169,8 +187,10 @@ class Deformer(abc.ABC):
         points = flat_roots[index]
         posed = _apply(self._blended_transforms(points, batch, tfs), points)
         residual = posed - xd.repeat_interleave(num_init, dim=1).reshape(-1, 3)[index]
-        if self.config.exact_jacobian:
-            inverse = torch.linalg.inv(self._jacobian(points, batch, tfs.detach()))
+        if exact_inverse is not None:
+            inverse = exact_inverse[index]
+        elif self.config.exact_jacobian:
+            inverse = torch.linalg.inv(self._posed_and_jacobian(points, batch, tfs.detach())[1])
         else:
             inverse = broyden_inverse[index]
         step = (inverse @ (residual - residual.detach())[..., None])[..., 0]
@@ -183,16 +203,31 @@ class Deformer(abc.ABC):
         per_frame = torch.einsum("kj,bjc->kbc", weights, tfs[:, :, :3, :].flatten(-2))
         return per_frame[torch.arange(xc.shape[0], device=xc.device), batch].unflatten(-1, (3, 4))
 
-    def _jacobian(self, xc: Tensor, batch: Tensor, tfs: Tensor) -> Tensor:
-        """(k, 3, 3) exact ∂(Σ w(x) B x)/∂x at (k, 3) points, detached (three backward passes)."""
+    def _posed_and_jacobian(self, xc: Tensor, batch: Tensor, tfs: Tensor) -> tuple[Tensor, Tensor]:
+        """(k, 3) posed points ``Σ w(x) B x`` and (k, 3, 3) exact ∂/∂x of it at (k, 3) canonical
+        points, both detached.
+
+        With a :class:`SkinningNetwork` (``weights_and_jacobian``), analytically:
+        ``J = Σ_j w_j R_j + Σ_j (B_j x) ∂w_j/∂xᵀ``; for any other weight field, by autograd
+        (one forward, three backward passes).
+        """
+        analytic = getattr(self._require_prepared(), "weights_and_jacobian", None)
+        if analytic is not None:
+            weights, weight_jacobian = analytic(xc)  # (k, J), (k, J, 3)
+            flat_tfs = tfs[:, :, :3, :].flatten(-2)  # (B, J, 12)
+            rows = torch.arange(xc.shape[0], device=xc.device)
+            blended = torch.einsum("kj,bjx->kbx", weights, flat_tfs)[rows, batch].unflatten(-1, (3, 4))
+            along = torch.einsum("kjc,bjx->kbcx", weight_jacobian, flat_tfs)[rows, batch].unflatten(-1, (3, 4))
+            columns = _apply(along, xc[:, None, :])  # (k, 3, 3): column c = (Σ_j ∂w_j/∂x_c B_j) x
+            return _apply(blended, xc), blended[..., :3] + columns.transpose(1, 2)
         with torch.enable_grad():
             points = xc.detach().requires_grad_(True)
-            posed = _apply(self._search_transforms(points, batch, tfs), points)
+            posed = _apply(self._blended_transforms(points, batch, tfs), points)
             rows = [
                 torch.autograd.grad(posed[:, axis].sum(), points, retain_graph=axis < 2)[0]
                 for axis in range(3)
             ]
-        return torch.stack(rows, dim=1).detach()
+        return posed.detach(), torch.stack(rows, dim=1).detach()
 
     def _require_prepared(self) -> SkinningNetwork:
         if self._skinning is None:
@@ -214,18 +249,22 @@ class ReferenceDeformer(Deformer):
 
 
 class FastDeformer(Deformer):
-    """Fast-SNARF: skinning weights baked on a canonical grid, per-voxel blended transforms.
+    """Fast-SNARF: the search runs on skinning weights baked on a canonical grid.
 
-    :meth:`prepare` evaluates the skinning MLP at the ``grid_resolution`` grid points spanning
-    the canonical box (keeping the graph when grad is enabled, so losses reach the MLP) and
-    blends the frames' transforms per grid point. Inside Broyden a candidate's blended
-    transform is the trilinear interpolation of that (B, 12)-channel grid — identical to
-    blending the interpolated weights, at half the channels and no MLP.
+    :meth:`prepare` evaluates the skinning MLP (without autograd) at the ``grid_resolution``
+    grid points spanning the canonical box and blends the frames' transforms per grid point.
+    Inside Broyden a candidate's blended transform is the trilinear interpolation of that
+    (B, 12)-channel grid — identical to blending the interpolated weights, at half the
+    channels and no MLP. The valid roots of that approximate field are then polished by
+    ``refine_steps`` Newton steps on the exact field (the MLP at the roots only), and
+    everything differentiable (:meth:`skinning_weights`, the implicit correction, skinned
+    normals) uses the MLP directly: gradients are the exact field's, and no graph through
+    the whole grid is built or back-propagated each step.
     """
 
     def __init__(self, config: DeformerConfig, low: Tensor, high: Tensor) -> None:
         super().__init__(config, low, high)
-        self._weight_grid: Tensor | None = None  # (J, Rx, Ry, Rz) weights, graph to the MLP kept
+        self._weight_grid: Tensor | None = None  # (Rx, Ry, Rz, J) baked weights, detached
         self._transform_grid: Tensor | None = None  # (12, B·(Rx+1), Ry, Rz) blended 3×4, detached
         self._prepared_tfs: Tensor | None = None
         self._baked_for: tuple | None = None
@@ -241,27 +280,26 @@ class FastDeformer(Deformer):
     def prepare(self, skinning: SkinningNetwork, tfs: Tensor) -> None:
         """Bake the skinning weights on the grid and blend each frame's transforms per grid point.
 
-        The bake is skipped when the skinning network has not changed since the last one and
-        no gradient is wanted through it (meshing, pose-only steps): see :func:`_parameter_versions`.
-        Frames are stacked along x, each followed by a copy of its last x-slice, so that one
-        trilinear lookup serves every frame without bleeding into the next one.
+        The bake is skipped when the skinning network has not changed since the last one
+        (meshing, pose-only steps): see :func:`_parameter_versions`. Frames are stacked
+        along x, each followed by a copy of its last x-slice, so that one trilinear lookup
+        serves every frame without bleeding into the next one.
         """
         self._skinning = skinning
         key = _parameter_versions(skinning)
-        if key is None or key != self._baked_for:
-            self._weight_grid = skinning(self.grid_points()).permute(3, 0, 1, 2)  # (J, Rx, Ry, Rz)
+        if key != self._baked_for:
+            with torch.no_grad():
+                self._weight_grid = skinning(self.grid_points())
             self._baked_for = key
-        weights = self._weight_grid.permute(1, 2, 3, 0)
         self._prepared_tfs = tfs.detach().clone()
         flat_tfs = self._prepared_tfs[:, :, :3, :].flatten(-2)  # (B, J, 12)
-        blended = torch.einsum("xyzj,bjc->cbxyz", weights.detach(), flat_tfs)
+        blended = torch.einsum("xyzj,bjc->cbxyz", self._weight_grid, flat_tfs)
         blended = torch.cat([blended, blended[:, :, -1:]], dim=2)
         self._transform_grid = blended.flatten(1, 2).contiguous()
 
     def skinning_weights(self, xc: Tensor) -> Tensor:
-        self._require_prepared()
-        weights = _sample_grid(self._weight_grid, self._grid_coordinates(xc.reshape(-1, 3)))
-        return weights.reshape(*xc.shape[:-1], -1)
+        """The skinning MLP at ``xc`` (exact and differentiable; the grid only serves the search)."""
+        return self._require_prepared()(xc)
 
     def _check_transforms(self, tfs: Tensor) -> None:
         self._require_prepared()
@@ -273,6 +311,27 @@ class FastDeformer(Deformer):
         shift = batch.to(xc.dtype) * (self.config.grid_resolution[0] + 1)
         stacked = torch.cat([coordinates[:, :1] + shift[:, None], coordinates[:, 1:]], dim=-1)
         return _sample_grid(self._transform_grid, stacked).unflatten(-1, (3, 4))
+
+    def _refine(self, roots: Tensor, valid: Tensor, xd: Tensor, tfs: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Newton steps on the exact field at the grid's valid roots; still valid if the exact
+        residual ends below the tolerance and the root stays in the box. The exact Jacobian
+        at the final roots comes for free and serves the implicit correction."""
+        batch_size, num_points, num_init, _ = roots.shape
+        index = valid.reshape(-1).nonzero()[:, 0]
+        if self.config.refine_steps == 0 or index.numel() == 0:
+            return roots, valid, None
+        batch = index // (num_points * num_init)
+        points = roots.reshape(-1, 3)[index]
+        target = xd[:, :, None].expand(-1, -1, num_init, -1).reshape(-1, 3)[index]
+        for step in range(self.config.refine_steps + 1):
+            posed, jacobian = self._posed_and_jacobian(points, batch, tfs)
+            if step < self.config.refine_steps:
+                points = points - torch.linalg.solve(jacobian, posed - target)
+        still_valid = ((posed - target).norm(dim=-1) < self.config.tolerance) & self.box.contains(points)
+        refined = roots.reshape(-1, 3).index_put((index,), points).reshape(roots.shape)
+        inverse = torch.zeros(roots.shape[:-1].numel(), 3, 3, dtype=roots.dtype, device=roots.device)
+        inverse[index] = torch.linalg.inv(jacobian)
+        return refined, valid.reshape(-1).index_put((index,), still_valid).reshape(valid.shape), inverse
 
     def _grid_coordinates(self, xc: Tensor) -> Tensor:
         """(k, 3) canonical metres → (k, 3) continuous grid indices, clamped to the grid."""
@@ -290,27 +349,38 @@ def make_deformer(config: DeformerConfig, low: Tensor, high: Tensor) -> Deformer
 
 
 def posed_sdf(
-    sdf_net: SDFNetwork, deformer: Deformer, xd: Tensor, tfs: Tensor, pose_cond: Tensor, invalid_sdf: float = 1.0
+    sdf_net: SDFNetwork, deformer: Deformer, xd: Tensor, tfs: Tensor, pose_cond: Tensor, invalid_sdf: float = 1.0,
+    with_gradient: bool = False,
 ) -> PosedSDF:
     """``SDF(x_d) = min over valid canonical roots of f_sdf(x_c, p)`` for (B, N, 3) posed points.
 
     tfs (B, J, 4, 4) as prepared in ``deformer``; pose_cond (B or 1, P) per frame. Points with
     no valid root get ``invalid_sdf`` metres (a constant, "far outside") and ``valid`` False:
     mask them out of losses. Differentiable through the roots (implicit gradients).
+    ``with_gradient`` also returns ∇f_sdf at the chosen roots from the same SDF evaluation
+    (with its graph, for a normal loss), instead of a second pass over the points.
     """
     correspondences = deformer.find_correspondences(xd, tfs)
     batch_size, num_points, num_init, _ = correspondences.xc.shape
     flat_xc = correspondences.xc.reshape(-1, 3)
     index = correspondences.valid.reshape(-1).nonzero()[:, 0]
     frame_cond = pose_cond.expand(batch_size, -1)[index // (num_points * num_init)]
-    values = sdf_net(flat_xc[index], frame_cond)
+    if with_gradient:
+        values, gradients = sdf_net.gradient(flat_xc[index], frame_cond)
+    else:
+        values = sdf_net(flat_xc[index], frame_cond)
     candidates = torch.full((flat_xc.shape[0],), torch.inf, dtype=values.dtype, device=values.device)
     candidates = candidates.index_put((index,), values).reshape(batch_size, num_points, num_init)
     best, argmin = candidates.min(dim=-1)
     valid = correspondences.valid.any(dim=-1)
     sdf = torch.where(valid, best, torch.full_like(best, invalid_sdf))
-    xc = torch.gather(correspondences.xc, 2, argmin[..., None, None].expand(-1, -1, 1, 3))[:, :, 0]
-    return PosedSDF(sdf=sdf, xc=xc, valid=valid)
+    chosen = argmin[..., None, None].expand(-1, -1, 1, 3)
+    xc = torch.gather(correspondences.xc, 2, chosen)[:, :, 0]
+    gradient = None
+    if with_gradient:
+        gradient = torch.zeros_like(flat_xc, dtype=gradients.dtype).index_put((index,), gradients)
+        gradient = torch.gather(gradient.reshape(correspondences.xc.shape), 2, chosen)[:, :, 0]
+    return PosedSDF(sdf=sdf, xc=xc, valid=valid, gradient=gradient)
 
 
 def _apply(transforms: Tensor, points: Tensor) -> Tensor:
@@ -334,16 +404,10 @@ def _duplicates(roots: Tensor, valid: Tensor, distance: float) -> Tensor:
     return close.any(dim=-1) & valid
 
 
-def _parameter_versions(network: torch.nn.Module) -> tuple | None:
-    """Identity of a network's current weights: each parameter's in-place version counter.
-
-    None (always re-bake) when autograd would need a fresh graph to the parameters, since
-    a graph reused across steps is freed by the first backward.
-    """
-    parameters = list(network.parameters())
-    if torch.is_grad_enabled() and any(p.requires_grad for p in parameters):
-        return None
-    return (id(network),) + tuple((id(p), p._version) for p in parameters)
+def _parameter_versions(network: torch.nn.Module) -> tuple:
+    """Identity of a network's current weights: each parameter's in-place version counter
+    (an optimiser step or a load bumps it)."""
+    return (id(network),) + tuple((id(p), p._version) for p in network.parameters())
 
 
 def _sample_grid(volume: Tensor, coordinates: Tensor) -> Tensor:

@@ -281,15 +281,24 @@ def fit(data: FitData, config: FitConfig, body_model, out_dir: str | Path, *, de
 
 @contextlib.contextmanager
 def _cpu_threads(threads: int | None) -> Iterator[None]:
-    """Run with ``threads`` torch CPU threads (0: all cores but one, so a GUI stays live)."""
+    """Run with ``threads`` torch CPU threads (0: all cores but one, so a GUI stays live) and
+    denormal floats flushed to zero.
+
+    Softplus(β=100) in both networks underflows into denormals far from its kink, and x86
+    arithmetic on denormals is slow: flushing halves the skinning-grid bake (measured with
+    ``bench/fit_step_bench.py --flush-denormal``). The flag is reset to torch's default
+    (off) afterwards.
+    """
     if threads is None:
         yield
         return
     before = torch.get_num_threads()
     torch.set_num_threads(threads or max(1, (os.cpu_count() or 2) - 1))
+    torch.set_flush_denormal(True)
     try:
         yield
     finally:
+        torch.set_flush_denormal(False)
         torch.set_num_threads(before)
 
 

@@ -86,6 +86,17 @@ class PositionalEncoding(nn.Module):
         """Width of the encoding of an ``input_dim``-wide input."""
         return input_dim * (int(self.include_input) + 2 * self.num_freqs)
 
+    def jacobian(self, x: Tensor) -> Tensor:
+        """(k, D) → (k, output_dim(D), D): ∂ encoding / ∂x, rows in :meth:`forward`'s order."""
+        identity = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
+        parts = [identity.expand(x.shape[0], -1, -1)] if self.include_input else []
+        if self.num_freqs:
+            frequencies = self.frequencies.to(x.dtype)[:, None]
+            scaled = (x[..., None, :] * frequencies).flatten(-2)  # (k, F·D)
+            along = (frequencies[..., None] * identity).flatten(0, 1)  # (F·D, D): f δ_ic
+            parts += [torch.cos(scaled)[..., None] * along, -torch.sin(scaled)[..., None] * along]
+        return torch.cat(parts, dim=-2)
+
     def forward(self, x: Tensor) -> Tensor:
         """(..., D) → (..., output_dim(D)); the raw input (if kept) comes first."""
         parts = [x] if self.include_input else []
@@ -288,3 +299,26 @@ class SkinningNetwork(nn.Module):
     def forward(self, x_c: Tensor) -> Tensor:
         """(..., 3) canonical metres → (..., J) skinning weights (softmax, sum to 1)."""
         return torch.softmax(self.logits(x_c) * self.config.soft_blend, dim=-1)
+
+    def weights_and_jacobian(self, x_c: Tensor) -> tuple[Tensor, Tensor]:
+        """(k, 3) canonical metres → weights (k, J) and ∂w/∂x_c (k, J, 3) per metre, detached.
+
+        Forward-mode: the three input directions are carried through the MLP alongside the
+        values (Linear: W·t; Softplus(β): σ(βz)·t), which costs about one extra forward
+        pass per direction instead of three backward passes through a recorded graph. For
+        the deformer's Newton steps and implicit-gradient Jacobians.
+        """
+        with torch.no_grad():
+            unit = (x_c - self.centre) / self.scale
+            hidden = self.encoding(unit)  # (k, D)
+            tangent = self.encoding.jacobian(unit).permute(2, 0, 1) / self.scale  # (3, k, D): one GEMM per layer
+            for module in self.mlp:
+                if isinstance(module, nn.Linear):
+                    hidden, tangent = module(hidden), torch.nn.functional.linear(tangent, module.weight)
+                else:
+                    tangent = tangent * torch.sigmoid(module.beta * hidden)
+                    hidden = module(hidden)
+            weights = torch.softmax(hidden * self.config.soft_blend, dim=-1)
+            mean_tangent = (weights * tangent).sum(-1, keepdim=True)
+            jacobian = self.config.soft_blend * weights * (tangent - mean_tangent)  # (3, k, J)
+            return weights, jacobian.permute(1, 2, 0)

@@ -145,11 +145,11 @@ class PinaModel(nn.Module):
         tfs = self.transforms(pose, trans)
         self.deformer.prepare(self.skinning, tfs)
         condition = pose_condition(pose).detach()
-        on = posed_sdf(self.sdf, self.deformer, batch["points"], tfs, condition)
+        on = posed_sdf(self.sdf, self.deformer, batch["points"], tfs, condition, with_gradient=True)
         off = posed_sdf(self.sdf, self.deformer, batch["off_points"], tfs, condition)
         losses = {
             "sdf": _masked_mean(on.sdf.abs(), on.valid),
-            "normal": self._normal_loss(on, batch["normals"], tfs, condition),
+            "normal": self._normal_loss(on, batch["normals"], tfs),
             "off": _masked_mean((off.sdf - batch["off_sdf"]).abs(), off.valid),
         }
         eik_points = torch.cat([batch["eik_points"], on.xc[on.valid].detach()[: len(batch["eik_points"])]])
@@ -162,15 +162,10 @@ class PinaModel(nn.Module):
         losses["smooth"] = self.smoothness()
         return losses
 
-    def _normal_loss(self, on, observed: torch.Tensor, tfs: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
-        """‖n_obs − n_d‖ with n_d the canonical SDF gradient skinned into the posed frame."""
-        batch, count = on.xc.shape[:2]
-        xc = on.xc.reshape(-1, 3)
-        if not xc.requires_grad:
-            xc = xc.requires_grad_(True)
-        cond = condition[:, None].expand(-1, count, -1).reshape(batch * count, -1)
-        _, gradient = self.sdf.gradient(xc, cond)
-        nd = self.deformer.skin_normals(on.xc, gradient.reshape(batch, count, 3), tfs)
+    def _normal_loss(self, on, observed: torch.Tensor, tfs: torch.Tensor) -> torch.Tensor:
+        """‖n_obs − n_d‖ with n_d the canonical SDF gradient at the roots (``on.gradient``,
+        from :func:`posed_sdf` ``with_gradient``) skinned into the posed frame."""
+        nd = self.deformer.skin_normals(on.xc, on.gradient, tfs)
         return _masked_mean((nd - observed).norm(dim=-1), on.valid)
 
     def smoothness(self) -> torch.Tensor:

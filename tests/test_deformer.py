@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from core.body import BodyModel
-from core.deformer import DeformerConfig, FastDeformer, make_deformer, posed_sdf
+from core.deformer import DeformerConfig, FastDeformer, _sample_grid, make_deformer, posed_sdf
 from core.networks import CanonicalBox, SDFConfig, SDFNetwork, SkinningConfig, SkinningNetwork
 from core.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS
 
@@ -86,8 +86,10 @@ def test_found_roots_skin_back_to_the_posed_points(kind: str, scene: dict) -> No
 def test_fast_and_reference_deformers_agree(scene: dict) -> None:
     reference, fast = prepared("reference", scene), prepared("fast", scene)
     xc = scene["xc"]
-    grid_error = (fast.skinning_weights(xc) - reference.skinning_weights(xc)).abs().sum(-1)
-    assert grid_error.mean() < 0.05
+    flat = xc.reshape(-1, 3)
+    baked = _sample_grid(fast._weight_grid.permute(3, 0, 1, 2), fast._grid_coordinates(flat))
+    grid_error = (baked - reference.skinning_weights(flat)).abs().sum(-1)
+    assert grid_error.mean() < 0.1  # the search grid is coarse (32 × 32 × 8) ...
     xd = reference.forward_skin(xc, scene["tfs"])
     roots = {}
     for name, deformer in (("reference", reference), ("fast", fast)):
@@ -95,8 +97,8 @@ def test_fast_and_reference_deformers_agree(scene: dict) -> None:
         to_truth = torch.where(found.valid, (found.xc - xc[:, :, None]).norm(dim=-1), torch.inf)
         roots[name] = torch.gather(found.xc, 2, to_truth.argmin(-1)[..., None, None].expand(-1, -1, 1, 3))[:, :, 0]
     gap = (roots["fast"] - roots["reference"]).norm(dim=-1)
-    assert gap.median() < 1e-3
-    assert (gap < 5e-3).float().mean() > 0.9
+    assert gap.median() < 1e-4  # ... but the Newton polish on the MLP lands on the exact roots
+    assert (gap < 1e-3).float().mean() > 0.97
 
 
 def test_fast_deformer_rejects_stale_transforms(scene: dict) -> None:
@@ -130,6 +132,19 @@ def test_touching_limbs_give_several_roots_and_sdf_is_their_min(kind: str, body:
     spread = torch.where(found.valid[..., None, :] & found.valid[..., :, None], spread, 0.0)
     assert spread.amax((-1, -2))[several].max() > 0.05
     assert torch.allclose(sdf_net(result.xc, torch.zeros(1, 69))[several], result.sdf[several], atol=1e-6)
+
+
+def test_posed_sdf_gradient_is_the_canonical_gradient_at_the_chosen_root(scene: dict) -> None:
+    deformer = prepared("fast", scene)
+    xd = deformer.forward_skin(scene["xc"], scene["tfs"])
+    xd = torch.cat([xd, torch.full((2, 3, 3), 5.0)], dim=1)  # three points without a root
+    sdf_net = SDFNetwork(SDFConfig(width=32, depth=3, skip_layer=None), *scene["box"])
+    sdf_net.layers[0].weight.data.normal_(0.0, 1.0)  # not a sphere: the gradient depends on the root
+    result = posed_sdf(sdf_net, deformer, xd, scene["tfs"], torch.zeros(2, 69), with_gradient=True)
+    expected = sdf_net.gradient(result.xc, torch.zeros(2, 1, 69)).gradient
+    assert torch.allclose(result.gradient[result.valid], expected[result.valid], atol=1e-5)
+    assert not result.valid[:, -3:].any() and (result.gradient[~result.valid] == 0).all()
+    assert posed_sdf(sdf_net, deformer, xd, scene["tfs"], torch.zeros(2, 69)).gradient is None
 
 
 def test_points_without_a_root_are_flagged_not_nan(scene: dict) -> None:

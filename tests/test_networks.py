@@ -15,6 +15,7 @@ from core.networks import (
     SkinningNetwork,
     pose_condition,
 )
+from core.skeleton import NUM_JOINTS
 
 
 @pytest.fixture()
@@ -120,3 +121,15 @@ def test_canonical_box_from_points_and_containment() -> None:
     assert torch.allclose(box.low, torch.tensor([-1.1, -0.1, -0.1]))
     assert torch.allclose(box.scale, torch.tensor(1.1))
     assert box.contains(torch.tensor([[0.0, 1.0, 0.2], [0.0, 2.2, 0.2]])).tolist() == [True, False]
+
+
+@pytest.mark.parametrize("num_freqs", (0, 2))
+def test_skinning_weights_and_jacobian_match_autograd(num_freqs: int) -> None:
+    low, high = torch.tensor([-0.5, -1.0, -0.3]), torch.tensor([0.5, 0.9, 0.3])
+    network = SkinningNetwork(SkinningConfig(width=16, depth=2, num_freqs=num_freqs), low, high)
+    points = low + (high - low) * torch.rand(7, 3, generator=torch.Generator().manual_seed(0))
+    weights, jacobian = network.weights_and_jacobian(points)
+    assert torch.allclose(weights, network(points), atol=1e-6)
+    expected = torch.autograd.functional.jacobian(lambda x: network(x).sum(0), points).permute(1, 0, 2)
+    assert jacobian.shape == (7, NUM_JOINTS, 3)
+    assert torch.allclose(jacobian, expected, atol=1e-4 * expected.abs().max())
