@@ -1,6 +1,6 @@
 """Pose initialisation on a synthetic capture: joint error against the ground truth and time per frame.
 
-    .venv/bin/python bench/pose_bench.py [--frames 300] [--subject skirt] [--motion routine] [--device cpu]
+    .venv/bin/python bench/pose_bench.py [--frames 300] [--subject skirt] [--motion routine] [--device cpu] [--threads 1]
 
 The capture: a clothed subject (:data:`capture.subjects.SUBJECTS`) playing the capture
 routine (A-pose, a slow 360° turn while moving arms and legs), rendered with Kinect-like
@@ -60,7 +60,9 @@ def main() -> None:
     parser.add_argument("--motion", default="routine")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--verbose", action="store_true", help="print every frame's mean joint error")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: comparable on a shared machine)")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
 
     start = time.perf_counter()
     frames, calibration, true_joints, true_phenotype = render(args.subject, args.motion, args.frames)

@@ -16,19 +16,22 @@ Two optimisers share the terms below:
   A-pose facing the camera and is fitted by :class:`GaussNewtonTracker` plus a short Adam
   fit of the phenotype (:meth:`PoseFitter.fit`, shape linearised by finite differences);
 * every later frame is fitted by :class:`GaussNewtonTracker`: Gauss–Newton with closed-form
-  skinning Jacobians, from a constant-velocity prediction, in a handful of iterations.
+  skinning Jacobians, from a constant-velocity prediction, in a handful of iterations; a frame
+  whose residual jumps above the recent frames' is refitted from the previous frame turned by
+  a few headings (:meth:`PoseFitter.track`).
 
 Terms (Gauss–Newton; the Adam energy :meth:`PoseFitter.energy` has the first three in an
 older, symmetric form):
 
 * observed → body: each observed point to the tangent plane of its nearest body point,
-  Geman–McClure robust, with a smaller scale for observed points outside the body (clothing,
-  which a plain body cannot explain) than inside it;
+  Geman–McClure robust and clothing-aware: the same curvature on both sides, but where the
+  observed surface lies outside the body (clothing, which a plain body cannot explain) the
+  cost saturates at a smaller scale, so a garment neither inflates the body nor pulls it out;
 * body → observed, projective: a body point facing the camera to the observed point at its
-  own pixel, where their depths and normals agree — occluded body points (behind clothing or
-  another limb) ask for nothing;
-* free space: body points in front of the observed surface, or projecting onto background
-  beside the person's silhouette, are pushed back;
+  own pixel, where their depths and normals agree (clothing-aware likewise) — occluded body
+  points (behind clothing or another limb) ask for nothing;
+* free space: body points in front of the observed surface, or projecting beside the
+  person's silhouette onto pixels where the camera saw the scene behind them, are pushed back;
 * pose prior: weighted L2 towards zero for joints the depth barely sees (spine, neck,
   collars, wrists, hands, feet) and a hinge beyond per-joint angle bounds;
 * temporal smoothness to the previous frame, per joint stiffer where the camera does not see
@@ -91,7 +94,8 @@ class PoseFitOptions:
         correspondence_every: steps between nearest-neighbour refreshes.
         batch_frames: frames fitted together (sharing the smoothness term).
         robust_scale_m: Geman–McClure scale σ (metres) of the data terms.
-        outside_scale_m: the scale for observed points outside the body (clothing), metres.
+        outside_scale_m: the scale at which the cost of observed points outside the body
+            (clothing) saturates, metres (``robust_scale_m`` inside it).
         outside_weight: the weight of those points relative to the points inside the body.
         match_scale_m: Geman–McClure scale of the distance between an observed point and its
             nearest body point (metres): far pairs (tangent planes of another part) count little.
@@ -109,6 +113,11 @@ class PoseFitOptions:
         silhouette_margin_px: the silhouette is dilated by this much before testing body points.
         bad_start_residual_mm: a first frame whose residual exceeds this is refitted from
             several root orientations and arm poses.
+        recovery_ratio: a tracked frame whose residual exceeds this many times the median of
+            the recent frames' (and that median plus ``recovery_margin_mm``) is refitted from
+            the previous frame turned by each of ``recovery_headings``; the best fit is kept.
+        recovery_margin_mm: see ``recovery_ratio`` (mm).
+        recovery_headings: turns (radians) about the body's up axis of the recovery starts.
         seed: seed of the point subsampling.
     """
 
@@ -141,6 +150,9 @@ class PoseFitOptions:
     min_points: int = 300
     silhouette_margin_px: int = 4
     bad_start_residual_mm: float = 40.0
+    recovery_ratio: float = 1.4
+    recovery_margin_mm: float = 3.0
+    recovery_headings: tuple[float, ...] = (0.0, -0.35, 0.35, -0.7, 0.7)
     seed: int = 0
 
 
@@ -161,6 +173,10 @@ class Observation:
             the projective terms of :class:`GaussNewtonTracker`.
         pixel_index: (H, W) int32 numpy, the ``cloud_points`` row seen at each depth pixel
             (−1 where none); same size as ``silhouette``.
+        scene_depth: (H, W) float32 numpy, the whole depth image (metres, 0 = no return), or
+            None: beside the silhouette a body point is in free space only where the camera
+            saw the scene behind it (or nothing), not where something else stands at or in front
+            of its depth (e.g. a forearm the person segmentation cut off as a separate object).
     """
 
     points: torch.Tensor
@@ -173,15 +189,18 @@ class Observation:
     cloud_points: np.ndarray | None = None
     cloud_normals: np.ndarray | None = None
     pixel_index: np.ndarray | None = None
+    scene_depth: np.ndarray | None = None
 
 
 def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.device | str = "cpu",
                      image_size: tuple[int, int] | None = None, keypoints: np.ndarray | None = None,
-                     rng: np.random.Generator | None = None) -> Observation | None:
+                     rng: np.random.Generator | None = None, depth_mm: np.ndarray | None = None) -> Observation | None:
     """The fit's view of a person cloud, or None when it has fewer than ``options.min_points``.
 
     ``image_size`` ``(width, height)`` of the depth image bounds the silhouette (body points
     beyond it are outside the view); without it the cloud's pixel extent plus a margin is used.
+    ``depth_mm`` (H, W) uint16, the frame's whole depth image (millimetres), refines the
+    silhouette test (see :attr:`Observation.scene_depth`); its size must be ``image_size``.
     """
     finite = np.isfinite(cloud.points).all(1)
     if cloud.normals is not None:
@@ -204,6 +223,7 @@ def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.d
         keypoints=None if keypoints is None else as_tensor(keypoints),
         cloud_points=np.asarray(cloud.points, np.float32), cloud_normals=np.asarray(cloud.normals, np.float32),
         pixel_index=pixel_index,
+        scene_depth=None if depth_mm is None else np.asarray(depth_mm, np.float32) / 1000.0,
     )
 
 
@@ -258,6 +278,7 @@ class _Pairs:
     body_visible: torch.Tensor    # (B, M) float 0/1: body point faces the camera, in the silhouette
 
 
+_RECENT_FRAMES = 30  # tracked frames whose median residual a new frame's is compared with
 _SHAPE_STEP = 0.02  # phenotype step of the shape model's finite differences
 _SHAPE_RELINEARISE_EVERY = 50  # shape-fit steps between linearisations
 
@@ -296,6 +317,7 @@ class PoseFitter:
         self.prior_weights, self.angle_bounds = _prior_tables(body.device, body.dtype)
         self.set_phenotype(body.default_phenotype())
         self._tracker: GaussNewtonTracker | None = None
+        self._recent_residuals: list[float] = []  # residuals (mm) of the last tracked frames
 
     # ------------------------------------------------------------------ shape
     def set_phenotype(self, phenotype: torch.Tensor) -> None:
@@ -375,21 +397,30 @@ class PoseFitter:
         observed_normals = torch.stack([o.normals for o in observations])
         nearest_body = _gather(posed.points, pairs.body_of_point)
         nearest_body_normal = _gather(posed.normals, pairs.body_of_point)
-        to_body = self._robust(observed - nearest_body, nearest_body_normal).mean(1)
+        to_body = self._robust(observed - nearest_body, nearest_body_normal, outside_sign=1.0).mean(1)
         nearest_point = _gather(observed, pairs.point_of_body)
         nearest_point_normal = _gather(observed_normals, pairs.point_of_body)
-        to_points = self._robust(posed.points - nearest_point, nearest_point_normal)
+        to_points = self._robust(posed.points - nearest_point, nearest_point_normal, outside_sign=-1.0)
         to_points = (to_points * pairs.body_visible).sum(1) / pairs.body_visible.sum(1).clamp_min(1.0)
         total = to_body.sum() + options.body_to_points_weight * to_points.sum()
         total = total + options.prior_weight * self._prior(local_pose)
         total = total + options.smooth_weight * self._smoothness(local_pose, root, trans, previous)
         return total + options.keypoint_weight * self._keypoint_term(posed.joints, observations)
 
-    def _robust(self, offset: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-        """Geman–McClure of a point-to-plane distance with a little tangential offset: (..., ) ∈ [0, 1)."""
+    def _robust(self, offset: torch.Tensor, normal: torch.Tensor, outside_sign: float) -> torch.Tensor:
+        """Geman–McClure of a point-to-plane distance with a little tangential offset: (..., ) ∈ [0, 1).
+
+        Clothing-aware like :meth:`GaussNewtonTracker._clothing_weight`: where ``outside_sign`` ×
+        the distance along the normal is positive (the observed surface outside the body) the
+        cost has the same curvature at zero but saturates at ``outside_scale_m``, so that a
+        garment does not inflate the body or pull it towards the camera."""
+        options = self.options
         along = (offset * normal).sum(-1)
-        squared = along**2 + self.options.tangential_weight * ((offset**2).sum(-1) - along**2)
-        return squared / (squared + self.options.robust_scale_m**2)
+        squared = along**2 + options.tangential_weight * ((offset**2).sum(-1) - along**2)
+        inside = squared / (squared + options.robust_scale_m**2)
+        ratio = (options.outside_scale_m / options.robust_scale_m) ** 2
+        outside = ratio * squared / (squared + options.outside_scale_m**2)
+        return torch.where(outside_sign * along > 0.0, outside, inside)
 
     def _prior(self, local_pose: torch.Tensor) -> torch.Tensor:
         """Weighted L2 towards zero plus a stiff hinge beyond each joint's angle bound."""
@@ -482,6 +513,7 @@ class PoseFitter:
         skirt); then the phenotype jointly with the pose (Adam); then the pose again. A residual
         above ``bad_start_residual_mm`` retries from four headings × three arm poses (Adam)."""
         options = self.options
+        self._recent_residuals = []
         self.set_phenotype(self.stature_phenotype(observation.height_m + HIDDEN_SOLE_M))
         root, local_pose, trans = initial_guesses(observation, headings=(0.0,), arm_drops=(A_POSE_ARM_DROP,))
         result = self._gauss_newton_first(observation, FitResult(
@@ -540,12 +572,38 @@ class PoseFitter:
         poses, translations, residuals = [], [], []
         for observation in observations:
             state, residual_mm = self._tracker.fit_frame(observation, history[-1], history[-2] if len(history) > 1 else None)
+            if self._residual_jumped(residual_mm):
+                state, residual_mm = self._recover(observation, history[-1], state, residual_mm)
+            self._recent_residuals = (self._recent_residuals + [residual_mm])[-_RECENT_FRAMES:]
             history = [history[-1], state]
             poses.append(state.pose())
             translations.append(state.trans)
             residuals.append(residual_mm)
         as_tensor = lambda values: torch.as_tensor(np.stack(values), dtype=self.body.dtype, device=self.device)  # noqa: E731
         return FitResult(as_tensor(poses), as_tensor(translations), as_tensor(residuals))
+
+    def _residual_jumped(self, residual_mm: float) -> bool:
+        """Whether a tracked frame's residual (mm) lies far above the recent frames' median."""
+        if len(self._recent_residuals) < 3:
+            return False
+        median = float(np.median(self._recent_residuals))
+        options = self.options
+        return residual_mm > max(options.recovery_ratio * median, median + options.recovery_margin_mm)
+
+    def _recover(self, observation: Observation, previous: FrameState, tracked: FrameState,
+                 residual_mm: float) -> tuple[FrameState, float]:
+        """The best of the tracked fit and fits restarted from the previous frame without its
+        velocity, turned about the body's up axis by each of ``recovery_headings`` (a turn the
+        constant-velocity prediction missed, e.g. when the person is seen in profile)."""
+        best = (tracked, residual_mm)
+        up = previous.root @ np.array([0.0, 1.0, 0.0])
+        for heading in self.options.recovery_headings:
+            start = dataclasses.replace(previous, root=Rotation.from_rotvec(heading * up).as_matrix() @ previous.root)
+            candidate = self._tracker.fit_frame(observation, previous, None, start=start,
+                                                iterations=2 * self.options.gauss_newton_iterations)
+            if candidate[1] < best[1]:
+                best = candidate
+        return best
 
 
 @dataclasses.dataclass
@@ -611,13 +669,13 @@ class GaussNewtonTracker:
     The phenotype is the fitter's (fixed after the first frame). Terms, each robust
     (Geman–McClure weights recomputed every iteration):
 
-    * observed → body, point-to-plane at the nearest body point; asymmetric: observed points
-      outside the body (clothing) count with a smaller scale than points inside it;
+    * observed → body, point-to-plane at the nearest body point; asymmetric: the cost of
+      observed points outside the body (clothing) saturates sooner than inside it;
     * body → observed, projective: a body point facing the camera meets the observed point at
       its own pixel when their depths and normals agree (occluded body points — behind
       clothing or another limb — meet nothing);
     * free space: body points in front of the observed surface at their pixel, or projecting
-      onto the background beside the person (silhouette), are pushed back;
+      beside the person (silhouette) where the scene seen there lies behind them, are pushed back;
     * joint-angle prior and bounds, smoothness to the previous frame per joint, stiffer for
       joints the camera barely sees now (hidden limbs hold their pose instead of drifting).
     """
@@ -692,11 +750,10 @@ class GaussNewtonTracker:
         observed = observation.points.detach().cpu().double().numpy()
         nearest = cKDTree(posed.points).query(observed)[1]
         along = np.einsum("nc,nc->n", posed.normals[nearest], observed - posed.points[nearest])
-        scale = np.where(along > 0.0, options.outside_scale_m, options.robust_scale_m)
         rows = np.einsum("nc,ncp->np", posed.normals[nearest], posed.jacobian[nearest])
         distance = np.linalg.norm(observed - posed.points[nearest], axis=1)
         share = np.where(along > 0.0, options.outside_weight, 1.0) * _gm_weight(distance, options.match_scale_m)
-        normal.add(rows, -along, share * _gm_weight(along, scale) / (len(observed) * scale**2))
+        normal.add(rows, -along, share * self._clothing_weight(along) / len(observed))
 
         pixels, in_image = view.project(posed.points)
         index = np.full(len(posed.points), -1)
@@ -711,8 +768,8 @@ class GaussNewtonTracker:
         if matched.any():
             offset = np.einsum("mc,mc->m", target_normal[matched], posed.points[matched] - target[matched])
             rows = np.einsum("mc,mcp->mp", target_normal[matched], posed.jacobian[matched])
-            weight = options.body_to_points_weight / max(int(facing.sum()), 1) / options.robust_scale_m**2
-            normal.add(rows, offset, weight * _gm_weight(offset, options.robust_scale_m))
+            weight = options.body_to_points_weight / max(int(facing.sum()), 1)
+            normal.add(rows, offset, weight * self._clothing_weight(-offset))
 
         in_front = has_depth & (gap < -options.free_space_margin_m)
         if in_front.any():
@@ -721,6 +778,7 @@ class GaussNewtonTracker:
             normal.add(posed.jacobian[in_front, 2], violation, weight * _gm_weight(violation, options.robust_scale_m))
 
         outside = in_image & ~view.silhouette[pixels[:, 1].clip(0, view.height - 1), pixels[:, 0].clip(0, view.width - 1)]
+        outside &= view.sees_behind(pixels, posed.points[:, 2] + options.free_space_margin_m)
         if outside.any():
             nearest_pixel = view.nearest_silhouette_pixel(pixels[outside])
             depth = posed.points[outside, 2]
@@ -731,6 +789,17 @@ class GaussNewtonTracker:
                 normal.add(posed.jacobian[outside, axis], offset[:, axis],
                            weight * _gm_weight(offset[:, axis], options.robust_scale_m))
         return facing & in_image & ~(has_depth & (gap > options.occlusion_gap_m))
+
+    def _clothing_weight(self, outside: np.ndarray) -> np.ndarray:
+        """IRLS weights (1/m²) of signed point-to-body distances, ``outside`` > 0 where the observed
+        surface lies outside the body (clothing can explain it): both sides have the same
+        curvature at zero (1/``robust_scale_m``²), but outside the cost saturates at the smaller
+        ``outside_scale_m``, so that a garment's surface a few centimetres out barely pulls the
+        body while points inside the body (the body would stick out of what the camera saw) keep
+        pulling up to ``robust_scale_m``."""
+        options = self.options
+        scale = np.where(outside > 0.0, options.outside_scale_m, options.robust_scale_m)
+        return _gm_weight(outside, scale) / options.robust_scale_m**2
 
     def _hidden_stiffness(self, seen: np.ndarray) -> np.ndarray:
         """(23,) smoothness multipliers of joints 1..23: 1 for joints whose body part (their
@@ -803,6 +872,7 @@ class _ProjectiveView:
         self.normals = observation.cloud_normals.astype(np.float64)
         self.silhouette = observation.silhouette.detach().cpu().numpy()
         self.height, self.width = self.silhouette.shape
+        self.scene_depth = observation.scene_depth
         self._nearest: np.ndarray | None = None
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -812,6 +882,14 @@ class _ProjectiveView:
         inside = ((pixels[:, 0] >= 0) & (pixels[:, 0] < self.width) & (pixels[:, 1] >= 0)
                   & (pixels[:, 1] < self.height) & (points[:, 2] > 0))
         return pixels, inside
+
+    def sees_behind(self, pixels: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """(M,) bool: at each of (M, 2) pixels (clipped into the image) the camera saw nothing or
+        a surface farther than ``depth`` (M,) metres; all True without a scene depth image."""
+        if self.scene_depth is None:
+            return np.ones(len(pixels), bool)
+        seen = self.scene_depth[pixels[:, 1].clip(0, self.height - 1), pixels[:, 0].clip(0, self.width - 1)]
+        return (seen <= 0.0) | (seen > depth)
 
     def nearest_silhouette_pixel(self, pixels: np.ndarray) -> np.ndarray:
         """(K, 2) float ``(u, v)`` of the silhouette pixel nearest each of (K, 2) pixels in the image."""

@@ -229,13 +229,13 @@ def _observe(item: PointCloud | tuple[RGBDFrame, Calibration], position: int, op
              rng: np.random.Generator) -> tuple[Observation | None, tuple[int, int] | None, int]:
     """The observation of one stream item, its depth image size and its frame index."""
     if isinstance(item, PointCloud):
-        cloud, index, size, points_3d = item, position, image_size, None
+        cloud, index, size, points_3d, depth_mm = item, position, image_size, None, None
     else:
         frame, calibration = item
         cloud = person_cloud(frame, calibration)
-        index, size = frame.index, (calibration.depth.width, calibration.depth.height)
+        index, size, depth_mm = frame.index, (calibration.depth.width, calibration.depth.height), frame.depth
         points_3d = keypoints(frame, calibration, cloud) if keypoints is not None else None
-    return make_observation(cloud, options, device, size, points_3d, rng), size, index
+    return make_observation(cloud, options, device, size, points_3d, rng, depth_mm), size, index
 
 
 class _Tracker:

@@ -144,3 +144,42 @@ def test_bad_recording_inputs_give_clear_errors(tmp_path):
     broken.write_bytes(b"not an npz")
     with pytest.raises(PoseInitError, match="not a readable poses file"):
         PoseTrack.load(broken)
+
+
+def test_clothing_aware_weights_let_a_garment_pull_less_than_the_body_surface(body):
+    """A point 3 cm outside the body (a garment) pulls far less than one 3 cm inside it (the
+    body would stick out of what the camera saw); at the surface both sides agree."""
+    tracker = GaussNewtonTracker(PoseFitter(body))
+    weights = tracker._clothing_weight(np.array([-0.03, -1e-6, 1e-6, 0.03]))
+    np.testing.assert_allclose(weights[1], weights[2], rtol=1e-6)
+    force = weights * np.array([0.03, 0.0, 0.0, 0.03])
+    assert force[3] < 0.2 * force[0]
+
+
+def test_silhouette_term_ignores_pixels_where_something_stands_in_front(body, clip):
+    """A body point projecting beside the person's silhouette is in free space only where the
+    camera saw the scene behind it, not where the depth image shows a surface in front of it
+    (e.g. a forearm the segmentation cut off as a separate object)."""
+    frames, calibration, _ = clip
+    from core.pointcloud import person_cloud
+    from core.pose_fit import _ProjectiveView, make_observation
+
+    size = (calibration.depth.width, calibration.depth.height)
+    cloud = person_cloud(frames[0], calibration)
+    blocked = frames[0].depth.copy()
+    blocked[:, :] = 1000  # a wall 1 m from the camera, in front of the person
+    view = _ProjectiveView(make_observation(cloud, PoseFitOptions(), image_size=size, depth_mm=blocked))
+    pixels = np.array([[5, 5], [size[0] - 5, size[1] - 5]])
+    assert not view.sees_behind(pixels, np.array([2.0, 2.0])).any()
+    assert view.sees_behind(pixels, np.array([0.5, 0.5])).all()
+    open_view = _ProjectiveView(make_observation(cloud, PoseFitOptions(), image_size=size))
+    assert open_view.sees_behind(pixels, np.array([2.0, 2.0])).all()
+
+
+def test_a_residual_jump_triggers_recovery_only_above_the_recent_median(body):
+    fitter = PoseFitter(body)
+    assert not fitter._residual_jumped(50.0)  # no history yet
+    fitter._recent_residuals = [6.0, 6.5, 5.5, 6.0]
+    assert not fitter._residual_jumped(7.5)
+    assert fitter._residual_jumped(12.0)
+
