@@ -90,6 +90,9 @@ class SegmentationOptions:
             (metres) is outside this range is not a person (a cup, a chair leg; a wall,
             a desk top). Metric, so it means the same in every depth mode and distance.
         candidate_clusters: how many of the biggest clusters are tried, biggest first.
+        attach_distance_m, attach_min_points: smaller clusters of at least this many
+            points within this distance (metres, 3-D) of the person join it
+            (:func:`attached_clusters`: limbs cut off on the depth grid).
         seed: seed of the RANSAC sampling, so results are reproducible.
     """
 
@@ -103,6 +106,8 @@ class SegmentationOptions:
     cluster_max_jump_m: float = 0.05
     max_person_size_m: float = 3.0
     candidate_clusters: int = 4
+    attach_distance_m: float = 0.05
+    attach_min_points: int = 30
     min_person_size_m: float = 0.5
     seed: int = 0
 
@@ -216,7 +221,8 @@ def segment_person(cloud: PointCloud, options: SegmentationOptions | None = None
     2. find the floor (:func:`fit_floor_plane`) and drop points within
        ``floor_tolerance_m`` of it or below it;
     3. keep the biggest person-sized connected cluster on the depth grid
-       (:func:`connected_clusters`).
+       (:func:`connected_clusters`), with the smaller clusters attached to it in 3-D
+       (:func:`attached_clusters`).
 
     Returns an empty cloud when nothing person-sized is left (e.g. an empty room).
 
@@ -234,11 +240,34 @@ def segment_person(cloud: PointCloud, options: SegmentationOptions | None = None
         return PointCloud.empty()
     labels, by_size = connected_clusters(cloud, options.cluster_max_jump_m)
     for label in by_size[: options.candidate_clusters]:
-        candidate = cloud.select(labels == label)
-        size = np.linalg.norm(np.ptp(candidate.points, axis=0))
+        members = labels == label
+        size = np.linalg.norm(np.ptp(cloud.points[members], axis=0))
         if options.min_person_size_m <= size <= options.max_person_size_m:
-            return candidate
+            return cloud.select(members | attached_clusters(cloud, labels, members, options))
     return PointCloud.empty()
+
+
+def attached_clusters(cloud: PointCloud, labels: np.ndarray, person: np.ndarray,
+                      options: SegmentationOptions) -> np.ndarray:
+    """``(N,)`` bool: points of smaller clusters that touch the person in 3-D.
+
+    A limb seen side-on can be cut off the body's cluster on the depth grid (missing
+    pixels along its outline, or a depth jump where it crosses the torso) although it
+    is attached in space: clusters of at least ``attach_min_points`` points whose
+    nearest point lies within ``attach_distance_m`` of the person join it.
+    """
+    from scipy.spatial import cKDTree
+
+    low = cloud.points[person].min(0) - options.attach_distance_m
+    high = cloud.points[person].max(0) + options.attach_distance_m
+    others = ~person & (cloud.points >= low).all(1) & (cloud.points <= high).all(1)
+    counts = np.bincount(labels[others], minlength=labels.max() + 1)
+    others &= counts[labels] >= options.attach_min_points
+    if not others.any():
+        return others
+    distance, _ = cKDTree(cloud.points[person]).query(cloud.points[others], distance_upper_bound=options.attach_distance_m)
+    touching = np.unique(labels[others][np.isfinite(distance)])
+    return np.isin(labels, touching) & ~person
 
 
 def fit_floor_plane(points: np.ndarray, options: SegmentationOptions) -> Plane | None:

@@ -358,3 +358,18 @@ def test_synthetic_frame_segmentation_keeps_the_body_and_drops_the_floor():
     on_body, off_body = everything < 0.02, everything > 0.05  # the noisy sensor's points of the body, and the rest
     assert np.count_nonzero(kept < 0.02) >= 0.95 * np.count_nonzero(on_body)
     assert np.count_nonzero(kept > 0.05) <= 0.01 * np.count_nonzero(off_body)
+
+
+def test_a_limb_cut_off_on_the_depth_grid_stays_with_the_person():
+    """Body and arm separated by two columns of missing pixels but 2 cm apart in space are one
+    person; a box half a metre away is not."""
+    calibration = kinect_like_calibration()
+    depth = np.zeros((576, 640), np.uint16)
+    depth[100:500, 280:360] = 2000   # torso, 2 m away
+    depth[150:400, 362:372] = 2000   # arm: a gap of 2 empty columns
+    depth[300:360, 480:520] = 2000   # box, ~0.5 m to the side
+    cloud = depth_to_points(depth, calibration)
+    person = segment_person(cloud, SegmentationOptions(floor_min_fraction=1.0))
+    columns = set(person.pixels[:, 0].tolist())
+    assert {280, 359, 362, 371} <= columns, "torso and arm"
+    assert not columns & set(range(480, 520)), "not the box"
