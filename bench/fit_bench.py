@@ -6,7 +6,8 @@ then for each preset the pipeline runs end to end (preprocessing, pose initialis
 fit, canonical mesh) and the paper's reconstruction protocol is applied: the posed mesh at
 each of 10 evenly spaced training frames' optimised pose against that frame's ground-truth
 mesh — IoU, Chamfer-L2 (cm), normal consistency — plus wall time and peak memory. With
-``--ablation`` the same preset runs again with pose optimisation off.
+``--ablation`` the same preset runs again with pose optimisation off; ``--true-poses``
+starts from the ground-truth poses, to tell the fit's errors from the pose initialisation's.
 
 Targets on the 2-core CPU (issue 4): standard IoU >= 0.90, Chamfer-L2 <= 1.0 cm,
 NC >= 0.93 in under 15 minutes; fast under 3 minutes with IoU >= 0.85; pose optimisation
@@ -23,12 +24,15 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from capture.synthetic import load_ground_truth, write_synthetic_capture
 from core.avatar import Avatar
 from core.body import BodyModel, cache_dir
 from core.evaluation import evaluate_avatar
 from core.fit import PRESETS
 from core.pipeline import fit_recording
+from core.pose_init import PoseTrack
 
 SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
 
@@ -48,10 +52,20 @@ def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int) -> str:
+def ground_truth_poses(recording: Path) -> PoseTrack:
+    """The capture's true body poses as a PoseTrack (the fit's upper bound, pose init aside)."""
+    truth = load_ground_truth(recording)
+    count = len(truth.pose)
+    return PoseTrack(poses=truth.pose.astype(np.float32), trans=truth.trans.astype(np.float32),
+                     phenotype=truth.phenotype.astype(np.float32), status=np.zeros(count, np.uint8),
+                     residual_mm=np.zeros(count, np.float32), frame_indices=np.arange(count))
+
+
+def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool) -> str:
     config = replace(PRESETS[preset], optimise_pose=optimise_pose)
     started = time.perf_counter()
-    fit_recording(recording, out, preset=preset, config=config, resume=False, mesh_resolution=resolution)
+    poses = ground_truth_poses(recording) if true_poses else None
+    fit_recording(recording, out, preset=preset, config=config, resume=False, mesh_resolution=resolution, poses=poses)
     wall = time.perf_counter() - started
     avatar = Avatar.load(out, BodyModel.load())
     metrics = evaluate_avatar(avatar, load_ground_truth(recording), count=10, resolution=resolution).mean
@@ -66,6 +80,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--ablation", action="store_true", help="also run each preset without pose optimisation")
     parser.add_argument("--resolution", type=int, default=256, help="meshing resolution for the metrics")
+    parser.add_argument("--true-poses", action="store_true",
+                        help="start from the ground-truth poses instead of the pose initialisation (diagnostic)")
     parser.add_argument("--work", type=Path, default=cache_dir() / "bench")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -76,7 +92,8 @@ def main() -> None:
             for optimise_pose in (True, False) if args.ablation else (True,):
                 label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
                 out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}"
-                print(f"{label}  {run(recording, preset, optimise_pose, out, args.resolution)}", flush=True)
+                result = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses)
+                print(f"{label}  {result}", flush=True)
 
 
 if __name__ == "__main__":

@@ -38,10 +38,11 @@ def pose_step(frame_count: int, max_frames: int) -> int:
 def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "standard",
                   config: FitConfig | None = None, device: str = "cpu", resume: bool = True,
                   report: Report | None = None, should_stop: Callable[[], bool] | None = None,
-                  mesh_resolution: int = 256) -> Path | None:
+                  mesh_resolution: int = 256, poses=None) -> Path | None:
     """Fit an avatar to a k4a recording; returns the avatar folder, or None when cancelled.
 
-    ``config`` overrides the preset. Raises CaptureError (bad recording, no person),
+    ``config`` overrides the preset. ``poses`` (a :class:`core.pose_init.PoseTrack`) replaces
+    the pose initialisation, e.g. ground-truth poses to measure the fit on its own. Raises CaptureError (bad recording, no person),
     FitError (divergence) with one sentence each.
     """
     from core.body import BodyModel
@@ -62,8 +63,8 @@ def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "
     if stopped():
         return None
     step = pose_step(len(frameset), config.max_frames)
-    track = fit_recording_poses(recording, device=device, frames=range(0, len(frameset), step),
-                                progress=stage_report("poses"), should_stop=stopped)
+    track = poses or fit_recording_poses(recording, device=device, frames=range(0, len(frameset), step),
+                                         progress=stage_report("poses"), should_stop=stopped)
     if stopped():
         return None
     body_model = BodyModel.load(device)
