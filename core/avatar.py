@@ -24,7 +24,7 @@ import numpy as np
 import torch
 import trimesh
 
-from core.fit import FitConfig, FitData, build_model, save_atomic
+from core.fit import FitConfig, FitData, build_model, cpu_compute, save_atomic
 from core.meshing import extract_mesh
 from core.networks import pose_condition
 from core.pina import CanonicalBody, PinaModel
@@ -130,7 +130,7 @@ class Avatar:
             return self.model.sdf(points, condition.expand(len(points), -1))
 
         bounds = (self.model.box_min.cpu().numpy(), self.model.box_max.cpu().numpy())
-        with torch.no_grad():
+        with torch.no_grad(), cpu_compute(self.device, self.config.threads):
             return extract_mesh(sdf, bounds, resolution=resolution, device=self.device, band=1.5)
 
     def posed_mesh(self, pose: torch.Tensor, trans: torch.Tensor, resolution: int = 256) -> trimesh.Trimesh:
@@ -146,7 +146,7 @@ class Avatar:
             result = self.model.posed_sdf(points[None], pose, trans)
             return torch.where(result.valid[0], result.sdf[0], torch.ones_like(result.sdf[0]))
 
-        with torch.no_grad():
+        with torch.no_grad(), cpu_compute(self.device, self.config.threads):
             return extract_mesh(sdf, bounds, resolution=resolution, device=self.device, band=1.5)
 
     def model_phenotype(self) -> torch.Tensor:

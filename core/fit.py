@@ -275,21 +275,22 @@ def fit(data: FitData, config: FitConfig, body_model, out_dir: str | Path, *, de
     Raises FitError when the loss diverges beyond recovery.
     """
     device = torch.device(device)
-    with _cpu_threads(config.threads if device.type == "cpu" else None):
+    with cpu_compute(device, config.threads):
         yield from _fit(data, config, body_model, Path(out_dir), device, resume, should_stop)
 
 
 @contextlib.contextmanager
-def _cpu_threads(threads: int | None) -> Iterator[None]:
-    """Run with ``threads`` torch CPU threads (0: all cores but one, so a GUI stays live) and
-    denormal floats flushed to zero.
+def cpu_compute(device: torch.device, threads: int = 0) -> Iterator[None]:
+    """On a CPU ``device``: run with ``threads`` torch threads (0: all cores but one, so a GUI
+    stays live; two contending threads on a 2-core machine were 10× slower than one) and
+    denormal floats flushed to zero; on other devices: nothing.
 
     Softplus(β=100) in both networks underflows into denormals far from its kink, and x86
     arithmetic on denormals is slow: flushing halves the skinning-grid bake (measured with
     ``bench/fit_step_bench.py --flush-denormal``). The flag is reset to torch's default
     (off) afterwards.
     """
-    if threads is None:
+    if torch.device(device).type != "cpu":
         yield
         return
     before = torch.get_num_threads()

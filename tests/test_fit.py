@@ -133,3 +133,15 @@ def test_avatar_round_trip_and_bad_files(data, body_model, tmp_path):
     torch.save(other, tmp_path / "other" / AVATAR_FILE)
     with pytest.raises(AvatarError, match="another version"):
         Avatar.load(tmp_path / "other", body_model)
+
+
+def test_posed_mesh_sits_where_the_frame_was_seen(data, body_model, tmp_path):
+    run(data, body_model, tmp_path, replace(TINY, pretrain_iterations=30))
+    model = PinaModel(TINY.model, data.body, data.poses, data.trans, body_model.skinning_transforms)
+    model.load_state_dict(torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"])
+    avatar = Avatar(model, body_model, TINY, data.frameset.frame_indices, {})
+    mesh = avatar.posed_mesh(*avatar.frame_pose(0), resolution=32)
+    observed = data.frameset.frame(0)[0]
+    assert len(mesh.faces) > 100
+    # the avatar is posed into the camera frame: its centre is near the observed person's
+    assert np.linalg.norm(mesh.vertices.mean(0) - observed.mean(0)) < 0.25
