@@ -336,6 +336,7 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
             good = _checkpoint(model, optimizer, sampler, state, fingerprint, config)
             save_atomic(good, checkpoint_path)
             good = copy.deepcopy(good)
+            running = None  # a new stage's loss has another scale: not a divergence
             continue
         if should_stop is not None and should_stop():
             save_atomic(_checkpoint(model, optimizer, sampler, state, fingerprint, config), checkpoint_path)

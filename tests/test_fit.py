@@ -69,9 +69,10 @@ def test_resuming_from_a_checkpoint_gives_the_same_state(data, body_model, tmp_p
     resumed = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=False)
     assert straight["run"] == resumed["run"]
     for name, value in straight["model"].items():
-        # Bit-exact in most runs; now and then float rounding differs at ~1e-9 (see the issue note).
-        # A resume that lost the random stream or the optimiser state differs by ~1e-3.
-        assert torch.allclose(value, resumed["model"][name], rtol=0, atol=1e-6), name
+        # Bit-exact in most runs; now and then float rounding differs at ~1e-9, which Adam's normalised
+        # steps can grow to ~1e-6 in a few iterations (see the issue note). A resume that lost the
+        # random stream or the optimiser state moves weights by ~lr = 1e-3: a hundred times this bound.
+        assert torch.allclose(value, resumed["model"][name], rtol=0, atol=1e-5), name
 
 
 def test_cancel_stops_within_one_iteration(data, body_model, tmp_path):
