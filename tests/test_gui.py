@@ -175,6 +175,9 @@ def test_settings_persist_between_runs(qtbot, tmp_path, synthetic_recording):
     first.preset, first.device, first.record_fps = "fast", "cuda", 15
     second = StudioSettings(tmp_path / "settings.ini")
     assert second.recent_files == [str(synthetic_recording.resolve())]
+    unknown = StudioSettings(tmp_path / "unknown.ini")
+    unknown.preset = "cape"
+    assert StudioSettings(tmp_path / "unknown.ini").preset == "standard"
     assert (second.last_open_folder, second.preset, second.device, second.record_fps) == (
         synthetic_recording.parent, "fast", "cuda", 15)
     window = MainWindow(second)
