@@ -139,7 +139,23 @@ class SDFOutput(NamedTuple):
     feature: Tensor
 
 
-class SDFNetwork(nn.Module):
+class _BoxNetwork(nn.Module):
+    """A network of canonical points: inputs normalised by the canonical box (buffers
+    ``centre`` (3,) and ``scale`` () metres, see :class:`CanonicalBox`), then encoded."""
+
+    def __init__(self, low: Tensor, high: Tensor, num_freqs: int) -> None:
+        super().__init__()
+        box = CanonicalBox(low, high)
+        self.register_buffer("centre", box.centre.detach().clone(), persistent=True)
+        self.register_buffer("scale", box.scale.detach().clone(), persistent=True)
+        self.encoding = PositionalEncoding(num_freqs)
+
+    def normalise(self, x_c: Tensor) -> Tensor:
+        """(..., 3) canonical metres → box-normalised coordinates (about [-1, 1])."""
+        return (x_c - self.centre) / self.scale
+
+
+class SDFNetwork(_BoxNetwork):
     """``f_sdf(x_c, p)``: canonical signed distance (metres, negative inside) conditioned on pose.
 
     Geometric initialisation (IGR/SAL, as in IDR): at construction the SDF is close to
@@ -150,12 +166,8 @@ class SDFNetwork(nn.Module):
 
     def __init__(self, config: SDFConfig, low: Tensor, high: Tensor) -> None:
         """``low``, ``high`` (3,) metres: the canonical box's corners (see :class:`CanonicalBox`)."""
-        super().__init__()
+        super().__init__(low, high, config.num_freqs)
         self.config = config
-        box = CanonicalBox(low, high)
-        self.register_buffer("centre", box.centre.detach().clone(), persistent=True)
-        self.register_buffer("scale", box.scale.detach().clone(), persistent=True)
-        self.encoding = PositionalEncoding(config.num_freqs)
         self.pose_projection = (
             nn.Linear(config.pose_dim, config.pose_embed_dim) if config.pose_embed_dim else None
         )
@@ -215,7 +227,7 @@ class SDFNetwork(nn.Module):
             last.bias[0] = last.bias[0] * gain + offset
 
     def _network_input(self, x_c: Tensor, pose_cond: Tensor) -> Tensor:
-        encoded = self.encoding((x_c - self.centre) / self.scale)
+        encoded = self.encoding(self.normalise(x_c))
         pose = pose_cond if self.pose_projection is None else self.pose_projection(pose_cond)
         pose = pose.expand(*encoded.shape[:-1], pose.shape[-1])
         return torch.cat([encoded, pose], dim=-1)
@@ -270,7 +282,7 @@ class SkinningConfig:
     soft_blend: float = 20.0  # logits × soft_blend before the softmax: sharper weights
 
 
-class SkinningNetwork(nn.Module):
+class SkinningNetwork(_BoxNetwork):
     """``f_w(x_c)``: (..., 3) canonical points (metres) → (..., J) LBS weights summing to 1.
 
     A small Softplus MLP on box-normalised coordinates; softmax of its logits × soft_blend.
@@ -278,12 +290,8 @@ class SkinningNetwork(nn.Module):
 
     def __init__(self, config: SkinningConfig, low: Tensor, high: Tensor) -> None:
         """``low``, ``high`` (3,) metres: the canonical box's corners (see :class:`CanonicalBox`)."""
-        super().__init__()
+        super().__init__(low, high, config.num_freqs)
         self.config = config
-        box = CanonicalBox(low, high)
-        self.register_buffer("centre", box.centre.detach().clone(), persistent=True)
-        self.register_buffer("scale", box.scale.detach().clone(), persistent=True)
-        self.encoding = PositionalEncoding(config.num_freqs)
         widths = [self.encoding.output_dim(3)] + [config.width] * config.depth
         layers: list[nn.Module] = []
         for fan_in, fan_out in zip(widths[:-1], widths[1:]):
@@ -294,7 +302,7 @@ class SkinningNetwork(nn.Module):
 
     def logits(self, x_c: Tensor) -> Tensor:
         """(..., 3) canonical metres → (..., J) unnormalised weights (before soft_blend)."""
-        return self.mlp(self.encoding((x_c - self.centre) / self.scale))
+        return self.mlp(self.encoding(self.normalise(x_c)))
 
     def forward(self, x_c: Tensor) -> Tensor:
         """(..., 3) canonical metres → (..., J) skinning weights (softmax, sum to 1)."""
@@ -309,7 +317,7 @@ class SkinningNetwork(nn.Module):
         the deformer's Newton steps and implicit-gradient Jacobians.
         """
         with torch.no_grad():
-            unit = (x_c - self.centre) / self.scale
+            unit = self.normalise(x_c)
             hidden = self.encoding(unit)  # (k, D)
             tangent = self.encoding.jacobian(unit).permute(2, 0, 1) / self.scale  # (3, k, D): one GEMM per layer
             for module in self.mlp:
