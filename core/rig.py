@@ -1,0 +1,84 @@
+"""The avatar as a skinned mesh: what fast animation and the glTF export share.
+
+A :class:`Rig` is the avatar's canonical mesh (canonical frame of :mod:`core.skeleton`:
+metres, y up, facing +z, body in the Da-pose) with, per vertex, the ``influences`` joints
+of largest learned skinning weight and those weights renormalised to sum to one. Skinning
+it with the canonical → posed transforms of a pose gives the fast posed mesh; the glTF
+export writes the same indices and weights as ``JOINTS_0``/``WEIGHTS_0``, so a viewer's
+skinning and ours agree by construction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from core.fit import cpu_compute
+
+DEFAULT_INFLUENCES = 4  # glTF's JOINTS_0/WEIGHTS_0 carry four joints per vertex
+
+
+@dataclasses.dataclass
+class Rig:
+    """Canonical mesh + top-k skinning. vertices/normals (V, 3) float32 canonical metres,
+    faces (F, 3) int64, joints (V, k) int64 and weights (V, k) float32 (rows sum to 1),
+    ``condition_pose`` (24, 3) the pose whose conditioning shaped this mesh."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    condition_pose: np.ndarray
+
+    @property
+    def num_vertices(self) -> int:
+        return len(self.vertices)
+
+
+def top_k_weights(weights: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V, J) skinning weights → joint indices (V, k) and their weights renormalised (V, k)."""
+    values, indices = torch.topk(weights, k, dim=-1)
+    return indices, values / values.sum(-1, keepdim=True).clamp_min(1e-12)
+
+
+def rig_avatar(avatar, resolution: int = 256, influences: int = DEFAULT_INFLUENCES,
+               pose: torch.Tensor | None = None, mesh=None) -> Rig:
+    """Extract the canonical mesh (conditioned on ``pose``, the training mean if None) and
+    attach the learned skinning field's top-``influences`` weights at its vertices.
+
+    ``mesh`` (a trimesh in canonical space) skips the extraction when the caller has one.
+    """
+    pose = avatar.mean_pose() if pose is None else pose.to(avatar.device).reshape(24, 3)
+    mesh = avatar.canonical_mesh(resolution, pose) if mesh is None else mesh
+    vertices = torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32, device=avatar.device)
+    with torch.no_grad(), cpu_compute(avatar.device, avatar.config.threads):
+        weights = torch.cat([avatar.model.skinning(chunk) for chunk in vertices.split(65536)])
+    joints, weights = top_k_weights(weights, influences)
+    return Rig(vertices=vertices.cpu().numpy(), faces=np.asarray(mesh.faces, dtype=np.int64),
+               normals=np.asarray(mesh.vertex_normals, dtype=np.float32),
+               joints=joints.cpu().numpy(), weights=weights.float().cpu().numpy(),
+               condition_pose=pose.detach().cpu().numpy())
+
+
+def pose_transforms(avatar, poses: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
+    """(N, 24, 3) poses and (N, 3) translations (any world frame, metres) → (N, 24, 4, 4)
+    canonical → posed transforms of the avatar's skeleton."""
+    poses = torch.as_tensor(poses, dtype=torch.float32, device=avatar.device).reshape(-1, 24, 3)
+    trans = torch.as_tensor(trans, dtype=torch.float32, device=avatar.device).reshape(-1, 3)
+    with torch.no_grad():
+        return avatar.model.transforms(poses, trans)
+
+
+def skin(rig: Rig, transforms: torch.Tensor) -> torch.Tensor:
+    """Linear blend skinning of the rig: (N, 24, 4, 4) transforms → (N, V, 3) posed metres."""
+    transforms = transforms.detach()
+    device, dtype = transforms.device, transforms.dtype
+    joints = torch.as_tensor(rig.joints, device=device)
+    weights = torch.as_tensor(rig.weights, device=device, dtype=dtype)
+    vertices = torch.as_tensor(rig.vertices, device=device, dtype=dtype)
+    selected = transforms[:, joints, :3, :]  # (N, V, k, 3, 4)
+    blended = (weights[None, :, :, None, None] * selected).sum(2)  # (N, V, 3, 4)
+    return (blended[..., :3] @ vertices[None, :, :, None])[..., 0] + blended[..., 3]
