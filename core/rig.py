@@ -72,13 +72,28 @@ def pose_transforms(avatar, poses: torch.Tensor, trans: torch.Tensor) -> torch.T
         return avatar.model.transforms(poses, trans)
 
 
+def blended_transforms(rig: Rig, transforms: torch.Tensor) -> torch.Tensor:
+    """(N, 24, 4, 4) transforms → (N, V, 3, 4) per-vertex ``Σ_k w_k B_{j_k}`` of the rig's top-k skinning."""
+    transforms = transforms.detach()
+    joints = torch.as_tensor(rig.joints, device=transforms.device)
+    weights = torch.as_tensor(rig.weights, device=transforms.device, dtype=transforms.dtype)
+    selected = transforms[:, joints, :3, :]  # (N, V, k, 3, 4)
+    return (weights[None, :, :, None, None] * selected).sum(2)
+
+
 def skin(rig: Rig, transforms: torch.Tensor) -> torch.Tensor:
     """Linear blend skinning of the rig: (N, 24, 4, 4) transforms → (N, V, 3) posed metres."""
-    transforms = transforms.detach()
-    device, dtype = transforms.device, transforms.dtype
-    joints = torch.as_tensor(rig.joints, device=device)
-    weights = torch.as_tensor(rig.weights, device=device, dtype=dtype)
-    vertices = torch.as_tensor(rig.vertices, device=device, dtype=dtype)
-    selected = transforms[:, joints, :3, :]  # (N, V, k, 3, 4)
-    blended = (weights[None, :, :, None, None] * selected).sum(2)  # (N, V, 3, 4)
+    blended = blended_transforms(rig, transforms)
+    vertices = torch.as_tensor(rig.vertices, device=blended.device, dtype=blended.dtype)
     return (blended[..., :3] @ vertices[None, :, :, None])[..., 0] + blended[..., 3]
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(N, V, 3) vertices of meshes sharing (F, 3) faces → (N, V, 3) unit vertex normals
+    (area-weighted face normals; outward for outward-facing triangles)."""
+    corners = vertices[:, faces]  # (N, F, 3, 3)
+    face_normals = torch.linalg.cross(corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0])
+    normals = torch.zeros_like(vertices)
+    for corner in range(3):
+        normals.index_add_(1, faces[:, corner], face_normals)
+    return torch.nn.functional.normalize(normals, dim=-1)

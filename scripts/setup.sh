@@ -8,12 +8,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # Debian packages: Open3D needs libusb and EGL/GL; the Qt window needs the xcb plugin's
-# libraries; the tests run the OpenGL views for real under Xvfb.
+# libraries; the tests run the OpenGL views for real under Xvfb and play exported glTF files
+# in headless Chromium (scripts/gltf_view).
 RUNTIME_PACKAGES="libusb-1.0-0 libegl1 libgl1 libglx-mesa0 libgl1-mesa-dri libegl-mesa0 libgomp1
   libxcb-cursor0 libxcb-icccm4 libxcb-keysyms1 libxcb-image0 libxcb-render-util0 libxcb-randr0
   libxcb-shape0 libxcb-xfixes0 libxcb-xkb1 libxkbcommon-x11-0 libx11-xcb1 libfontconfig1
   libglib2.0-0 fonts-dejavu-core"
-TEST_PACKAGES="xvfb xauth"
+TEST_PACKAGES="xvfb xauth chromium"
 
 install_system_packages() {
     command -v dpkg-query >/dev/null || { echo "note: not a Debian system; install the equivalents of: $*" >&2; return 0; }
@@ -40,3 +41,9 @@ if [ -n "$extras" ]; then install_system_packages $RUNTIME_PACKAGES $TEST_PACKAG
 .venv/bin/python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}" -e ".${extras}"
 # Anny builds its model data once (~90 s; 50 MB kept in ~/.cache/pina-studio/anny); do it now, not mid-run.
 .venv/bin/python -c "from core.body import load_anny; load_anny()" >/dev/null 2>&1
+# The glTF checks run the Khronos validator and three.js from npm, pinned by
+# scripts/gltf_view/package-lock.json (Debian 12's nodejs and npm are recent enough).
+if [ -n "$extras" ]; then
+    command -v npm >/dev/null || install_system_packages nodejs npm
+    npm ci --prefix scripts/gltf_view --no-audit --no-fund --loglevel=error >/dev/null
+fi

@@ -1,0 +1,305 @@
+"""Rigged glTF export: the file passes the Khronos validator, its skeleton, skin, clips and
+baked morph targets are right, its skinning reproduces our fast posed mesh, trimesh and a
+real viewer (three.js in headless Chromium) load it, and the CLI's errors are one sentence.
+
+The avatar is a tiny unfitted one (networks at their initialisation, an open sphere-like
+surface at 32³ with spread-out skinning weights: a harder case for LBS than a body), with
+some pose dependence given to its SDF so that baking has a shape to follow.
+"""
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pygltflib
+import pytest
+import torch
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from app.cli import main
+from core import skeleton
+from core.avatar import AVATAR_FILE, Avatar
+from core.body import BodyModel
+from core.fit import PRESETS, FitData, build_model
+from core.gltf import (ExportCancelled, ExportError, bake_morph_targets, export_glb, export_mesh,
+                       read_accessor, read_posed_vertices)
+from core.motion import Motion, load_motion
+from core.networks import pose_condition
+from core.pina import canonical_body
+from core.rig import pose_transforms, rig_avatar, skin
+
+GLTF_VIEW = Path(__file__).resolve().parents[1] / "scripts" / "gltf_view"
+MAX_TARGETS = 6
+MM = 1e-3
+
+
+# ----------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def avatar_dir(tmp_path_factory) -> Path:
+    """A saved tiny avatar: untrained networks, SDF made to depend on the pose."""
+    body_model = BodyModel.load()
+    poses = torch.zeros(2, 24, 3)
+    poses[1, skeleton.JOINT_INDEX["left_knee"], 0] = 0.8
+    data = FitData(types.SimpleNamespace(frame_indices=np.arange(2)), np.arange(2), poses, torch.zeros(2, 3),
+                   canonical_body(body_model, body_model.default_phenotype()))
+    torch.manual_seed(0)
+    model = build_model(data, PRESETS["tiny"], body_model)
+    with torch.no_grad():  # the initial SDF ignores its pose inputs (the last columns of the first layer)
+        first = model.sdf.layers[0].weight
+        first[:, -model.sdf.config.pose_embed_dim:] = 0.05 * torch.randn(
+            first.shape[0], model.sdf.config.pose_embed_dim, generator=torch.Generator().manual_seed(0))
+    folder = tmp_path_factory.mktemp("avatar")
+    Avatar.save(model, data, PRESETS["tiny"], folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def avatar(avatar_dir):
+    return Avatar.load(avatar_dir, BodyModel.load())
+
+
+@pytest.fixture(scope="module")
+def rig(avatar):
+    return rig_avatar(avatar, 32)
+
+
+@pytest.fixture(scope="module")
+def motions() -> list[Motion]:
+    """Two short clips of shipped motions: a squat (baked) and arm raises."""
+    squat, arms = load_motion("squat"), load_motion("arm_raises")
+    return [Motion(squat.poses[30:50], squat.trans[30:50], squat.fps, "squat"),
+            Motion(arms.poses[20:60:4], arms.trans[20:60:4], arms.fps / 4, "arm_raises")]
+
+
+@pytest.fixture(scope="module")
+def export(avatar, rig, motions, tmp_path_factory):
+    """The exported file and the progress reports it gave."""
+    reports = []
+    path = export_glb(avatar, tmp_path_factory.mktemp("glb") / "avatar.glb", motions, baked=motions[0], rig=rig,
+                      max_targets=MAX_TARGETS, progress=lambda fraction, text: reports.append((fraction, text)))
+    return path, reports
+
+
+@pytest.fixture(scope="module")
+def gltf(export) -> pygltflib.GLTF2:
+    return pygltflib.GLTF2().load(str(export[0]))
+
+
+@pytest.fixture(scope="session")
+def node_tools() -> Path:
+    """scripts/gltf_view with its npm packages (``npm ci`` when missing); skips without node/npm."""
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        pytest.skip("node and npm are not installed (Debian: apt-get install nodejs npm)")
+    if not (GLTF_VIEW / "node_modules" / "gltf-validator").exists():
+        subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=GLTF_VIEW, check=True, capture_output=True)
+    return GLTF_VIEW
+
+
+def fast_mesh(avatar, rig, motion: Motion, frame: int) -> np.ndarray:
+    """Our fast posed mesh (V, 3) at one frame of a motion."""
+    return skin(rig, pose_transforms(avatar, motion.poses[frame:frame + 1], motion.trans[frame:frame + 1]))[0].numpy()
+
+
+# ----------------------------------------------------------------------- the file
+def test_file_passes_the_khronos_validator_with_no_errors_or_warnings(export, node_tools):
+    result = subprocess.run(["node", "validate.mjs", str(export[0])], cwd=node_tools, capture_output=True, text=True)
+    report = json.loads(result.stdout)
+    assert result.returncode == 0, report["messages"]
+    assert report["errors"] == 0 and report["warnings"] == 0, report["messages"]
+
+
+def test_validator_reports_errors_in_a_broken_file(export, node_tools, tmp_path):
+    broken = tmp_path / "broken.glb"
+    data = bytearray(export[0].read_bytes())
+    broken.write_bytes(bytes(data[: len(data) // 2]))
+    result = subprocess.run(["node", "validate.mjs", str(broken)], cwd=node_tools, capture_output=True, text=True)
+    assert result.returncode == 1 and json.loads(result.stdout)["errors"] > 0
+
+
+def test_skeleton_is_the_24_joints_resting_in_the_da_pose(gltf, avatar):
+    skin_ = gltf.skins[0]
+    assert len(skin_.joints) == 24
+    names = [gltf.nodes[node].name for node in skin_.joints]
+    assert names == list(skeleton.JOINT_NAMES)
+    for joint, node in enumerate(skin_.joints):
+        children = {names[skin_.joints.index(child)] for child in gltf.nodes[node].children}
+        assert children == {skeleton.JOINT_NAMES[c] for c, p in enumerate(skeleton.PARENTS) if p == joint}
+    body = avatar.body_model
+    da_pose = skeleton.canonical_pose().float()[None]
+    _, da_joints = body.skinning_transforms(da_pose, torch.zeros(1, 3), avatar.model.bind_joints[None])
+    world = np.eye(4)[None].repeat(24, 0)
+    for joint, node in enumerate(skin_.joints):
+        n = gltf.nodes[node]
+        local = np.eye(4)
+        local[:3, :3] = Rotation.from_quat(n.rotation).as_matrix()
+        local[:3, 3] = n.translation
+        world[joint] = (world[skeleton.PARENTS[joint]] if joint else np.eye(4)) @ local
+    np.testing.assert_allclose(world[:, :3, 3], da_joints[0].numpy(), atol=1e-5)
+    inverse_bind = read_accessor(gltf, skin_.inverseBindMatrices).reshape(24, 4, 4).transpose(0, 2, 1)
+    np.testing.assert_allclose(world @ inverse_bind, np.eye(4)[None].repeat(24, 0), atol=1e-5)
+
+
+def test_skin_weights_are_the_rigs_top_four_summing_to_one(gltf, rig):
+    attributes = gltf.meshes[0].primitives[0].attributes
+    joints, weights = read_accessor(gltf, attributes.JOINTS_0), read_accessor(gltf, attributes.WEIGHTS_0)
+    assert gltf.accessors[attributes.JOINTS_0].componentType == pygltflib.UNSIGNED_BYTE
+    np.testing.assert_allclose(weights.sum(1), 1.0, atol=1e-6)
+    assert (joints < 24).all() and (joints[weights == 0] == 0).all()
+    dense = np.zeros((rig.num_vertices, 24))
+    np.put_along_axis(dense, joints.astype(int), weights, 1)
+    expected = np.zeros_like(dense)
+    np.put_along_axis(expected, rig.joints, rig.weights, 1)
+    np.testing.assert_allclose(dense, expected, atol=1e-6)
+    np.testing.assert_allclose(read_accessor(gltf, attributes.POSITION), rig.vertices, atol=1e-7)
+
+
+def test_clips_have_the_motions_duration_and_keyframes(gltf, motions):
+    assert [clip.name for clip in gltf.animations] == ["squat", "arm_raises"]
+    for clip, motion, extra in zip(gltf.animations, motions, (1, 0)):
+        assert len(clip.channels) == 24 + 1 + extra  # rotations, root translation, baked morph weights
+        paths = [(channel.target.path, channel.target.node) for channel in clip.channels]
+        assert sum(path == "rotation" for path, _ in paths) == 24
+        assert ("translation", gltf.skins[0].joints[0]) in paths
+        joint_sampler = clip.samplers[clip.channels[0].sampler]
+        times = read_accessor(gltf, joint_sampler.input)
+        assert len(times) == motion.num_frames
+        assert times[-1] == pytest.approx(motion.duration, abs=1e-6)
+        assert all(sampler.interpolation == "LINEAR" for sampler in clip.samplers)
+        quaternions = read_accessor(gltf, joint_sampler.output)
+        np.testing.assert_allclose(np.linalg.norm(quaternions, axis=1), 1.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("clip", [0, 1])
+def test_gltf_skinning_at_frame_k_matches_the_fast_posed_mesh(export, avatar, rig, motions, clip):
+    """Clip 1 is plain skinning; clip 0 is baked: a kept frame shows its own morph target, a
+    frame between kept ones the linear blend of its neighbours' targets."""
+    motion = motions[clip]
+    targets = bake_morph_targets(avatar, rig, motion, MAX_TARGETS) if clip == 0 else {0: 0.0}
+    kept = np.array(list(targets))
+    for frame in (0, motion.num_frames // 2, motion.num_frames - 1):
+        blend = [np.interp(frame, kept, np.eye(len(kept))[k]) for k in range(len(kept))]
+        morphed = dataclasses.replace(rig, vertices=rig.vertices + sum(w * d for w, d in zip(blend, targets.values())))
+        ours = fast_mesh(avatar, morphed, motion, frame)
+        distance = np.linalg.norm(read_posed_vertices(export[0], clip, frame) - ours, axis=1)
+        assert distance.max() < 1 * MM
+
+
+def test_baked_targets_follow_each_frames_pose_conditioned_surface(gltf, export, avatar, rig, motions):
+    primitive = gltf.meshes[0].primitives[0]
+    assert len(primitive.targets) == MAX_TARGETS == len(gltf.meshes[0].weights)
+    assert all(gltf.accessors[target["POSITION"]].count == rig.num_vertices for target in primitive.targets)
+    motion = motions[0]
+    targets = bake_morph_targets(avatar, rig, motion, MAX_TARGETS)
+    vertices = torch.as_tensor(rig.vertices)
+    for frame, delta in targets.items():
+        condition = pose_condition(torch.as_tensor(motion.poses[frame], dtype=torch.float32)[None])
+        with torch.no_grad():
+            before = avatar.model.sdf(vertices, condition.expand(len(vertices), -1)).abs().mean()
+            after = avatar.model.sdf(vertices + torch.as_tensor(delta), condition.expand(len(vertices), -1)).abs()
+        assert after.mean() < 0.01 * before  # a few Newton steps land on the zero level set
+    weights = gltf.animations[0].channels[-1]
+    assert weights.target.path == "weights" and weights.target.node == 0
+    kept = np.array(list(targets))
+    sampler = gltf.animations[0].samplers[weights.sampler]
+    np.testing.assert_allclose(read_accessor(gltf, sampler.input), kept / motion.fps, atol=1e-6)
+    np.testing.assert_allclose(read_accessor(gltf, sampler.output).reshape(len(kept), -1), np.eye(len(kept)))
+
+
+def test_trimesh_loads_the_rest_geometry(export, rig):
+    scene = trimesh.load(export[0])
+    (mesh,) = scene.geometry.values()
+    assert len(mesh.faces) == len(rig.faces)
+    np.testing.assert_allclose(np.sort(mesh.vertices, axis=0), np.sort(rig.vertices, axis=0), atol=1e-6)
+
+
+def test_progress_reaches_one_in_order(export):
+    fractions = [fraction for fraction, _ in export[1]]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert {"baking shapes", "writing the glTF file", "done"} <= {text for _, text in export[1]}
+
+
+def test_cancelled_export_writes_nothing(avatar, rig, motions, tmp_path):
+    with pytest.raises(ExportCancelled):
+        export_glb(avatar, tmp_path / "a.glb", motions, baked=motions[0], rig=rig, should_stop=lambda: True)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj"])
+def test_canonical_mesh_export_by_suffix(rig, tmp_path, suffix):
+    path = export_mesh(rig, tmp_path / f"canonical{suffix}")
+    mesh = trimesh.load(path, process=False)
+    assert len(mesh.faces) == len(rig.faces)
+    np.testing.assert_allclose(mesh.vertices, rig.vertices, atol=1e-6)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+def test_mesh_export_refuses_another_suffix(rig, tmp_path):
+    with pytest.raises(ExportError, match=r"\.ply or \.obj"):
+        export_mesh(rig, tmp_path / "canonical.stl")
+
+
+# ----------------------------------------------------------------------- a real viewer
+def test_three_js_plays_the_clip_like_our_fast_mesh(export, avatar, rig, motions, node_tools, tmp_path):
+    if shutil.which("chromium") is None:
+        pytest.skip("Chromium is not installed (Debian: apt-get install chromium)")
+    motion, last = motions[1], motions[1].num_frames - 1
+    result = subprocess.run([sys.executable, str(node_tools / "check.py"), str(export[0]), "--clip", "arm_raises",
+                             "--frame", "0", "--frame", str(last), "--out", str(tmp_path)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr + result.stdout
+    for frame in (0, last):
+        three = np.asarray(json.loads((tmp_path / f"frame_{frame}.json").read_text())["vertices"])
+        assert np.linalg.norm(three - fast_mesh(avatar, rig, motion, frame), axis=1).max() < 1 * MM
+        image = cv2.imread(str(tmp_path / f"frame_{frame}.png"))
+        background = image[0, 0].astype(int)
+        covered = (np.abs(image.astype(int) - background).sum(-1) > 30).mean()
+        assert 0.05 < covered < 0.9  # the avatar is drawn, framed in the picture
+
+
+def test_three_js_shows_the_baked_shape(export, node_tools, tmp_path):
+    if shutil.which("chromium") is None:
+        pytest.skip("Chromium is not installed (Debian: apt-get install chromium)")
+    result = subprocess.run([sys.executable, str(node_tools / "check.py"), str(export[0]), "--clip", "squat",
+                             "--frame", "9", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr + result.stdout  # three.js within 1 mm of read_posed_vertices
+    influences = json.loads((tmp_path / "frame_9.json").read_text())["morph_influences"]
+    assert len(influences) == MAX_TARGETS and sum(influences) == pytest.approx(1.0) and max(influences) < 1
+
+
+# ----------------------------------------------------------------------- the CLI
+def test_cli_exports_a_validating_glb(avatar_dir, tmp_path, node_tools, capsys):
+    out = tmp_path / "avatar.glb"
+    assert main(["export", str(avatar_dir), "--motion", "walk_in_place", "--resolution", "24",
+                 "--out", str(out), "--quiet"]) == 0
+    assert "walk_in_place (120 frames, 3.97 s)" in capsys.readouterr().out
+    result = subprocess.run(["node", "validate.mjs", str(out)], cwd=node_tools, capture_output=True, text=True)
+    assert result.returncode == 0 and [p.name for p in tmp_path.iterdir()] == ["avatar.glb"]
+
+
+@pytest.mark.parametrize("case", ["bad motion", "damaged avatar", "unwritable path", "baked without motion",
+                                  "motion into a ply"])
+def test_cli_errors_are_one_sentence_with_exit_code_2(avatar_dir, tmp_path, capsys, case):
+    avatar, out, extra = avatar_dir, tmp_path / "out.glb", ["--motion", "squat"]
+    if case == "bad motion":
+        extra = ["--motion", str(tmp_path / "missing.bvh")]
+    elif case == "damaged avatar":
+        avatar = tmp_path / "damaged"
+        avatar.mkdir()
+        (avatar / AVATAR_FILE).write_bytes((avatar_dir / AVATAR_FILE).read_bytes()[:1000])
+    elif case == "unwritable path":
+        out = tmp_path / "no such folder" / "out.glb"
+    elif case == "baked without motion":
+        extra = ["--baked"]
+    else:
+        out = tmp_path / "out.ply"
+    assert main(["export", str(avatar), *extra, "--resolution", "24", "--out", str(out), "--quiet"]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and error[0].startswith("pina-studio: error:")
+    assert not out.exists()
