@@ -22,8 +22,10 @@ def _user_errors() -> tuple[type[Exception], ...]:
     """Exception types whose message is meant for the user (printed without traceback)."""
     from core.avatar import AvatarError
     from core.fit import FitError
+    from core.gltf import ExportError
+    from core.motion import MotionError
 
-    return (CaptureError, AvatarError, FitError)
+    return (CaptureError, AvatarError, FitError, ExportError, MotionError)
 
 
 # ----------------------------------------------------------------------- commands
@@ -227,6 +229,90 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    """Write the avatar as a rigged .glb with a clip per --motion, or its canonical mesh as .ply/.obj."""
+    from core.gltf import DEFAULT_MAX_TARGETS, MESH_SUFFIXES, ExportError, check_writable, export_glb, export_mesh
+    from core.motion import load_motion
+
+    suffix = args.out.suffix.lower()
+    if suffix not in (".glb", *MESH_SUFFIXES):
+        raise ExportError(f"{args.out}: export writes .glb, .ply or .obj, not {suffix or 'a file without suffix'}.")
+    if suffix != ".glb" and (args.motion or args.baked):
+        raise ExportError(f"{args.out}: a {suffix} file holds only the canonical mesh; write a .glb to include motions.")
+    if args.baked and not args.motion:
+        raise ExportError("--baked bakes the first --motion into morph targets; give one with --motion.")
+    check_writable(args.out)
+    motions = [load_motion(motion) for motion in args.motion]
+    avatar = _load_avatar(args.avatar, args.device)
+    if suffix != ".glb":
+        mesh = avatar.canonical_mesh(args.resolution)
+        export_mesh(mesh, args.out)
+        print(f"wrote {args.out}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (canonical Da-pose)")
+        return 0
+    with _FractionBar(args.quiet) as bar:
+        export_glb(avatar, args.out, motions, baked=motions[0] if args.baked else None, resolution=args.resolution,
+                   progress=bar, max_targets=DEFAULT_MAX_TARGETS if args.max_targets is None else args.max_targets)
+    clips = ", ".join(f"{motion.name} ({motion.num_frames} frames, {motion.duration:.2f} s)" for motion in motions)
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB): 24-joint skin"
+          + (f", clips {clips}" if clips else ", no clips") + (f"; {motions[0].name} baked" if args.baked else ""))
+    return 0
+
+
+class _FractionBar:
+    """A tqdm bar fed by ``progress(fraction, stage text)`` callbacks."""
+
+    def __init__(self, quiet: bool) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=100, unit="%", disable=quiet, bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}")
+
+    def __call__(self, fraction: float, text: str) -> None:
+        self.bar.set_description_str(text, refresh=False)
+        self.bar.n = round(100 * fraction)
+        self.bar.refresh()
+
+    def __enter__(self) -> "_FractionBar":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()
+
+
+def cmd_animate(args: argparse.Namespace) -> int:
+    """Write the avatar driven by a motion as a numbered mesh sequence, with a progress bar.
+
+    Frames go to a hidden temporary folder beside ``--out``, renamed to ``--out`` once every
+    frame is written: an interrupted run leaves nothing that looks complete.
+    """
+    import shutil
+
+    from tqdm import tqdm
+
+    from core.animate import animate, write_mesh_sequence
+    from core.motion import load_motion
+
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise CaptureError(f"{out} already exists and is not empty; choose another --out or remove it.")
+    motion = load_motion(args.motion)
+    if args.fps:
+        motion = motion.resample(args.fps)
+    avatar = _load_avatar(args.avatar, args.device)
+    partial = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        with tqdm(total=motion.num_frames, unit="frame", desc=f"animating ({args.mode})", disable=args.quiet) as bar:
+            frames = animate(avatar, motion, args.mode, args.resolution)
+            paths = write_mesh_sequence(frames, partial, args.format, progress=lambda frame: bar.update(1))
+        if out.exists():
+            out.rmdir()  # empty, checked above
+        partial.rename(out)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    print(f"wrote {len(paths)} {args.format} frames of {motion.name or args.motion} ({args.mode}) to {out}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """The main job on a shipped default: record a synthetic capture and summarise it."""
     from capture.mkv_reader import MkvReader
@@ -315,6 +401,33 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--resolution", type=int, default=256)
     ev.add_argument("--device", default="cpu")
     ev.set_defaults(run=cmd_eval)
+
+    export = sub.add_parser("export", help="write an avatar as a rigged glTF (.glb) with motion clips")
+    export.add_argument("avatar", type=Path)
+    export.add_argument("--motion", action="append", default=[],
+                        help="a shipped motion (turn, walk_in_place, arm_raises, squat), .npz or .bvh; repeatable")
+    export.add_argument("--baked", action="store_true",
+                        help="bake the first motion's pose-dependent shape into morph targets")
+    export.add_argument("--max-targets", type=int, default=None,
+                        help="most morph targets of a baked motion (frames kept; default 30)")
+    export.add_argument("--resolution", type=int, default=256, help="grid of the canonical mesh")
+    export.add_argument("--out", type=Path, required=True, help=".glb (rigged), or .ply/.obj (canonical mesh)")
+    export.add_argument("--device", default="cpu")
+    export.add_argument("--quiet", action="store_true")
+    export.set_defaults(run=cmd_export)
+
+    anim = sub.add_parser("animate", help="write an avatar driven by a motion as a mesh sequence")
+    anim.add_argument("avatar", type=Path)
+    anim.add_argument("--motion", required=True, help="a shipped motion (walk_in_place, arm_raises, squat, turn), .bvh or .npz")
+    anim.add_argument("--mode", choices=("fast", "exact"), default="fast",
+                      help="fast: skinned canonical mesh; exact: posed SDF per frame (pose-dependent shape)")
+    anim.add_argument("--resolution", type=int, default=128, help="grid cells per axis (canonical or posed)")
+    anim.add_argument("--format", choices=("ply", "obj"), default="ply")
+    anim.add_argument("--fps", type=_positive_float, default=None, help="resample the motion to this frame rate")
+    anim.add_argument("--out", type=Path, required=True, help="folder for frame_0000.ply ...")
+    anim.add_argument("--device", default="cpu")
+    anim.add_argument("--quiet", action="store_true")
+    anim.set_defaults(run=cmd_animate)
 
     demo = sub.add_parser("demo", help="run the main job on the shipped synthetic default")
     demo.add_argument("--out", type=Path, default=Path("demo"))

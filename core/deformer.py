@@ -31,7 +31,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from core.broyden import broyden
+from core.broyden import BroydenResult, broyden
 from core.networks import CanonicalBox, SDFNetwork, SkinningNetwork
 from core.skeleton import JOINT_INDEX
 
@@ -107,6 +107,10 @@ class Deformer(abc.ABC):
     def skinning_weights(self, xc: Tensor) -> Tensor:
         """(..., 3) canonical metres → (..., J) skinning weights (differentiable)."""
 
+    def search_weights(self, xc: Tensor) -> Tensor:
+        """(k, 3) canonical metres → (k, J) the weights the search uses (no grad needed)."""
+        return self.skinning_weights(xc)
+
     @abc.abstractmethod
     def _search_transforms(self, xc: Tensor, batch: Tensor, tfs: Tensor) -> Tensor:
         """(k, 3) canonical points of frames ``batch`` (k,) → (k, 3, 4) blended transforms, no grad needed."""
@@ -122,27 +126,24 @@ class Deformer(abc.ABC):
         normals = (blended @ nc[..., None])[..., 0]
         return torch.nn.functional.normalize(normals, dim=-1)
 
-    def find_correspondences(self, xd: Tensor, tfs: Tensor) -> Correspondences:
+    def find_correspondences(self, xd: Tensor, tfs: Tensor, starts: Tensor | None = None) -> Correspondences:
         """Canonical roots of (B, N, 3) posed points under (B, J, 4, 4) transforms.
 
         Multi-start Broyden (no autograd) from ``B_i⁻¹ x_d`` for each of the I initial bones,
-        then, where grad is enabled, the implicit-differentiation correction.
+        or from ``starts`` (B, N, I, 3) canonical metres where the caller knows better ones
+        (e.g. a nearby skinned mesh's vertices; NaN rows are not searched and come back
+        invalid), then, where grad is enabled, the implicit-differentiation correction.
         """
         self._check_transforms(tfs)
         batch_size, num_points, _ = xd.shape
-        num_init = len(self.config.init_bones)
+        if starts is None:
+            starts = _initial_candidates(xd.detach(), tfs.detach(), self.config.init_bones)
+        num_init = starts.shape[2]
         with torch.no_grad():
-            start = _initial_candidates(xd.detach(), tfs.detach(), self.config.init_bones).reshape(-1, 3)
+            start = starts.detach().reshape(-1, 3)
             batch = torch.arange(batch_size, device=xd.device).repeat_interleave(num_points * num_init)
             target = xd.detach().repeat_interleave(num_init, dim=1).reshape(-1, 3)
-            start_inverse = torch.linalg.inv(self._search_transforms(start, batch, tfs.detach())[..., :3])
-
-            def residual(points: Tensor, index: Tensor) -> Tensor:
-                return _apply(self._search_transforms(points, batch[index], tfs.detach()), points) - target[index]
-
-            result = broyden(
-                residual, start, start_inverse, self.config.max_steps, self.config.tolerance, self.config.divergence
-            )
+            result = self._search(start, batch, target, tfs.detach())
             roots = result.root.reshape(batch_size, num_points, num_init, 3)
             valid = (result.residual_norm < self.config.tolerance).reshape(roots.shape[:-1])
             valid &= self.box.contains(roots)
@@ -152,6 +153,26 @@ class Deformer(abc.ABC):
         if torch.is_grad_enabled() and (xd.requires_grad or tfs.requires_grad or self._skinning_requires_grad()):
             xc = self._implicit_correction(roots, valid, xd, tfs, result.inverse_jacobian, exact_inverse)
         return Correspondences(xc=xc, valid=valid)
+
+    def _search(self, start: Tensor, batch: Tensor, target: Tensor, tfs: Tensor) -> BroydenResult:
+        """Broyden from the finite rows of ``start`` (K, 3) towards ``target`` (K, 3) posed points of
+        frames ``batch`` (K,); rows that are not searched get a zero root and an infinite residual."""
+        searched = torch.isfinite(start).all(dim=-1).nonzero()[:, 0]
+        points, frames, goals = start[searched], batch[searched], target[searched]
+        start_inverse = torch.linalg.inv(self._search_transforms(points, frames, tfs)[..., :3])
+
+        def residual(candidates: Tensor, index: Tensor) -> Tensor:
+            return _apply(self._search_transforms(candidates, frames[index], tfs), candidates) - goals[index]
+
+        found = broyden(residual, points, start_inverse, self.config.max_steps, self.config.tolerance,
+                        self.config.divergence)
+        if len(searched) == len(start):
+            return found
+        root = torch.zeros_like(start).index_put((searched,), found.root)
+        norm = torch.full(start.shape[:1], torch.inf, dtype=start.dtype, device=start.device)
+        inverse = torch.eye(3, dtype=start.dtype, device=start.device).repeat(len(start), 1, 1)
+        return BroydenResult(root=root, residual_norm=norm.index_put((searched,), found.residual_norm),
+                             inverse_jacobian=inverse.index_put((searched,), found.inverse_jacobian))
 
     def _check_transforms(self, tfs: Tensor) -> None:
         """Raise where ``tfs`` cannot be used with what :meth:`prepare` cached (nothing to check here)."""
@@ -301,6 +322,11 @@ class FastDeformer(Deformer):
         """The skinning MLP at ``xc`` (exact and differentiable; the grid only serves the search)."""
         return self._require_prepared()(xc)
 
+    def search_weights(self, xc: Tensor) -> Tensor:
+        """The baked grid's weights at ``xc``, trilinearly interpolated."""
+        volume = self._weight_grid.permute(3, 0, 1, 2)
+        return _sample_grid(volume, self._grid_coordinates(xc))
+
     def _check_transforms(self, tfs: Tensor) -> None:
         self._require_prepared()
         if tfs.shape != self._prepared_tfs.shape or not torch.equal(tfs.detach(), self._prepared_tfs):
@@ -314,8 +340,9 @@ class FastDeformer(Deformer):
 
     def _refine(self, roots: Tensor, valid: Tensor, xd: Tensor, tfs: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         """Newton steps on the exact field at the grid's valid roots; still valid if the exact
-        residual ends below the tolerance and the root stays in the box. The exact Jacobian
-        at the final roots comes for free and serves the implicit correction."""
+        residual ends below the tolerance and the root stays in the box. A root whose exact
+        residual is already below the tolerance takes no further step (most do after one).
+        The exact Jacobian at the final roots comes for free and serves the implicit correction."""
         batch_size, num_points, num_init, _ = roots.shape
         index = valid.reshape(-1).nonzero()[:, 0]
         if self.config.refine_steps == 0 or index.numel() == 0:
@@ -323,10 +350,17 @@ class FastDeformer(Deformer):
         batch = index // (num_points * num_init)
         points = roots.reshape(-1, 3)[index]
         target = xd[:, :, None].expand(-1, -1, num_init, -1).reshape(-1, 3)[index]
+        posed, jacobian = torch.empty_like(points), points.new_empty(len(points), 3, 3)
+        running = torch.arange(len(points), device=points.device)
         for step in range(self.config.refine_steps + 1):
-            posed, jacobian = self._posed_and_jacobian(points, batch, tfs)
-            if step < self.config.refine_steps:
-                points = points - torch.linalg.solve(jacobian, posed - target)
+            posed[running], jacobian[running] = self._posed_and_jacobian(points[running], batch[running], tfs)
+            if step == self.config.refine_steps:
+                break
+            moving = (posed[running] - target[running]).norm(dim=-1) >= self.config.tolerance
+            running = running[moving]
+            if running.numel() == 0:
+                break
+            points[running] -= torch.linalg.solve(jacobian[running], posed[running] - target[running])
         still_valid = ((posed - target).norm(dim=-1) < self.config.tolerance) & self.box.contains(points)
         refined = roots.reshape(-1, 3).index_put((index,), points).reshape(roots.shape)
         inverse = torch.zeros(roots.shape[:-1].numel(), 3, 3, dtype=roots.dtype, device=roots.device)
@@ -350,7 +384,7 @@ def make_deformer(config: DeformerConfig, low: Tensor, high: Tensor) -> Deformer
 
 def posed_sdf(
     sdf_net: SDFNetwork, deformer: Deformer, xd: Tensor, tfs: Tensor, pose_cond: Tensor, invalid_sdf: float = 1.0,
-    with_gradient: bool = False,
+    with_gradient: bool = False, starts: Tensor | None = None,
 ) -> PosedSDF:
     """``SDF(x_d) = min over valid canonical roots of f_sdf(x_c, p)`` for (B, N, 3) posed points.
 
@@ -359,8 +393,10 @@ def posed_sdf(
     mask them out of losses. Differentiable through the roots (implicit gradients).
     ``with_gradient`` also returns ∇f_sdf at the chosen roots from the same SDF evaluation
     (with its graph, for a normal loss), instead of a second pass over the points.
+    ``starts`` (B, N, I, 3): the search's canonical starting points (see
+    :meth:`Deformer.find_correspondences`; default: the initial bones').
     """
-    correspondences = deformer.find_correspondences(xd, tfs)
+    correspondences = deformer.find_correspondences(xd, tfs, starts)
     batch_size, num_points, num_init, _ = correspondences.xc.shape
     flat_xc = correspondences.xc.reshape(-1, 3)
     index = correspondences.valid.reshape(-1).nonzero()[:, 0]

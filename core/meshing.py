@@ -31,6 +31,7 @@ import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
+import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
 import skimage.measure
@@ -105,6 +106,80 @@ def extract_mesh(
         mesh.vertex_normals = _gradient_normals(gradient, vertices, chunk, torch.device(device))
     mesh.metadata["mise"] = MiseStats(grid.evaluations, (resolution + 1) ** 3, levels)
     return mesh
+
+
+def extract_mesh_near(
+    sdf: SDF,
+    bounds: tuple[Sequence[float], Sequence[float]],
+    near_points: np.ndarray,
+    resolution: int = 256,
+    dilation: int = 1,
+    chunk: int = 262_144,
+    device: torch.device | str = "cpu",
+    keep_largest: bool = True,
+) -> trimesh.Trimesh:
+    """Mesh of the zero level of ``sdf`` evaluated only in a narrow band around ``near_points``.
+
+    For a surface known to lie close to ``near_points`` (N, 3) metres (the vertices of an
+    approximate mesh, such as the avatar's skinned canonical mesh): the band is the grid
+    cells holding a point, grown by ``dilation`` cells; only its cells' corners are
+    evaluated. Every other point takes the sign of its connected region of the grid outside
+    the band (the majority sign of the evaluated band points next to that region), so
+    coarse levels are not needed. Where an evaluated sign changes across a cell with an
+    unevaluated corner (the surface leaves the band), that cell is evaluated too, until no
+    such cell remains: every cell with triangles has all eight corners evaluated, as in
+    :func:`extract_mesh`. Grid, frame, outputs and errors as there; ``mesh.metadata["mise"]``
+    counts the evaluations (``levels`` = 0).
+    """
+    low, high = _checked_bounds(bounds)
+    grid = _SparseGrid(sdf, low, (high - low) / resolution, resolution, chunk, torch.device(device))
+    band = _band_cells(near_points, low, grid.voxel, resolution, dilation)
+    cells = np.argwhere(band)
+    grid.state[grid._corner_points(cells, 1)] = _PENDING
+    band_points = np.flatnonzero(grid.state == _PENDING)
+    grid.state[band_points] = _UNEVALUATED
+    grid._evaluate(band_points)
+    _fill_outside_band(grid)
+    member = band.reshape(-1)
+    around = np.argwhere(scipy.ndimage.binary_dilation(band, structure=np.ones((3, 3, 3), bool)) & ~band)
+    while len(around):
+        values = grid.values[grid._corner_points(around, 1)].reshape(-1, 8)
+        new = around[(values.min(axis=1) <= 0.0) & (values.max(axis=1) >= 0.0)]
+        member[_cell_ids(new, resolution)] = True
+        grid._evaluate(grid._corner_points(new, 1))
+        around = grid._cells_around(grid._corner_points(new, 1), 1, member)
+    vertices, faces = _marching_cubes(grid.volume(), low, grid.voxel)
+    if keep_largest:
+        vertices, faces = largest_component(vertices, faces)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    mesh.metadata["mise"] = MiseStats(grid.evaluations, (resolution + 1) ** 3, 0)
+    return mesh
+
+
+def _band_cells(points: np.ndarray, low: np.ndarray, voxel: np.ndarray, resolution: int, dilation: int) -> np.ndarray:
+    """(R, R, R) bool: the cells holding any of ``points`` (N, 3) metres, grown by ``dilation`` cells."""
+    cells = np.floor((np.asarray(points, dtype=np.float64) - low) / voxel).astype(np.int64)
+    cells = cells[((cells >= 0) & (cells < resolution)).all(axis=1)]
+    band = np.zeros((resolution,) * 3, dtype=bool)
+    band[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    if dilation > 0:
+        band = scipy.ndimage.binary_dilation(band, structure=np.ones((3, 3, 3), bool), iterations=dilation)
+    return band
+
+
+def _fill_outside_band(grid: "_SparseGrid") -> None:
+    """Give every unevaluated point of ``grid`` the sign of its region (26-connected points
+    outside the band): the majority sign of the evaluated points next to the region, with
+    magnitude one voxel (only signs matter away from evaluated cells)."""
+    volume = grid.volume()
+    evaluated = grid.state.reshape(volume.shape) == _EVALUATED
+    regions, count = scipy.ndimage.label(~evaluated, structure=np.ones((3, 3, 3), bool))
+    signs = np.where(evaluated, np.sign(volume), 0.0).astype(np.float32)
+    neighbour_votes = scipy.ndimage.uniform_filter(signs, size=3, mode="constant")
+    votes = np.bincount(regions.reshape(-1), weights=neighbour_votes.reshape(-1), minlength=count + 1)
+    region_sign = np.where(votes >= 0.0, 1.0, -1.0)  # a region nothing votes on (none here) reads outside
+    outside = ~evaluated
+    volume[outside] = (region_sign[regions[outside]] * float(grid.voxel.min())).astype(np.float32)
 
 
 def autograd_gradient(sdf: SDF) -> Gradient:

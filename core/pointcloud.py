@@ -215,7 +215,14 @@ def _sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- segmentation
 def segment_person(cloud: PointCloud, options: SegmentationOptions | None = None) -> PointCloud:
-    """The person's points: inside the depth range, off the floor, largest cluster.
+    """The person's points (see :func:`segment_person_and_floor`)."""
+    return segment_person_and_floor(cloud, options)[0]
+
+
+def segment_person_and_floor(cloud: PointCloud, options: SegmentationOptions | None = None
+                             ) -> tuple[PointCloud, Plane | None]:
+    """The person's points: inside the depth range, off the floor, largest cluster; and the
+    floor plane found on the way (``None`` when none is in view).
 
     1. keep ``near_m <= z <= far_m``;
     2. find the floor (:func:`fit_floor_plane`) and drop points within
@@ -224,7 +231,8 @@ def segment_person(cloud: PointCloud, options: SegmentationOptions | None = None
        (:func:`connected_clusters`), with the smaller clusters attached to it in 3-D
        (:func:`attached_clusters`).
 
-    Returns an empty cloud when nothing person-sized is left (e.g. an empty room).
+    Returns an empty cloud when nothing person-sized is left (e.g. an empty room). The
+    floor's normal is the scene's up direction (the pose fit's gravity prior).
 
     Args:
         cloud: from :func:`depth_to_points` (points with their depth pixels).
@@ -237,14 +245,14 @@ def segment_person(cloud: PointCloud, options: SegmentationOptions | None = None
         keep &= floor.signed_distance(cloud.points) > options.floor_tolerance_m
     cloud = cloud.select(keep)
     if len(cloud) == 0:
-        return PointCloud.empty()
+        return PointCloud.empty(), floor
     labels, by_size = connected_clusters(cloud, options.cluster_max_jump_m)
     for label in by_size[: options.candidate_clusters]:
         members = labels == label
         size = np.linalg.norm(np.ptp(cloud.points[members], axis=0))
         if options.min_person_size_m <= size <= options.max_person_size_m:
-            return cloud.select(members | attached_clusters(cloud, labels, members, options))
-    return PointCloud.empty()
+            return cloud.select(members | attached_clusters(cloud, labels, members, options)), floor
+    return PointCloud.empty(), floor
 
 
 def attached_clusters(cloud: PointCloud, labels: np.ndarray, person: np.ndarray,
@@ -443,12 +451,18 @@ def person_cloud(frame: RGBDFrame, calibration: Calibration, options: Segmentati
     Colours are registered when the frame has a colour image. A frame without a person
     gives an empty cloud; the caller decides what that means.
     """
-    cloud = segment_person(depth_to_points(frame.depth, calibration), options)
+    return person_cloud_and_floor(frame, calibration, options, normal_window)[0]
+
+
+def person_cloud_and_floor(frame: RGBDFrame, calibration: Calibration, options: SegmentationOptions | None = None,
+                           normal_window: int = 5) -> tuple[PointCloud, Plane | None]:
+    """:func:`person_cloud` and the floor plane its segmentation found (``None`` when none)."""
+    cloud, floor = segment_person_and_floor(depth_to_points(frame.depth, calibration), options)
     cloud = estimate_normals(cloud, normal_window)
     cloud = cloud.select(np.isfinite(cloud.normals[:, 0]))
     if frame.color is not None:
         cloud = register_colors(cloud, frame.color, calibration)
-    return cloud
+    return cloud, floor
 
 
 def save_ply(cloud: PointCloud, path: str | Path) -> None:

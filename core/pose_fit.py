@@ -36,6 +36,10 @@ older, symmetric form):
   collars, wrists, hands, feet) and a hinge beyond per-joint angle bounds;
 * temporal smoothness to the previous frame, per joint stiffer where the camera does not see
   the joint's body part now (a hidden limb holds its pose instead of drifting);
+* gravity, where the segmentation found the floor: the pelvis's up axis near the floor's
+  normal (robust, so that a real lean costs little more than a few degrees), no body point
+  below the floor and the lowest one on it (this pins the height and the legs that a skirt
+  hides); without a floor the camera's −y is the initial up direction and no term is added;
 * optional 3-D keypoints (e.g. a 2-D detector lifted by depth), robust, where given.
 """
 
@@ -52,12 +56,10 @@ from scipy.spatial.transform import Rotation
 
 from core import skeleton
 from core.body import BodyModel
-from core.pointcloud import PointCloud
+from core.pointcloud import PointCloud, Plane
 from core.skeleton import JOINT_INDEX, NUM_JOINTS
 
-# Canonical (y up, facing +z, left +x) → depth camera, for a person upright and facing the
-# camera: up is −y, facing the camera is −z, their left is the image's right (+x).
-FACING_CAMERA = torch.tensor([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+CAMERA_UP = np.array([0.0, -1.0, 0.0])  # the up direction assumed where no floor is in view (camera frame)
 A_POSE_ARM_DROP = 0.8  # radians below the T-pose: the A-pose the capture routine asks for
 HIDDEN_SOLE_M = 0.03  # person segmentation removes the bottom of the feet with the floor (metres)
 
@@ -104,6 +106,14 @@ class PoseFitOptions:
         free_space_margin_m: body points more than this in front of the observed surface are
             pushed back (metres).
         hidden_stiffness: smoothness multiplier of joints whose body part the camera does not see.
+        up_weight: weight of the gravity prior (the pelvis's up axis on the floor's normal).
+        up_scale_rad: expected tilt of the pelvis from the floor's normal (radians).
+        up_robust_rad: the tilt beyond which the gravity prior saturates (Geman–McClure, radians).
+        floor_weight: weight of the floor contact (no body point below the floor, the lowest on
+            it), in units of the observed → body term (one such point weighs like this share of
+            all observed points).
+        floor_scale_m: Geman–McClure scale of the contact: a lowest point higher than this above
+            the floor (a jump) is barely pulled down (metres).
         tangential_weight: share of the tangential offset in a point's distance.
         learning_rate: Adam step for rotations (radians) and translations (metres).
         body_to_points_weight, free_space_weight, silhouette_weight, prior_weight, smooth_weight,
@@ -137,6 +147,11 @@ class PoseFitOptions:
     occlusion_gap_m: float = 0.05
     free_space_margin_m: float = 0.02
     hidden_stiffness: float = 10.0
+    up_weight: float = 1.0
+    up_scale_rad: float = 0.05
+    up_robust_rad: float = 0.35
+    floor_weight: float = 0.05
+    floor_scale_m: float = 0.1
     tangential_weight: float = 0.1
     learning_rate: float = 0.01
     body_to_points_weight: float = 0.5
@@ -167,7 +182,8 @@ class Observation:
         pinhole: (4,) ``fx, fy, cx, cy`` of a distortion-free camera fitted to the cloud's
             points and pixels (enough to test body points against the silhouette).
         point_count: points in the whole cloud.
-        height_m: the cloud's extent along the camera's "up" (−y), metres.
+        stature_m: the person's height estimate (metres): the highest point above the floor, or
+            without a floor the cloud's extent along the camera's −y plus ``HIDDEN_SOLE_M``.
         keypoints: (24, 3) metres, NaN where unknown, or None.
         cloud_points, cloud_normals: (P, 3) float32 numpy, the whole cloud (all its points), for
             the projective terms of :class:`GaussNewtonTracker`.
@@ -184,23 +200,31 @@ class Observation:
     silhouette: torch.Tensor
     pinhole: torch.Tensor
     point_count: int
-    height_m: float
+    stature_m: float
     keypoints: torch.Tensor | None = None
     cloud_points: np.ndarray | None = None
     cloud_normals: np.ndarray | None = None
     pixel_index: np.ndarray | None = None
     scene_depth: np.ndarray | None = None
+    floor: Plane | None = None
+
+    @property
+    def up(self) -> np.ndarray:
+        """(3,) unit up direction in the camera frame: the floor's normal, else ``CAMERA_UP``."""
+        return CAMERA_UP if self.floor is None else np.asarray(self.floor.normal, np.float64)
 
 
 def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.device | str = "cpu",
                      image_size: tuple[int, int] | None = None, keypoints: np.ndarray | None = None,
-                     rng: np.random.Generator | None = None, depth_mm: np.ndarray | None = None) -> Observation | None:
+                     rng: np.random.Generator | None = None, depth_mm: np.ndarray | None = None,
+                     floor: Plane | None = None) -> Observation | None:
     """The fit's view of a person cloud, or None when it has fewer than ``options.min_points``.
 
     ``image_size`` ``(width, height)`` of the depth image bounds the silhouette (body points
     beyond it are outside the view); without it the cloud's pixel extent plus a margin is used.
     ``depth_mm`` (H, W) uint16, the frame's whole depth image (millimetres), refines the
     silhouette test (see :attr:`Observation.scene_depth`); its size must be ``image_size``.
+    ``floor``: the floor plane the segmentation found (gravity prior, contact, stature).
     """
     finite = np.isfinite(cloud.points).all(1)
     if cloud.normals is not None:
@@ -219,12 +243,20 @@ def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.d
         points=as_tensor(cloud.points[pick]), normals=as_tensor(cloud.normals[pick]),
         silhouette=torch.as_tensor(silhouette, device=device),
         pinhole=as_tensor(_fit_pinhole(cloud.points, cloud.pixels)), point_count=len(cloud),
-        height_m=float(np.ptp(cloud.points[:, 1])),
+        stature_m=_stature_m(cloud.points, floor),
         keypoints=None if keypoints is None else as_tensor(keypoints),
         cloud_points=np.asarray(cloud.points, np.float32), cloud_normals=np.asarray(cloud.normals, np.float32),
         pixel_index=pixel_index,
-        scene_depth=None if depth_mm is None else np.asarray(depth_mm, np.float32) / 1000.0,
+        scene_depth=None if depth_mm is None else np.asarray(depth_mm, np.float32) / 1000.0, floor=floor,
     )
+
+
+def _stature_m(points: np.ndarray, floor: Plane | None) -> float:
+    """Standing height (metres) of a person seen as (N, 3) points: the highest point above the
+    floor, or without one the extent along −y plus the soles the segmentation removed."""
+    if floor is None:
+        return float(np.ptp(points[:, 1])) + HIDDEN_SOLE_M
+    return float(floor.signed_distance(points.astype(np.float64)).max())
 
 
 def _silhouette(pixels: np.ndarray, image_size: tuple[int, int] | None, margin: int) -> np.ndarray:
@@ -317,6 +349,7 @@ class PoseFitter:
         self.prior_weights, self.angle_bounds = _prior_tables(body.device, body.dtype)
         self.set_phenotype(body.default_phenotype())
         self._tracker: GaussNewtonTracker | None = None
+        self.floor: Plane | None = None  # the clip's floor (see :meth:`clip_floor`)
         self._recent_residuals: list[float] = []  # residuals (mm) of the last tracked frames
 
     # ------------------------------------------------------------------ shape
@@ -405,7 +438,29 @@ class PoseFitter:
         total = to_body.sum() + options.body_to_points_weight * to_points.sum()
         total = total + options.prior_weight * self._prior(local_pose)
         total = total + options.smooth_weight * self._smoothness(local_pose, root, trans, previous)
+        total = total + self._floor_energy(posed, root)
         return total + options.keypoint_weight * self._keypoint_term(posed.joints, observations)
+
+    def _floor_energy(self, posed: _Posed, root: torch.Tensor) -> torch.Tensor:
+        """Gravity prior and floor contact of a batch (zero without a floor); the same terms and
+        weights as :meth:`GaussNewtonTracker._floor_terms`."""
+        if self.floor is None:
+            return root.new_zeros(())
+        options = self.options
+        up = torch.as_tensor(self.floor.normal, dtype=root.dtype, device=root.device)
+        tilt = ((root[:, :, 1] - up) ** 2).sum(-1)
+        gravity = options.up_weight / options.up_scale_rad**2 * _gm_cost(tilt, options.up_robust_rad)
+        height = posed.points @ up + self.floor.offset
+        below = (torch.relu(-height) ** 2).sum(-1)
+        contact = _gm_cost(height.min(-1).values ** 2, options.floor_scale_m)
+        return gravity.sum() + options.floor_weight / options.robust_scale_m**2 * (below + contact).sum()
+
+    def clip_floor(self, observation: Observation) -> Plane | None:
+        """The clip's floor: the first one found since :meth:`fit_first` (the camera stands still
+        during a capture, and one estimate keeps the up direction from jittering)."""
+        if self.floor is None:
+            self.floor = observation.floor
+        return self.floor
 
     def _robust(self, offset: torch.Tensor, normal: torch.Tensor, outside_sign: float) -> torch.Tensor:
         """Geman–McClure of a point-to-plane distance with a little tangential offset: (..., ) ∈ [0, 1).
@@ -514,7 +569,8 @@ class PoseFitter:
         above ``bad_start_residual_mm`` retries from four headings × three arm poses (Adam)."""
         options = self.options
         self._recent_residuals = []
-        self.set_phenotype(self.stature_phenotype(observation.height_m + HIDDEN_SOLE_M))
+        self.floor = observation.floor
+        self.set_phenotype(self.stature_phenotype(observation.stature_m))
         root, local_pose, trans = initial_guesses(observation, headings=(0.0,), arm_drops=(A_POSE_ARM_DROP,))
         result = self._gauss_newton_first(observation, FitResult(
             torch.cat([skeleton.matrix_to_axis_angle(root)[:, None], local_pose], 1), trans, trans.new_zeros(1)))
@@ -726,6 +782,7 @@ class GaussNewtonTracker:
         constant-velocity prediction from ``before`` and ``previous`` (root, trans), starting from
         ``start`` (default: the prediction)."""
         predicted = _predict(previous, before)
+        floor = self.fitter.clip_floor(observation)
         state = predicted if start is None else start
         view = _ProjectiveView(observation)
         stiffness = np.ones(NUM_JOINTS - 1)
@@ -738,6 +795,8 @@ class GaussNewtonTracker:
             self._pose_terms(normal, posed, state, previous, predicted, stiffness)
             if observation.keypoints is not None:
                 self._keypoint_terms(normal, posed, observation.keypoints.detach().cpu().double().numpy())
+            if floor is not None:
+                self._floor_terms(normal, posed, state, floor)
             step = _solve(normal, self.options.damping)
             state = apply_step(state, step, posed.local_jacobian)
         return state, self._residual_mm(self.posed(state), observation)
@@ -836,6 +895,26 @@ class GaussNewtonTracker:
         trans_rows[:, 3 * NUM_JOINTS:] = np.eye(3)
         normal.add(trans_rows, state.trans - predicted.trans, options.smooth_weight / options.smooth_scale_m**2)
 
+    def _floor_terms(self, normal: _Normal, posed: _PosedFrame, state: FrameState, floor: Plane) -> None:
+        """Adds the gravity prior (the pelvis's up axis towards the floor's normal, robust) and the
+        floor contact (body points below the floor pushed up, the lowest point onto it, robust:
+        a jump is barely pulled down)."""
+        options = self.options
+        up = np.asarray(floor.normal, np.float64)
+        root_up = state.root[:, 1]
+        tilt = root_up - up
+        root_rows = np.zeros((3, _PARAMS))
+        root_rows[:, :3] = -_skew(root_up)  # a world increment ω moves the up axis by ω × up
+        weight = options.up_weight / options.up_scale_rad**2 * _gm_weight(np.linalg.norm(tilt), options.up_robust_rad)
+        normal.add(root_rows, tilt, weight)
+        height = posed.points @ up + floor.offset
+        touching = height < 0.0
+        lowest = int(np.argmin(height))
+        touching[lowest] = True
+        weights = np.where(height[touching] < 0.0, 1.0, _gm_weight(height[touching], options.floor_scale_m))
+        rows = np.einsum("c,mcp->mp", up, posed.jacobian[touching])
+        normal.add(rows, height[touching], options.floor_weight / options.robust_scale_m**2 * weights)
+
     def _keypoint_terms(self, normal: _Normal, posed: _PosedFrame, keypoints: np.ndarray) -> None:
         """Adds robust joint-to-keypoint offsets for the known (24, 3) keypoints (metres)."""
         known = np.flatnonzero(np.isfinite(keypoints).all(1))
@@ -908,6 +987,12 @@ def _gm_weight(residual: np.ndarray, scale: np.ndarray | float) -> np.ndarray:
     return (scale**2 / (residual**2 + scale**2)) ** 2
 
 
+def _gm_cost(squared: torch.Tensor, scale: float) -> torch.Tensor:
+    """Geman–McClure cost ``σ² r²/(r²+σ²)`` of squared residuals: ≈ r² near zero, at most σ²
+    (the cost whose IRLS weight is :func:`_gm_weight`)."""
+    return scale**2 * squared / (squared + scale**2)
+
+
 def _solve(normal: _Normal, damping: float) -> np.ndarray:
     """Levenberg–Marquardt step (75,) of the accumulated normal equations."""
     hessian = normal.hessian + damping * np.diag(np.diag(normal.hessian)) + 1e-9 * np.eye(_PARAMS)
@@ -954,15 +1039,25 @@ def _rest_world(corrections: np.ndarray) -> np.ndarray:
     return np.stack(world)
 
 
+def upright_facing_camera(up: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation canonical (y up, facing +z, left +x) → camera frame of a person standing
+    along ``up`` (3,) (unit, camera frame) and facing the camera: their front is the camera's −z
+    made perpendicular to ``up``, their left ``up × front`` (the image's right when upright)."""
+    front = np.array([0.0, 0.0, -1.0]) + up[2] * up
+    front /= np.linalg.norm(front)
+    return np.stack([np.cross(up, front), up, front], axis=1)
+
+
 def initial_guesses(observation: Observation, headings: tuple[float, ...],
                     arm_drops: tuple[float, ...]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Starting roots (C, 3, 3), local poses (C, 23, 3) and trans (C, 3) for a first frame:
-    upright (up = −camera y), turned by each heading (radians about the body's up axis; 0 faces
-    the camera), arms lowered from the T-pose by each arm drop; the pelvis a little behind
-    the points' centroid (the camera sees the body's front)."""
+    upright (along :attr:`Observation.up`), turned by each heading (radians about the body's up
+    axis; 0 faces the camera), arms lowered from the T-pose by each arm drop; the pelvis a
+    little behind the points' centroid (the camera sees the body's front)."""
     device, dtype = observation.points.device, observation.points.dtype
     centroid = observation.points.mean(0)
     pelvis = centroid + torch.tensor([0.0, 0.0, 0.08], device=device, dtype=dtype)
+    upright = torch.as_tensor(upright_facing_camera(observation.up), dtype=dtype)
     roots, poses = [], []
     for heading in headings:
         turn = skeleton.axis_angle_to_matrix(torch.tensor([0.0, heading, 0.0], dtype=dtype))
@@ -970,7 +1065,7 @@ def initial_guesses(observation: Observation, headings: tuple[float, ...],
             pose = torch.zeros(NUM_JOINTS - 1, 3, dtype=dtype)
             pose[JOINT_INDEX["left_shoulder"] - 1, 2] = -drop
             pose[JOINT_INDEX["right_shoulder"] - 1, 2] = drop
-            roots.append(FACING_CAMERA.to(dtype) @ turn)
+            roots.append(upright @ turn)
             poses.append(pose)
     count = len(roots)
     return (torch.stack(roots).to(device), torch.stack(poses).to(device), pelvis.expand(count, 3).clone())

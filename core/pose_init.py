@@ -33,15 +33,16 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation, Slerp
+from threadpoolctl import threadpool_limits
 
 from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
 from core.body import BodyModel
-from core.pointcloud import PointCloud, person_cloud
+from core.pointcloud import PointCloud, person_cloud_and_floor
 from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
 
-POSES_VERSION = 1
+POSES_VERSION = 2  # 2: gravity prior and floor contact
 KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
 """Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
 
@@ -202,7 +203,21 @@ def fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]],
     ``count`` (for progress) is the number of frames expected; ``image_size`` ``(w, h)`` of the
     depth image, for bare clouds (taken from the calibration otherwise), enables the
     out-of-view check. ``name`` is used in error messages. See :func:`fit_recording_poses`.
+
+    NumPy's BLAS runs single-threaded meanwhile: the tracker's products (75 unknowns, ~10³ rows)
+    gain nothing from threads, and idle-spinning BLAS threads on a busy 2-core CPU made each
+    frame ~2.5× slower (0.55 → 0.21 s per frame, measured with other jobs running).
     """
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_pose_track(frames, count, device, progress, should_stop, options, keypoints, body, image_size, name)
+
+
+def _fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]], count: int | None,
+                    device: str | torch.device, progress: Callable[[int, int], None] | None,
+                    should_stop: Callable[[], bool] | None, options: PoseFitOptions | None,
+                    keypoints: KeypointSource | None, body: BodyModel | None, image_size: tuple[int, int] | None,
+                    name: str) -> PoseTrack:
+    """:func:`fit_pose_track` itself."""
     options = options or PoseFitOptions()
     fitter = PoseFitter(body or BodyModel.load(device), options)
     tracker = _Tracker(fitter, name)
@@ -229,13 +244,13 @@ def _observe(item: PointCloud | tuple[RGBDFrame, Calibration], position: int, op
              rng: np.random.Generator) -> tuple[Observation | None, tuple[int, int] | None, int]:
     """The observation of one stream item, its depth image size and its frame index."""
     if isinstance(item, PointCloud):
-        cloud, index, size, points_3d, depth_mm = item, position, image_size, None, None
+        cloud, index, size, points_3d, depth_mm, floor = item, position, image_size, None, None, None
     else:
         frame, calibration = item
-        cloud = person_cloud(frame, calibration)
+        cloud, floor = person_cloud_and_floor(frame, calibration)
         index, size, depth_mm = frame.index, (calibration.depth.width, calibration.depth.height), frame.depth
         points_3d = keypoints(frame, calibration, cloud) if keypoints is not None else None
-    return make_observation(cloud, options, device, size, points_3d, rng, depth_mm), size, index
+    return make_observation(cloud, options, device, size, points_3d, rng, depth_mm, floor), size, index
 
 
 class _Tracker:

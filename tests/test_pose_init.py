@@ -12,11 +12,12 @@ from scipy.spatial.transform import Rotation
 
 from capture.frames import CaptureError, RGBDFrame
 from capture.mkv_writer import MkvWriter
-from capture.subjects import BodySubject
-from capture.synthetic import SyntheticSource
+from capture.subjects import SUBJECTS, BodySubject
+from capture.synthetic import CameraPlacement, SyntheticSource
 from core.body import BodyModel
-from core.pointcloud import PointCloud
-from core.pose_fit import GaussNewtonTracker, PoseFitOptions, PoseFitter, apply_step, FrameState
+from core.pointcloud import PointCloud, person_cloud
+from core.pose_fit import (CAMERA_UP, GaussNewtonTracker, PoseFitOptions, PoseFitter, apply_step, FrameState,
+                           upright_facing_camera)
 from core.pose_init import (FrameStatus, PoseInitError, PoseTrack, fit_pose_track, fit_recording_poses,
                             interpolate_invalid, load_cached, poses_path)
 
@@ -183,3 +184,57 @@ def test_a_residual_jump_triggers_recovery_only_above_the_recent_median(body):
     assert not fitter._residual_jumped(7.5)
     assert fitter._residual_jumped(12.0)
 
+
+
+PITCH_DEG = 12.0  # a camera pitched down this much sees an upright person tilted in its own frame
+
+
+@pytest.fixture(scope="module")
+def pitched_clip():
+    """2 frames of the capture routine of a subject in a long skirt (which hides the legs' line)
+    seen by a camera pitched down by 12°, and the true up direction (the world's z) and floor
+    offset in the camera frame."""
+    subject = BodySubject(motion="routine", phenotype={"height": 0.65, "weight": 0.6}, garments=SUBJECTS["skirt"],
+                          num_frames=2)
+    source = SyntheticSource(subject, render_color=False, camera=CameraPlacement(tilt_deg=PITCH_DEG))
+    frames = [source.frame(index) for index in range(2)]
+    world_to_camera = source.ground_truth(0).world_to_camera
+    up = world_to_camera[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    return frames, source.calibration, up, -float(up @ world_to_camera[:3, 3])
+
+
+def _tilts_deg(track: PoseTrack, up: np.ndarray) -> np.ndarray:
+    """(N,) angle between each fitted pelvis's up axis and the true up (degrees)."""
+    pelvis_up = Rotation.from_rotvec(track.poses[:, 0].astype(np.float64)).as_matrix()[:, :, 1]
+    return np.degrees(np.arccos(np.clip(pelvis_up @ up, -1.0, 1.0)))
+
+
+def test_the_floor_gives_the_up_direction_of_a_pitched_camera_and_the_feet_stand_on_it(body, pitched_clip):
+    """The person stands upright on the floor in a skirt; the camera is pitched by 12°. With the
+    floor the segmentation finds, the fitted pelvis is upright in the world and the body's lowest
+    point lies on the floor; from bare clouds (no floor: up assumed along the camera's −y, and the
+    skirt does not show the legs' line) the same frames come out tilted."""
+    frames, calibration, up, offset = pitched_clip
+    quick = PoseFitOptions(shape_iterations=10, first_gauss_newton_iterations=15)  # the root, not the shape
+    with_floor = fit_pose_track([(frame, calibration) for frame in frames], body=body, options=quick)
+    assert _tilts_deg(with_floor, up).max() < 2.0
+    with torch.no_grad():
+        vertices = body(torch.as_tensor(with_floor.poses), torch.as_tensor(with_floor.trans),
+                        torch.as_tensor(with_floor.phenotype)).vertices.numpy()
+    lowest = (vertices @ up + offset).min(axis=1)
+    assert np.abs(lowest).max() < 0.015  # metres: the soles on the floor (the true lowest point is on it)
+
+    size = (calibration.depth.width, calibration.depth.height)
+    bare = fit_pose_track([person_cloud(frame, calibration) for frame in frames], body=body, image_size=size,
+                          options=quick)
+    assert _tilts_deg(bare, up).mean() > _tilts_deg(with_floor, up).mean() + 2.0
+
+
+def test_upright_facing_camera_puts_the_body_axes_along_up_and_towards_the_camera():
+    np.testing.assert_allclose(upright_facing_camera(CAMERA_UP), np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    up = Rotation.from_rotvec([-np.radians(PITCH_DEG), 0.0, 0.0]).apply(CAMERA_UP)
+    rotation = upright_facing_camera(up)
+    np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-12)
+    assert np.linalg.det(rotation) > 0.0
+    np.testing.assert_allclose(rotation[:, 1], up, atol=1e-12)
+    assert rotation[2, 2] < -0.95 and abs(rotation[:, 2] @ up) < 1e-12  # faces the camera, level

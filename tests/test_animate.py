@@ -1,0 +1,200 @@
+"""Animation: fast frames are the rig skinned, exact frames follow the pose-conditioned SDF,
+cancelling stops, the far-pose warning, and the ``animate`` CLI (folder, exit codes).
+
+The avatar is built cheaply: the fitted body's canonical shape as its SDF (plus, in one
+test, a bulge on the belly whose height depends on the pose conditioning in a known way)
+and a skinning network trained for a few hundred steps on the body model's weights.
+"""
+
+import math
+import types
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import scipy.spatial
+import torch
+from torch import nn
+
+from app.cli import main
+from core.animate import animate, pose_distance, write_mesh_sequence
+from core.avatar import AVATAR_FILE, Avatar
+from core.body import BodyModel
+from core.body_sdf import BodySDF
+from core.fit import PRESETS, cpu_compute
+from core.metrics import evaluate
+from core.motion import Motion
+from core.pina import PinaModel, canonical_body
+from core.rig import pose_transforms, rig_avatar, skin
+from core.skeleton import JOINT_INDEX
+
+CONFIG = replace(PRESETS["tiny"], threads=1)
+RESOLUTION = 40
+BULGE_CENTRE = np.array([0.0, 0.15, 0.12])  # canonical metres: in front of the belly
+BULGE_HEIGHT_M = 0.04  # per radian of pose away from the rest conditioning (capped at 1 rad)
+
+
+class BodyShapeSDF(nn.Module):
+    """The canonical body's exact signed distance, minus an optional pose-driven bulge:
+    ``sdf(x, c) = d_body(x) − h(c) · exp(−|x − centre|² / (2 · 0.05²))`` with
+    ``h(c) = BULGE_HEIGHT_M · min(1, π‖c‖)`` (``c`` the pose conditioning, /π radians)."""
+
+    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, bulge: bool) -> None:
+        super().__init__()
+        self.body, self.bulge = BodySDF(vertices, faces), bulge
+
+    def forward(self, points: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        distance = self.body.signed_distance(points)
+        if not self.bulge:
+            return distance
+        height = BULGE_HEIGHT_M * (math.pi * condition.norm(dim=-1)).clamp(max=1.0)
+        centre = torch.as_tensor(BULGE_CENTRE, dtype=points.dtype)
+        return distance - height * torch.exp(-((points - centre) ** 2).sum(-1) / (2 * 0.05**2))
+
+
+@pytest.fixture(scope="module")
+def body_model():
+    return BodyModel.load()
+
+
+@pytest.fixture(scope="module")
+def model(body_model):
+    """A PinaModel at rest training poses whose skinning network learnt the body's weights."""
+    torch.manual_seed(0)
+    body = canonical_body(body_model, body_model.default_phenotype())
+    poses, trans = torch.zeros(3, 24, 3), torch.zeros(3, 3)
+    model = PinaModel(CONFIG.model, body, poses, trans, body_model.skinning_transforms)
+    vertices = body.vertices.float()
+    tree = scipy.spatial.cKDTree(vertices.numpy())
+    optimizer = torch.optim.Adam(model.skinning.parameters(), lr=3e-3)
+    with cpu_compute(torch.device("cpu"), 1):  # flushed denormals: Softplus(β=100) is slow without
+        for _ in range(300):
+            points = vertices[torch.randint(len(vertices), (1024,))] + 0.01 * torch.randn(1024, 3)
+            _, closest = tree.query(points.numpy())
+            loss = ((model.skinning(points) - body.weights[torch.as_tensor(closest)]) ** 2).sum(-1).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+    return model
+
+
+def make_avatar(model, body_model, bulge: bool) -> Avatar:
+    shaped = PinaModel(CONFIG.model, model.body, model.base_poses, model.base_trans, body_model.skinning_transforms)
+    shaped.load_state_dict(model.state_dict())
+    shaped.sdf = BodyShapeSDF(model.body.vertices, model.body.faces, bulge)
+    return Avatar(shaped, body_model, CONFIG, np.arange(3), {})
+
+
+def knee_motion(frames: int = 3) -> Motion:
+    """The left knee unbending from 0.8 rad to 0.3 rad, standing at the origin (y-up world)."""
+    poses = np.zeros((frames, 24, 3))
+    poses[:, JOINT_INDEX["left_knee"], 0] = np.linspace(0.8, 0.3, frames)
+    return Motion(poses, np.zeros((frames, 3)), 30.0, "knee")
+
+
+def test_fast_frames_are_the_rig_skinned_by_each_pose(model, body_model):
+    avatar = make_avatar(model, body_model, bulge=False)
+    motion = knee_motion(4)
+    rig = rig_avatar(avatar, RESOLUTION)
+    frames = list(animate(avatar, motion, "fast", rig=rig))
+    assert [f.index for f in frames] == [0, 1, 2, 3] and all(f.total == 4 for f in frames)
+    expected = skin(rig, pose_transforms(avatar, motion.poses, motion.trans)).numpy()
+    for frame, posed in zip(frames, expected):
+        assert frame.vertices.shape == (rig.num_vertices, 3) and frame.vertices.dtype == np.float32
+        assert np.array_equal(frame.faces, rig.faces)
+        np.testing.assert_allclose(frame.vertices, posed, atol=1e-6)
+        np.testing.assert_allclose(np.linalg.norm(frame.normals, axis=1), 1.0, atol=1e-4)
+    # the left foot moves with the bending knee; the head stays
+    assert not np.allclose(frames[0].vertices, frames[-1].vertices, atol=0.02)
+
+
+def test_exact_lands_where_fast_does_on_a_body_tight_avatar(model, body_model):
+    avatar = make_avatar(model, body_model, bulge=False)
+    motion = knee_motion(1)
+    rig = rig_avatar(avatar, RESOLUTION)
+    fast = next(animate(avatar, motion, "fast", rig=rig))
+    exact = next(animate(avatar, motion, "exact", RESOLUTION, rig=rig))
+    metrics = evaluate((exact.vertices, exact.faces), (fast.vertices, fast.faces), samples=20_000,
+                       volume_samples=50_000)
+    assert metrics.chamfer_l2_cm < 0.5 and metrics.iou > 0.9
+
+
+def test_exact_follows_the_pose_dependent_shape_and_fast_does_not(model, body_model):
+    avatar = make_avatar(model, body_model, bulge=True)
+    motion = knee_motion(1)  # 0.8 rad from the (rest) training poses: a 3.2 cm bulge
+    rig = rig_avatar(avatar, RESOLUTION)  # conditioned on the mean training pose: no bulge
+    fast = next(animate(avatar, motion, "fast", rig=rig))
+    exact = next(animate(avatar, motion, "exact", RESOLUTION, rig=rig))
+
+    def front_of_belly(vertices: np.ndarray) -> float:
+        near = np.linalg.norm(vertices[:, [0, 1]] - BULGE_CENTRE[[0, 1]], axis=1) < 0.04
+        return float(vertices[near, 2].max())
+
+    assert front_of_belly(exact.vertices) - front_of_belly(fast.vertices) > 0.02
+    # away from the bulge both stay on the body
+    far = np.linalg.norm(exact.vertices - BULGE_CENTRE, axis=1) > 0.2
+    distance = BodySDF(fast.vertices, fast.faces).signed_distance(torch.from_numpy(exact.vertices[far])).abs()
+    assert float(distance.mean()) < 0.005
+
+
+def test_cancel_stops_before_the_next_frame(model, body_model):
+    avatar = make_avatar(model, body_model, bulge=False)
+    seen = []
+    for frame in animate(avatar, knee_motion(10), "fast", RESOLUTION, should_stop=lambda: len(seen) >= 2):
+        seen.append(frame.index)
+    assert seen == [0, 1]
+
+
+def test_a_pose_far_from_training_warns_and_still_meshes(model, body_model):
+    avatar = make_avatar(model, body_model, bulge=False)
+    motion = knee_motion(2)
+    motion.poses[1, JOINT_INDEX["right_elbow"], 1] = 2.0
+    distance, joint = pose_distance(avatar, motion.poses)
+    assert distance[1] == pytest.approx(2.0, abs=1e-6) and joint[1] == JOINT_INDEX["right_elbow"]
+    with pytest.warns(UserWarning, match="right_elbow"):
+        frames = list(animate(avatar, motion, "fast", RESOLUTION))
+    assert len(frames) == 2
+
+
+def test_mesh_sequence_files(model, body_model, tmp_path):
+    avatar = make_avatar(model, body_model, bulge=False)
+    frames = list(animate(avatar, knee_motion(2), "fast", RESOLUTION))
+    paths = write_mesh_sequence(frames, tmp_path / "seq", "obj")
+    assert [p.name for p in paths] == ["frame_0000.obj", "frame_0001.obj"]
+    assert sorted(p.name for p in (tmp_path / "seq").iterdir()) == ["frame_0000.obj", "frame_0001.obj"]
+
+
+@pytest.fixture(scope="module")
+def avatar_dir(model, tmp_path_factory):
+    """The tiny model saved as an avatar folder (its own networks: a sphere-like SDF)."""
+    folder = tmp_path_factory.mktemp("avatar")
+    data = types.SimpleNamespace(body=model.body, frames=np.arange(3),
+                                 frameset=types.SimpleNamespace(frame_indices=np.arange(3)))
+    Avatar.save(model, data, CONFIG, folder)
+    return folder
+
+
+def test_cli_writes_the_frames_folder(avatar_dir, tmp_path, capsys):
+    motion = tmp_path / "knee.npz"
+    knee_motion(3).save_npz(motion)
+    out = tmp_path / "frames"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        code = main(["animate", str(avatar_dir), "--motion", str(motion), "--resolution", "32", "--out", str(out),
+                     "--quiet"])
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == ["frame_0000.ply", "frame_0001.ply", "frame_0002.ply"]
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_cli_bad_motion_and_damaged_avatar_exit_2(avatar_dir, tmp_path, capsys):
+    out = tmp_path / "frames"
+    assert main(["animate", str(avatar_dir), "--motion", "no_such_dance", "--out", str(out)]) == 2
+    assert "no_such_dance" in capsys.readouterr().err
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / AVATAR_FILE).write_bytes((avatar_dir / AVATAR_FILE).read_bytes()[:1000])
+    assert main(["animate", str(damaged), "--motion", "walk_in_place", "--out", str(out)]) == 2
+    assert "damaged" in capsys.readouterr().err
+    assert not out.exists()
