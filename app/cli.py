@@ -314,17 +314,31 @@ def cmd_animate(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The main job on a shipped default: record a synthetic capture and summarise it."""
-    from capture.mkv_reader import MkvReader
+    """The main job on the shipped synthetic default, end to end: a capture of a clothed
+    subject doing the capture routine → an avatar (poses, PINA fit, canonical mesh) → its
+    quality against the ground truth → a rigged .glb that walks.
+
+    A rerun reuses the capture and resumes or reuses the fit, so an interrupted demo goes on.
+    """
+    from capture.synthetic import ground_truth_folder
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    recording = out / "synthetic.mkv"
-    cmd_record(argparse.Namespace(source="synthetic", seconds=args.seconds, fps=30, seed=0,
-                                  out=recording, quiet=args.quiet))
-    with MkvReader(recording) as reader:
-        print(describe_recording(reader))
-    return cmd_points(argparse.Namespace(file=recording, frame=0, out=out / "person.ply"))
+    recording, avatar = out / "capture.mkv", out / "avatar"
+    common = {"quiet": args.quiet, "device": args.device}
+    if recording.exists() and ground_truth_folder(recording).is_dir():
+        print(f"reusing {recording}")
+    else:
+        cmd_synth(argparse.Namespace(subject=args.subject, motion="routine", seconds=args.seconds, fps=args.fps,
+                                     seed=0, clean=False, out=recording, quiet=args.quiet))
+    cmd_fit(argparse.Namespace(file=recording, out=avatar, preset=args.preset, no_pose_opt=False, restart=False,
+                               **common))
+    cmd_eval(argparse.Namespace(avatar=avatar, gt=ground_truth_folder(recording), frames=4,
+                                resolution=args.resolution // 2, device=args.device))
+    cmd_export(argparse.Namespace(avatar=avatar, motion=["walk_in_place"], baked=False, max_targets=None,
+                                  resolution=args.resolution, out=out / "avatar.glb", **common))
+    print(f"done: open {out / 'avatar.glb'} in Blender or a glTF viewer, or run `pina-studio gui {recording}`")
+    return 0
 
 
 def cmd_gui(args: argparse.Namespace) -> int:
@@ -429,9 +443,14 @@ def build_parser() -> argparse.ArgumentParser:
     anim.add_argument("--quiet", action="store_true")
     anim.set_defaults(run=cmd_animate)
 
-    demo = sub.add_parser("demo", help="run the main job on the shipped synthetic default")
+    demo = sub.add_parser("demo", help="the main job on the shipped synthetic default: capture → avatar → .glb")
     demo.add_argument("--out", type=Path, default=Path("demo"))
-    demo.add_argument("--seconds", type=_positive_float, default=2.0)
+    demo.add_argument("--subject", default="trousers", help="body, skirt, top, trousers or outfit")
+    demo.add_argument("--seconds", type=_positive_float, default=None, help="length of the capture (default: the whole 12 s routine)")
+    demo.add_argument("--fps", type=int, choices=(5, 15, 30), default=5)
+    demo.add_argument("--preset", choices=("tiny", "fast", "standard", "best"), default="fast")
+    demo.add_argument("--resolution", type=int, default=256, help="grid of the exported mesh (evaluation: half)")
+    demo.add_argument("--device", default="cpu")
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(run=cmd_demo)
 

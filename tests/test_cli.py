@@ -84,3 +84,18 @@ def test_synth_writes_a_capture_and_its_ground_truth(tmp_path, capsys):
 def test_synth_unknown_subject_is_one_sentence(tmp_path):
     result = run_cli("synth", "--subject", "cape", "--out", str(tmp_path / "x.mkv"), "--quiet")
     assert result.returncode == 2 and "Traceback" not in result.stderr and "cape" in result.stderr
+
+
+def test_demo_runs_the_main_job_end_to_end_and_a_rerun_reuses_it(tmp_path, capsys):
+    """capture → avatar → metrics → .glb; the second run reuses the capture and the finished fit."""
+    args = ["demo", "--out", str(tmp_path), "--subject", "body", "--seconds", "1", "--preset", "tiny", "--resolution", "64", "--quiet"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "mean over" in printed and "IoU" in printed
+    assert (tmp_path / "capture.mkv").exists() and (tmp_path / "avatar" / "canonical.ply").exists()
+    import pygltflib
+
+    glb = pygltflib.GLTF2().load(str(tmp_path / "avatar.glb"))
+    assert len(glb.skins[0].joints) == 24 and glb.animations[0].name == "walk_in_place"
+    assert main(args) == 0
+    assert "reusing" in capsys.readouterr().out
