@@ -35,7 +35,7 @@ from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
 from core.pointcloud import person_cloud
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3  # 3: occluded leg pieces (below a skirt) join the person
 MIN_PERSON_POINTS = 200  # fewer points than this in a frame: no usable person in it
 NORMAL_WINDOW = 9  # pixels (see the module doc)
 

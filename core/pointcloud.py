@@ -93,6 +93,10 @@ class SegmentationOptions:
         attach_distance_m, attach_min_points: smaller clusters of at least this many
             points within this distance (metres, 3-D) of the person join it
             (:func:`attached_clusters`: limbs cut off on the depth grid).
+        occluded_max_gap_m: smaller clusters (of at least ``attach_min_points`` points, no
+            bigger than the person) that the person occludes in the image, at most this far
+            behind the person's surface where they meet, join it too
+            (:func:`occluded_clusters`: legs below a skirt, an arm behind the torso).
         seed: seed of the RANSAC sampling, so results are reproducible.
     """
 
@@ -108,6 +112,7 @@ class SegmentationOptions:
     candidate_clusters: int = 4
     attach_distance_m: float = 0.05
     attach_min_points: int = 30
+    occluded_max_gap_m: float = 0.5
     min_person_size_m: float = 0.5
     seed: int = 0
 
@@ -251,7 +256,8 @@ def segment_person_and_floor(cloud: PointCloud, options: SegmentationOptions | N
         members = labels == label
         size = np.linalg.norm(np.ptp(cloud.points[members], axis=0))
         if options.min_person_size_m <= size <= options.max_person_size_m:
-            return cloud.select(members | attached_clusters(cloud, labels, members, options)), floor
+            joined = attached_clusters(cloud, labels, members, options) | occluded_clusters(cloud, labels, members, options)
+            return cloud.select(members | joined), floor
     return PointCloud.empty(), floor
 
 
@@ -276,6 +282,37 @@ def attached_clusters(cloud: PointCloud, labels: np.ndarray, person: np.ndarray,
     distance, _ = cKDTree(cloud.points[person]).query(cloud.points[others], distance_upper_bound=options.attach_distance_m)
     touching = np.unique(labels[others][np.isfinite(distance)])
     return np.isin(labels, touching) & ~person
+
+
+_OCCLUSION_REACH_PX = 2  # pixels between a person's outline and what it occludes (edge pixels without depth)
+
+
+def occluded_clusters(cloud: PointCloud, labels: np.ndarray, person: np.ndarray,
+                      options: SegmentationOptions) -> np.ndarray:
+    """``(N,)`` bool: points of smaller clusters that the person occludes.
+
+    A leg seen below a long skirt is cut off the body's cluster by the depth jump at the hem,
+    and the hem may hang 10–25 cm in front of it — too far for :func:`attached_clusters`. In the
+    image the leg touches the person's outline from behind: clusters of at least
+    ``attach_min_points`` points, no bigger than the person, with pixels within
+    ``_OCCLUSION_REACH_PX`` of a person pixel that lies in front of them by at most
+    ``occluded_max_gap_m``, join it. The floor is gone by now; a wall or furniture behind the
+    person is farther away or bigger than the person.
+    """
+    u, v = cloud.pixels[:, 0], cloud.pixels[:, 1]
+    u0, v0 = int(u.min()), int(v.min())
+    z = cloud.points[:, 2]
+    person_depth = np.full((int(v.max()) - v0 + 1, int(u.max()) - u0 + 1), np.inf, np.float32)
+    person_depth[v[person] - v0, u[person] - u0] = z[person]
+    reach = 2 * _OCCLUSION_REACH_PX + 1
+    nearest_in_front = cv2.erode(person_depth, np.ones((reach, reach), np.uint8))[v - v0, u - u0]
+    behind = ~person & (z > nearest_in_front) & (z - nearest_in_front <= options.occluded_max_gap_m)
+    candidates = np.unique(labels[behind])
+    counts = np.bincount(labels, minlength=labels.max() + 1)
+    person_size = np.linalg.norm(np.ptp(cloud.points[person], axis=0))
+    joined = [label for label in candidates if counts[label] >= options.attach_min_points
+              and np.linalg.norm(np.ptp(cloud.points[labels == label], axis=0)) <= person_size]
+    return np.isin(labels, joined) & ~person
 
 
 def fit_floor_plane(points: np.ndarray, options: SegmentationOptions) -> Plane | None:

@@ -12,24 +12,30 @@ saw it.
 
 Two optimisers share the terms below:
 
-* the first frame (root, pose, then the phenotype once for the clip) starts from an upright
-  A-pose facing the camera and is fitted by :class:`GaussNewtonTracker` plus a short Adam
-  fit of the phenotype (:meth:`PoseFitter.fit`, shape linearised by finite differences);
+* the first frame (the phenotype once for the clip, from the person's stature; root, pose)
+  starts from an upright A-pose facing the camera, standing on the floor, and is fitted by
+  :class:`GaussNewtonTracker`, optionally followed by a short Adam fit of the phenotype
+  (:meth:`PoseFitter.fit`, shape linearised by finite differences; ``shape_iterations``);
 * every later frame is fitted by :class:`GaussNewtonTracker`: Gauss–Newton with closed-form
   skinning Jacobians, from a constant-velocity prediction, in a handful of iterations; a frame
   whose residual jumps above the recent frames' is refitted from the previous frame turned by
   a few headings (:meth:`PoseFitter.track`).
 
-Terms (Gauss–Newton; the Adam energy :meth:`PoseFitter.energy` has the first three in an
-older, symmetric form):
+Terms (Gauss–Newton; the Adam energy :meth:`PoseFitter.energy` has the data terms, with the
+same hidden points, in an older, symmetric form):
 
+* visibility, decided projectively (:class:`_RayLookup`): a body point is hidden where the
+  observed surface at its own pixel lies more than ``occlusion_gap_m`` in front of it (a leg
+  behind a skirt, an arm behind the torso); hidden points are matched to nothing, only kept
+  behind the observed surface (free space) and held in time (smoothness);
 * observed → body: each observed point to the tangent plane of its nearest body point,
   Geman–McClure robust and clothing-aware: the same curvature on both sides, but where the
   observed surface lies outside the body (clothing, which a plain body cannot explain) the
   cost saturates at a smaller scale, so a garment neither inflates the body nor pulls it out;
-* body → observed, projective: a body point facing the camera to the observed point at its
-  own pixel, where their depths and normals agree (clothing-aware likewise) — occluded body
-  points (behind clothing or another limb) ask for nothing;
+  a point whose nearest body point is hidden counts ``hidden_match_weight`` (0: the skirt
+  says nothing about where the legs behind it are);
+* body → observed, projective: a visible body point facing the camera to the observed point
+  at its own pixel, where their depths and normals agree (clothing-aware likewise);
 * free space: body points in front of the observed surface, or projecting beside the
   person's silhouette onto pixels where the camera saw the scene behind them, are pushed back;
 * pose prior: weighted L2 towards zero for joints the depth barely sees (spine, neck,
@@ -89,7 +95,10 @@ class PoseFitOptions:
         observed_points: observed points per frame used by the fit (random subsample).
         body_points: body vertices used by the fit (fixed, area-weighted subset).
         first_iterations: Adam steps fitting the first frame's root and pose.
-        shape_iterations: Adam steps then fitting the phenotype jointly with that pose.
+        shape_iterations: Adam steps then fitting the phenotype jointly with that pose; 0 keeps
+            the average phenotype of the measured stature. One frame's shape fit is biased by
+            clothing and the partial view (gender 0.44–0.59 for a true 0.3, a skirt read as
+            weight) and made the joints worse: 60 frames, skirt 19.7 → 29 mm, body 11 → 13 mm.
         gauss_newton_iterations: Gauss–Newton iterations per later frame.
         first_gauss_newton_iterations: Gauss–Newton iterations of each first-frame pose fit.
         damping: Levenberg–Marquardt damping (share of the normal equations' diagonal).
@@ -102,7 +111,10 @@ class PoseFitOptions:
         match_scale_m: Geman–McClure scale of the distance between an observed point and its
             nearest body point (metres): far pairs (tangent planes of another part) count little.
         occlusion_gap_m: a body point and the observed point at its pixel further apart in
-            depth than this (metres) are not matched (occluded, or clothing in front).
+            depth than this (metres) are not matched; a body point this far behind the observed
+            surface is hidden (occluded, or under loose clothing).
+        hidden_match_weight: weight of an observed point whose nearest body point is hidden
+            (relative to one whose nearest body point the camera sees).
         free_space_margin_m: body points more than this in front of the observed surface are
             pushed back (metres).
         hidden_stiffness: smoothness multiplier of joints whose body part the camera does not see.
@@ -134,7 +146,7 @@ class PoseFitOptions:
     observed_points: int = 1000
     body_points: int = 1200
     first_iterations: int = 150
-    shape_iterations: int = 60
+    shape_iterations: int = 0
     gauss_newton_iterations: int = 6
     first_gauss_newton_iterations: int = 30
     damping: float = 0.1
@@ -144,7 +156,8 @@ class PoseFitOptions:
     outside_scale_m: float = 0.015
     outside_weight: float = 1.0
     match_scale_m: float = 0.05
-    occlusion_gap_m: float = 0.05
+    occlusion_gap_m: float = 0.03
+    hidden_match_weight: float = 0.0
     free_space_margin_m: float = 0.02
     hidden_stiffness: float = 10.0
     up_weight: float = 1.0
@@ -307,7 +320,9 @@ class _Pairs:
 
     body_of_point: torch.Tensor   # (B, N) nearest body point of each observed point
     point_of_body: torch.Tensor   # (B, M) nearest observed point of each body point
-    body_visible: torch.Tensor    # (B, M) float 0/1: body point faces the camera, in the silhouette
+    body_visible: torch.Tensor    # (B, M) float 0/1: body point faces the camera, in the silhouette, not hidden
+    match_weight: torch.Tensor    # (B, N) weight of each observed point: ``hidden_match_weight`` where its
+                                  # nearest body point is hidden behind the observed surface, else 1
 
 
 _RECENT_FRAMES = 30  # tracked frames whose median residual a new frame's is compared with
@@ -395,16 +410,22 @@ class PoseFitter:
 
     # ------------------------------------------------------------------ energy
     def correspondences(self, posed: _Posed, observations: list[Observation]) -> _Pairs:
-        """Nearest neighbours both ways (KD-trees) and which body points the camera should see."""
-        points = posed.points.detach()
-        body_of_point, point_of_body = [], []
+        """Nearest neighbours both ways (KD-trees), which body points the camera should see, and
+        which body points lie hidden behind the observed surface (see :class:`_RayLookup`)."""
+        points, normals = posed.points.detach(), posed.normals.detach()
+        body_of_point, point_of_body, hidden = [], [], []
         for index, observation in enumerate(observations):
             body_np, observed_np = points[index].cpu().numpy(), observation.points.cpu().numpy()
             body_of_point.append(cKDTree(body_np).query(observed_np)[1])
             point_of_body.append(cKDTree(observed_np).query(body_np)[1])
-        as_index = lambda arrays: torch.as_tensor(np.stack(arrays), device=self.device)  # noqa: E731
-        visible = self._visible(points, posed.normals.detach(), observations)
-        return _Pairs(as_index(body_of_point), as_index(point_of_body), visible)
+            ray = _RayLookup.of(body_np.astype(np.float64), normals[index].cpu().numpy().astype(np.float64),
+                                _ProjectiveView(observation), self.options.occlusion_gap_m)
+            hidden.append(ray.hidden)
+        as_tensor = lambda arrays: torch.as_tensor(np.stack(arrays), device=self.device)  # noqa: E731
+        body_of_point, hidden = as_tensor(body_of_point), as_tensor(hidden)
+        visible = self._visible(points, normals, observations) * (~hidden).to(points.dtype)
+        match_weight = torch.where(torch.gather(hidden, 1, body_of_point), self.options.hidden_match_weight, 1.0)
+        return _Pairs(body_of_point, as_tensor(point_of_body), visible, match_weight.to(points.dtype))
 
     def _visible(self, points: torch.Tensor, normals: torch.Tensor, observations: list[Observation]) -> torch.Tensor:
         """(B, M) float: body points facing the camera whose projection lies in the silhouette."""
@@ -430,7 +451,8 @@ class PoseFitter:
         observed_normals = torch.stack([o.normals for o in observations])
         nearest_body = _gather(posed.points, pairs.body_of_point)
         nearest_body_normal = _gather(posed.normals, pairs.body_of_point)
-        to_body = self._robust(observed - nearest_body, nearest_body_normal, outside_sign=1.0).mean(1)
+        to_body = self._robust(observed - nearest_body, nearest_body_normal, outside_sign=1.0)
+        to_body = (to_body * pairs.match_weight).mean(1)
         nearest_point = _gather(observed, pairs.point_of_body)
         nearest_point_normal = _gather(observed_normals, pairs.point_of_body)
         to_points = self._robust(posed.points - nearest_point, nearest_point_normal, outside_sign=-1.0)
@@ -563,24 +585,27 @@ class PoseFitter:
             return 1000.0 * along.clamp_max(0.1).mean(1)
 
     def fit_first(self, observation: Observation) -> FitResult:
-        """First frame: root from the points (upright, facing the camera, A-pose); root and pose by
-        Gauss–Newton held near that A-pose where the camera sees nothing (e.g. legs under a
-        skirt); then the phenotype jointly with the pose (Adam); then the pose again. A residual
-        above ``bad_start_residual_mm`` retries from four headings × three arm poses (Adam)."""
+        """First frame: the phenotype of the person's stature; root from the points (upright, facing
+        the camera, A-pose, standing on the floor); root and pose by Gauss–Newton held near that
+        A-pose where the camera sees nothing (e.g. legs under a skirt). A residual above
+        ``bad_start_residual_mm`` retries from four headings × three arm poses (Adam). With
+        ``shape_iterations`` the phenotype is then fitted jointly with the pose (Adam) and the
+        pose refitted from the Gauss–Newton one."""
         options = self.options
         self._recent_residuals = []
         self.floor = observation.floor
         self.set_phenotype(self.stature_phenotype(observation.stature_m))
         root, local_pose, trans = initial_guesses(observation, headings=(0.0,), arm_drops=(A_POSE_ARM_DROP,))
+        trans = self.standing_where_seen(observation, root, local_pose, trans)
         result = self._gauss_newton_first(observation, FitResult(
             torch.cat([skeleton.matrix_to_axis_angle(root)[:, None], local_pose], 1), trans, trans.new_zeros(1)))
         if float(result.residual_mm[0]) > options.bad_start_residual_mm:
             result = self._fit_from_candidates(observation)
+        if options.shape_iterations == 0:
+            return result
         root = skeleton.axis_angle_to_matrix(result.pose[:, 0])
-        shaped = self.fit([observation], root, result.pose[:, 1:], result.trans, options.shape_iterations,
-                          fit_shape=True)
-        return self._gauss_newton_first(observation, FitResult(result.pose, result.trans, result.residual_mm),
-                                        start=shaped)
+        self.fit([observation], root, result.pose[:, 1:], result.trans, options.shape_iterations, fit_shape=True)
+        return self._gauss_newton_first(observation, result)
 
     def _gauss_newton_first(self, observation: Observation, anchor: FitResult,
                             start: FitResult | None = None) -> FitResult:
@@ -606,11 +631,28 @@ class PoseFitter:
         height = float(np.interp(stature_m, statures, grid.cpu().numpy()))
         return self.body.phenotype(height=height)
 
+    def standing_where_seen(self, observation: Observation, root: torch.Tensor, local_pose: torch.Tensor,
+                            trans: torch.Tensor) -> torch.Tensor:
+        """Start translations (C, 3) moved along the up direction so that each start (root (C, 3, 3),
+        local pose (C, 23, 3), trans (C, 3)) stands at the height the camera saw: its lowest body
+        point on the floor, or without a floor its top at the cloud's top. The points' centroid
+        says little about height (a long skirt lowers it); a start sunk into the floor bends its
+        legs on the first step to lift its feet, and under a skirt nothing bends them back."""
+        up = torch.as_tensor(observation.up, dtype=trans.dtype, device=trans.device)
+        with torch.no_grad():
+            heights = self.pose_body(root, local_pose, trans).points @ up
+        if observation.floor is None:
+            shift = (observation.points @ up).max() - heights.max(-1).values
+        else:
+            shift = -observation.floor.offset - heights.min(-1).values
+        return trans + shift[:, None] * up
+
     def _fit_from_candidates(self, observation: Observation) -> FitResult:
         """Fit every candidate start of :func:`initial_guesses` as one batch; the lowest residual wins."""
         headings = (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)
         arm_drops = (A_POSE_ARM_DROP, 0.0, 1.3)
         root, local_pose, trans = initial_guesses(observation, headings, arm_drops)
+        trans = self.standing_where_seen(observation, root, local_pose, trans)
         candidates = [observation] * root.shape[0]
         result = self.fit(candidates, root, local_pose, trans, self.options.first_iterations, learning_rate=0.03)
         best = int(torch.argmin(result.residual_mm))
@@ -803,8 +845,20 @@ class GaussNewtonTracker:
 
     def _data_terms(self, normal: _Normal, posed: _PosedFrame, observation: Observation,
                     view: "_ProjectiveView") -> np.ndarray:
-        """Adds the data terms; returns (M,) bool: body points facing the camera and not occluded
+        """Adds the data terms; returns (M,) bool: body points facing the camera and not hidden
         (no observed surface more than ``occlusion_gap_m`` in front of them)."""
+        ray = _RayLookup.of(posed.points, posed.normals, view, self.options.occlusion_gap_m)
+        self._observed_to_body_terms(normal, posed, observation, ray)
+        self._projective_terms(normal, posed, ray)
+        self._silhouette_terms(normal, posed, view, ray)
+        return ray.facing & ray.in_image & ~ray.hidden
+
+    def _observed_to_body_terms(self, normal: _Normal, posed: _PosedFrame, observation: Observation,
+                                ray: "_RayLookup") -> None:
+        """Adds each observed point's offset to the tangent plane of its nearest body point,
+        clothing-aware; pairs whose body point is hidden behind the observed surface along its
+        camera ray (a leg behind a skirt) count only ``hidden_match_weight``: what the camera
+        saw in front of a body point says nothing about where that point lies behind it."""
         options = self.options
         observed = observation.points.detach().cpu().double().numpy()
         nearest = cKDTree(posed.points).query(observed)[1]
@@ -812,42 +866,47 @@ class GaussNewtonTracker:
         rows = np.einsum("nc,ncp->np", posed.normals[nearest], posed.jacobian[nearest])
         distance = np.linalg.norm(observed - posed.points[nearest], axis=1)
         share = np.where(along > 0.0, options.outside_weight, 1.0) * _gm_weight(distance, options.match_scale_m)
+        share = share * np.where(ray.hidden[nearest], options.hidden_match_weight, 1.0)
         normal.add(rows, -along, share * self._clothing_weight(along) / len(observed))
 
-        pixels, in_image = view.project(posed.points)
-        index = np.full(len(posed.points), -1)
-        index[in_image] = view.pixel_index[pixels[in_image, 1], pixels[in_image, 0]]
-        has_depth = index >= 0
-        target = view.points[np.maximum(index, 0)]
-        target_normal = view.normals[np.maximum(index, 0)]
-        gap = posed.points[:, 2] - target[:, 2]  # > 0: the body point lies behind the observed surface
-        facing = np.einsum("mc,mc->m", posed.normals, posed.points) < -0.1 * np.linalg.norm(posed.points, axis=1)
-        agree = np.einsum("mc,mc->m", posed.normals, target_normal) > 0.3
-        matched = has_depth & facing & agree & (np.abs(gap) < options.occlusion_gap_m)
+    def _projective_terms(self, normal: _Normal, posed: _PosedFrame, ray: "_RayLookup") -> None:
+        """Adds body → observed at each visible body point's own pixel (depths within
+        ``occlusion_gap_m``, normals agreeing) and free space: body points more than
+        ``free_space_margin_m`` in front of the observed surface at their pixel are pushed back."""
+        options = self.options
+        agree = np.einsum("mc,mc->m", posed.normals, ray.target_normal) > 0.3
+        matched = ray.has_depth & ray.facing & agree & (np.abs(ray.gap) < options.occlusion_gap_m)
         if matched.any():
-            offset = np.einsum("mc,mc->m", target_normal[matched], posed.points[matched] - target[matched])
-            rows = np.einsum("mc,mcp->mp", target_normal[matched], posed.jacobian[matched])
-            weight = options.body_to_points_weight / max(int(facing.sum()), 1)
+            target, target_normal = ray.target[matched], ray.target_normal[matched]
+            offset = np.einsum("mc,mc->m", target_normal, posed.points[matched] - target)
+            rows = np.einsum("mc,mcp->mp", target_normal, posed.jacobian[matched])
+            weight = options.body_to_points_weight / max(int(ray.facing.sum()), 1)
             normal.add(rows, offset, weight * self._clothing_weight(-offset))
-
-        in_front = has_depth & (gap < -options.free_space_margin_m)
+        in_front = ray.has_depth & (ray.gap < -options.free_space_margin_m)
         if in_front.any():
-            violation = gap[in_front] + options.free_space_margin_m
+            violation = ray.gap[in_front] + options.free_space_margin_m
             weight = options.free_space_weight / len(posed.points) / options.robust_scale_m**2
             normal.add(posed.jacobian[in_front, 2], violation, weight * _gm_weight(violation, options.robust_scale_m))
 
-        outside = in_image & ~view.silhouette[pixels[:, 1].clip(0, view.height - 1), pixels[:, 0].clip(0, view.width - 1)]
+    def _silhouette_terms(self, normal: _Normal, posed: _PosedFrame, view: "_ProjectiveView",
+                          ray: "_RayLookup") -> None:
+        """Adds, for body points projecting beside the silhouette onto pixels where the camera saw
+        the scene behind them (or nothing), their offset to the nearest silhouette pixel's ray."""
+        options = self.options
+        pixels = ray.pixels
+        outside = ray.in_image & ~view.silhouette[pixels[:, 1].clip(0, view.height - 1),
+                                                  pixels[:, 0].clip(0, view.width - 1)]
         outside &= view.sees_behind(pixels, posed.points[:, 2] + options.free_space_margin_m)
-        if outside.any():
-            nearest_pixel = view.nearest_silhouette_pixel(pixels[outside])
-            depth = posed.points[outside, 2]
-            target_xy = (nearest_pixel - view.centre) / view.focal * depth[:, None]
-            offset = posed.points[outside, :2] - target_xy
-            weight = options.silhouette_weight / len(posed.points) / options.robust_scale_m**2
-            for axis in range(2):
-                normal.add(posed.jacobian[outside, axis], offset[:, axis],
-                           weight * _gm_weight(offset[:, axis], options.robust_scale_m))
-        return facing & in_image & ~(has_depth & (gap > options.occlusion_gap_m))
+        if not outside.any():
+            return
+        nearest_pixel = view.nearest_silhouette_pixel(pixels[outside])
+        depth = posed.points[outside, 2]
+        target_xy = (nearest_pixel - view.centre) / view.focal * depth[:, None]
+        offset = posed.points[outside, :2] - target_xy
+        weight = options.silhouette_weight / len(posed.points) / options.robust_scale_m**2
+        for axis in range(2):
+            normal.add(posed.jacobian[outside, axis], offset[:, axis],
+                       weight * _gm_weight(offset[:, axis], options.robust_scale_m))
 
     def _clothing_weight(self, outside: np.ndarray) -> np.ndarray:
         """IRLS weights (1/m²) of signed point-to-body distances, ``outside`` > 0 where the observed
@@ -937,6 +996,45 @@ class GaussNewtonTracker:
         nearest = cKDTree(posed.points).query(observed)[1]
         along = np.abs(np.einsum("nc,nc->n", posed.normals[nearest], observed - posed.points[nearest]))
         return float(1000.0 * np.minimum(along, 0.1).mean())
+
+
+@dataclasses.dataclass
+class _RayLookup:
+    """What the camera saw along each body point's ray (numpy, depth-camera frame, M body points).
+
+    Attributes:
+        pixels: (M, 2) int ``(u, v)`` of each body point; in_image (M,) bool: inside the image.
+        has_depth: (M,) bool: the person cloud has a point at that pixel; target, target_normal
+            (M, 3): that point and its normal (row 0 of the cloud where ``has_depth`` is False).
+        gap: (M,) metres, body depth minus observed depth (> 0: the body point lies behind the
+            observed surface); 0 where ``has_depth`` is False.
+        facing: (M,) bool: the body point's normal faces the camera.
+        hidden: (M,) bool: the observed surface lies more than the occlusion gap in front of the
+            body point (behind clothing or another limb): the camera cannot see it.
+    """
+
+    pixels: np.ndarray
+    in_image: np.ndarray
+    has_depth: np.ndarray
+    target: np.ndarray
+    target_normal: np.ndarray
+    gap: np.ndarray
+    facing: np.ndarray
+    hidden: np.ndarray
+
+    @classmethod
+    def of(cls, points: np.ndarray, normals: np.ndarray, view: "_ProjectiveView",
+           occlusion_gap_m: float) -> "_RayLookup":
+        """The lookup for body points (M, 3) with unit normals (M, 3), metres, camera frame."""
+        pixels, in_image = view.project(points)
+        index = np.full(len(points), -1)
+        index[in_image] = view.pixel_index[pixels[in_image, 1], pixels[in_image, 0]]
+        has_depth = index >= 0
+        target = view.points[np.maximum(index, 0)]
+        gap = np.where(has_depth, points[:, 2] - target[:, 2], 0.0)
+        facing = np.einsum("mc,mc->m", normals, points) < -0.1 * np.linalg.norm(points, axis=1)
+        return cls(pixels, in_image, has_depth, target, view.normals[np.maximum(index, 0)], gap, facing,
+                   has_depth & (gap > occlusion_gap_m))
 
 
 class _ProjectiveView:

@@ -8,7 +8,8 @@ the body where the camera saw it; ``phenotype`` (6,) is shared by all frames.
 
 How (see :mod:`core.pose_fit` for the energy): the first frame with a person is expected to
 show them facing the camera in roughly an A-pose (the capture routine); its root comes from
-the points, the height from the cloud's extent, then root, pose and phenotype are fitted.
+the points, the phenotype from the person's stature (the highest point above the floor),
+then root and pose are fitted (optionally the phenotype too, ``PoseFitOptions.shape_iterations``).
 Later frames are tracked one after the other (Gauss–Newton from a constant-velocity
 prediction), handed over in batches of ``batch_frames`` for progress reports. Frames
 that cannot be fitted — no person or too few points, a residual far above the clip's median,
@@ -42,7 +43,7 @@ from core.pointcloud import PointCloud, person_cloud_and_floor
 from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
 
-POSES_VERSION = 2  # 2: gravity prior and floor contact
+POSES_VERSION = 3  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype
 KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
 """Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
 

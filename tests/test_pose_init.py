@@ -15,9 +15,10 @@ from capture.mkv_writer import MkvWriter
 from capture.subjects import SUBJECTS, BodySubject
 from capture.synthetic import CameraPlacement, SyntheticSource
 from core.body import BodyModel
-from core.pointcloud import PointCloud, person_cloud
+from core.pointcloud import PointCloud, SegmentationOptions, occluded_clusters, person_cloud
 from core.pose_fit import (CAMERA_UP, GaussNewtonTracker, PoseFitOptions, PoseFitter, apply_step, FrameState,
                            upright_facing_camera)
+from core.skeleton import JOINT_INDEX
 from core.pose_init import (FrameStatus, PoseInitError, PoseTrack, fit_pose_track, fit_recording_poses,
                             interpolate_invalid, load_cached, poses_path)
 
@@ -200,7 +201,16 @@ def pitched_clip():
     frames = [source.frame(index) for index in range(2)]
     world_to_camera = source.ground_truth(0).world_to_camera
     up = world_to_camera[:3, :3] @ np.array([0.0, 0.0, 1.0])
-    return frames, source.calibration, up, -float(up @ world_to_camera[:3, 3])
+    joints = np.stack([subject.body_pose(index).transformed(world_to_camera).joints for index in range(2)])
+    return frames, source.calibration, up, -float(up @ world_to_camera[:3, 3]), joints
+
+
+@pytest.fixture(scope="module")
+def pitched_fit(body, pitched_clip) -> PoseTrack:
+    """The poses fitted to the pitched skirt clip (with the floor the segmentation finds)."""
+    frames, calibration = pitched_clip[:2]
+    quick = PoseFitOptions(first_gauss_newton_iterations=15)
+    return fit_pose_track([(frame, calibration) for frame in frames], body=body, options=quick)
 
 
 def _tilts_deg(track: PoseTrack, up: np.ndarray) -> np.ndarray:
@@ -209,14 +219,14 @@ def _tilts_deg(track: PoseTrack, up: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(pelvis_up @ up, -1.0, 1.0)))
 
 
-def test_the_floor_gives_the_up_direction_of_a_pitched_camera_and_the_feet_stand_on_it(body, pitched_clip):
+def test_the_floor_gives_the_up_direction_of_a_pitched_camera_and_the_feet_stand_on_it(body, pitched_clip,
+                                                                                       pitched_fit):
     """The person stands upright on the floor in a skirt; the camera is pitched by 12°. With the
     floor the segmentation finds, the fitted pelvis is upright in the world and the body's lowest
     point lies on the floor; from bare clouds (no floor: up assumed along the camera's −y, and the
     skirt does not show the legs' line) the same frames come out tilted."""
-    frames, calibration, up, offset = pitched_clip
-    quick = PoseFitOptions(shape_iterations=10, first_gauss_newton_iterations=15)  # the root, not the shape
-    with_floor = fit_pose_track([(frame, calibration) for frame in frames], body=body, options=quick)
+    frames, calibration, up, offset, _ = pitched_clip
+    with_floor = pitched_fit
     assert _tilts_deg(with_floor, up).max() < 2.0
     with torch.no_grad():
         vertices = body(torch.as_tensor(with_floor.poses), torch.as_tensor(with_floor.trans),
@@ -225,6 +235,7 @@ def test_the_floor_gives_the_up_direction_of_a_pitched_camera_and_the_feet_stand
     assert np.abs(lowest).max() < 0.015  # metres: the soles on the floor (the true lowest point is on it)
 
     size = (calibration.depth.width, calibration.depth.height)
+    quick = PoseFitOptions(first_gauss_newton_iterations=15)  # as in pitched_fit
     bare = fit_pose_track([person_cloud(frame, calibration) for frame in frames], body=body, image_size=size,
                           options=quick)
     assert _tilts_deg(bare, up).mean() > _tilts_deg(with_floor, up).mean() + 2.0
@@ -238,3 +249,66 @@ def test_upright_facing_camera_puts_the_body_axes_along_up_and_towards_the_camer
     assert np.linalg.det(rotation) > 0.0
     np.testing.assert_allclose(rotation[:, 1], up, atol=1e-12)
     assert rotation[2, 2] < -0.95 and abs(rotation[:, 2] @ up) < 1e-12  # faces the camera, level
+
+
+def test_legs_hidden_under_a_skirt_stay_under_it(body, pitched_clip, pitched_fit):
+    """The skirt hangs 3–14 cm in front of the thighs: the observed points on it must not pull the
+    hidden legs onto it (they swung 10–28 cm towards the camera when they did). The lower legs
+    below the hem, cut off from the skirt by the depth jump there, still join the person's cloud."""
+    frames, calibration, _, _, true_joints = pitched_clip
+    errors = _joint_errors_mm(body, pitched_fit, true_joints)
+    legs = [JOINT_INDEX[name] for name in ("left_knee", "right_knee", "left_ankle", "right_ankle")]
+    assert errors[:, legs].max() < 30.0  # ~16 mm; 134 mm before
+    cloud = person_cloud(frames[0], calibration)
+    shins = np.abs(cloud.points[:, None] - true_joints[0, legs[2:]]).max(-1).min(-1) < 0.08  # near an ankle
+    assert shins.sum() > 500
+
+
+def _blob(u0: int, v0: int, size: int, depth_m: float) -> PointCloud:
+    """A square of ``size`` × ``size`` depth pixels at ``depth_m`` (1 mm per pixel, metres)."""
+    u, v = np.meshgrid(np.arange(u0, u0 + size), np.arange(v0, v0 + size))
+    pixels = np.stack([u.ravel(), v.ravel()], 1).astype(np.int32)
+    points = np.column_stack([0.001 * pixels, np.full(len(pixels), depth_m)]).astype(np.float32)
+    return PointCloud(points, pixels)
+
+
+def test_clusters_the_person_occludes_join_it_unless_far_behind_or_bigger():
+    """A leg below a skirt hem (20 cm behind it, touching its outline) joins the person; a
+    cluster 1 m behind, one that does not touch the outline and one bigger than the person do not."""
+    parts = [_blob(0, 0, 100, 2.0), _blob(10, 100, 20, 2.2), _blob(60, 100, 20, 3.0), _blob(250, 0, 20, 2.2),
+             _blob(100, 0, 100, 2.15)]
+    parts[-1].points[:, 2] += 0.003 * (parts[-1].pixels[:, 0] - 100)  # a slanted wall, 30 cm deep
+    cloud = PointCloud(np.concatenate([p.points for p in parts]), np.concatenate([p.pixels for p in parts]))
+    labels = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+    joined = occluded_clusters(cloud, labels, labels == 0, SegmentationOptions())
+    assert [bool(joined[labels == label].all()) for label in range(1, len(parts))] == [True, False, False, False]
+    assert not joined[labels == 0].any()
+
+
+def test_body_points_behind_the_observed_surface_are_hidden(body, pitched_clip, pitched_fit):
+    """Visibility along each body point's camera ray: the thighs under the skirt are hidden
+    (the observed surface lies centimetres in front of them), the face and the front of the
+    upper arms are not; hidden points get no weight in the data terms."""
+    from core.pose_fit import _ProjectiveView, _RayLookup, make_observation
+
+    frames, calibration = pitched_clip[:2]
+    options = PoseFitOptions()
+    fitter = PoseFitter(body, options)
+    fitter.set_phenotype(torch.as_tensor(pitched_fit.phenotype))
+    tracker = GaussNewtonTracker(fitter)
+    posed = tracker.posed(FrameState.of(_as_fit_result(pitched_fit), 0))
+    observation = make_observation(person_cloud(frames[0], calibration), options,
+                                   image_size=(calibration.depth.width, calibration.depth.height))
+    ray = _RayLookup.of(posed.points, posed.normals, _ProjectiveView(observation), options.occlusion_gap_m)
+    dominant = tracker.weights.argmax(1)
+    thighs = ray.facing & np.isin(dominant, [JOINT_INDEX["left_hip"], JOINT_INDEX["right_hip"]])
+    face_and_arms = ray.facing & np.isin(dominant, [JOINT_INDEX["head"], JOINT_INDEX["left_shoulder"],
+                                                    JOINT_INDEX["right_shoulder"]])
+    assert ray.hidden[thighs].mean() > 0.7  # 0.85: the skirt is tight at the hips
+    assert ray.hidden[face_and_arms].mean() < 0.2
+
+
+def _as_fit_result(track: PoseTrack):
+    from core.pose_fit import FitResult
+
+    return FitResult(torch.as_tensor(track.poses), torch.as_tensor(track.trans), torch.as_tensor(track.residual_mm))
