@@ -25,18 +25,20 @@ from PySide6.QtGui import QAction, QCloseEvent, QDragEnterEvent, QDropEvent, QKe
 from PySide6.QtWidgets import (QApplication, QFileDialog, QFrame, QHBoxLayout, QLabel, QMainWindow, QPushButton,
                                QSplitter, QTabWidget, QVBoxLayout, QWidget)
 
-from app.models import (USER_PRESETS, Countdown, FitFolderState, FitMonitor, RateMeter, RecordingInfo,
-                        RecordingProgress, ReplayState, SourceKind, canonical_to_view, default_avatar_folder,
-                        fit_folder_state)
+from app.models import (USER_PRESETS, AnimationClip, Countdown, FitFolderState, FitMonitor, RateMeter, RecordingInfo,
+                        RecordingProgress, ReplayState, SkeletonTrack, SourceKind, canonical_to_view, color_pixels,
+                        default_avatar_folder, fit_folder_state)
 from app.settings import StudioSettings
+from app.views.avatar_panels import AnimatePanel, ExportPanel
 from app.views.fit_panel import FitPanel
 from app.views.images import ColorView, DepthView
+from app.views.pose_panel import PosePanel
 from app.views.record_panel import RecordPanel
 from app.views.replay_bar import ReplayBar
 from app.views.source_panel import SourcePanel
 from app.views.viewport import Open3DViewport
-from app.workers import (CloudTask, FitResult, FitTask, FramePacket, FrameStream, RecordTask, ReplayTask,
-                         SourceFactory, Task)
+from app.workers import (AnimateTask, CallTask, CloudTask, ExportTask, FitResult, FitTask, FramePacket, FrameStream, PoseTask,
+                         RecordTask, ReplayTask, SourceFactory, Task)
 from capture.kinect import kinect_status
 from capture.recording import RecordingSummary
 
@@ -47,6 +49,9 @@ log = logging.getLogger(__name__)
 
 LIVE_SYNTHETIC_FRAMES = 90
 """Frames of the looping synthetic demo (one turn of the body)."""
+ANIMATION_ZOOM = 1.2
+"""The viewport's zoom for an animation: framed on its first frame with room around it,
+since a motion moves the body (raised arms, steps) beyond that frame's box."""
 
 
 def synthetic_factory(num_frames: int, fps: int) -> SourceFactory:
@@ -96,9 +101,13 @@ class MainWindow(QMainWindow):
     after its person cloud is in the viewport, ``recording_opened(object)``
     with a :class:`RecordingInfo`, ``recording_finished(object)`` with the
     :class:`~capture.recording.RecordingSummary`, ``fit_progressed()`` after the Fit panel
-    redrew, ``fit_finished(object)`` with the :class:`~app.workers.FitResult` once its mesh
+    redrew, ``fit_mesh_updated()`` after a live mesh of the fit in progress went to the
+    viewport, ``fit_finished(object)`` with the :class:`~app.workers.FitResult` once its mesh
     is in the viewport, ``fit_stopped(bool)`` when the fit worker ended (True: cancelled),
-    ``error_shown(str)``.
+    ``skeleton_loaded(object)`` with the open recording's :class:`~app.models.SkeletonTrack`
+    (None: no poses fitted), ``animation_frame_shown(int)`` after an animation frame went to
+    the viewport (its index), ``animation_stopped()`` when the animate worker ended,
+    ``export_finished(object)`` with the written path (None: cancelled), ``error_shown(str)``.
     """
 
     frame_shown = Signal(int)
@@ -106,8 +115,13 @@ class MainWindow(QMainWindow):
     recording_opened = Signal(object)
     recording_finished = Signal(object)
     fit_progressed = Signal()
+    fit_mesh_updated = Signal()
     fit_finished = Signal(object)
     fit_stopped = Signal(bool)
+    skeleton_loaded = Signal(object)
+    animation_frame_shown = Signal(int)
+    animation_stopped = Signal()
+    export_finished = Signal(object)
     error_shown = Signal(str)
 
     def __init__(self, settings: StudioSettings | None = None) -> None:
@@ -128,10 +142,21 @@ class MainWindow(QMainWindow):
         self._countdown_timer.timeout.connect(self._on_countdown_tick)
         self._progress: RecordingProgress | None = None
         self._recording: Path | None = None  # the recording being replayed: what Fit fits
+        self._recording_info: RecordingInfo | None = None
+        self._skeleton: SkeletonTrack | None = None  # the open recording's fitted skeleton
+        self._pose_task: PoseTask | None = None
+        self._last_images: FramePacket | None = None  # the frame on screen, to redraw its skeleton
+        self._last_cloud_index: int | None = None     # the frame whose cloud is in the viewport
+        self._animate: AnimateTask | None = None
+        self._clip: AnimationClip | None = None
+        self._clip_timer = QTimer(self)
+        self._clip_timer.timeout.connect(self._on_clip_tick)
+        self._export: ExportTask | None = None
         self._fit: FitTask | None = None
         self._fit_monitor: FitMonitor | None = None
         self._fit_cancelled = False
         self._avatar_on_view = False  # the fitted mesh holds the viewport until the user asks for frames
+        self._framed_clip = None  # the animation clip the viewport was last framed for
         self._build_views()
         self._build_menus()
         self._restore_settings()
@@ -139,13 +164,20 @@ class MainWindow(QMainWindow):
         self._clouds.packet_ready.connect(self._on_cloud_ready)
         self._clouds.errored.connect(self.show_error)
         self._clouds.start()
+        self._motion_names = CallTask(_shipped_motions)  # core.motion loads torch: not in the GUI thread
+        self._motion_names.done.connect(self._on_motion_names)
+        self._motion_names.stopped.connect(self._reap_sender)
+        self._motion_names.start()
 
     # ------------------------------------------------------------------ construction
     def _build_views(self) -> None:
         available, reason = kinect_status()
         self.source_panel = SourcePanel(available, reason)
         self.record_panel = RecordPanel()
+        self.pose_panel = PosePanel()
         self.fit_panel = FitPanel()
+        self.animate_panel = AnimatePanel()
+        self.export_panel = ExportPanel()
         self.color_view = ColorView()
         self.depth_view = DepthView()
         self.viewport = Open3DViewport()
@@ -158,10 +190,13 @@ class MainWindow(QMainWindow):
         capture_layout = QVBoxLayout(capture_tab)
         capture_layout.addWidget(self.source_panel)
         capture_layout.addWidget(self.record_panel)
+        capture_layout.addWidget(self.pose_panel)
         capture_layout.addStretch(1)
         self.side_tabs = QTabWidget()
         self.side_tabs.addTab(capture_tab, "Capture")
         self.side_tabs.addTab(self.fit_panel, "Fit")
+        self.side_tabs.addTab(self.animate_panel, "Animate")
+        self.side_tabs.addTab(self.export_panel, "Export")
         side = self.side_tabs
         side.setFixedWidth(340)
         images = QSplitter(Qt.Orientation.Vertical)
@@ -190,6 +225,16 @@ class MainWindow(QMainWindow):
         self.record_panel.stop_requested.connect(self.stop_recording)
         self.replay_bar.seek_requested.connect(self._on_seek_requested)
         self.replay_bar.play_requested.connect(self._on_play_requested)
+        self.pose_panel.fit_requested.connect(self.start_pose_fit)
+        self.pose_panel.cancel_requested.connect(self.cancel_pose_fit)
+        self.pose_panel.show_toggled.connect(self._on_skeleton_toggled)
+        self.viewport.cloud_rendered.connect(self._on_cloud_rendered)
+        self.animate_panel.animate_requested.connect(self.start_animation)
+        self.animate_panel.cancel_requested.connect(self.cancel_animation)
+        self.animate_panel.play_requested.connect(self.play_animation)
+        self.animate_panel.seek_requested.connect(self.seek_animation)
+        self.export_panel.export_requested.connect(self.start_export)
+        self.export_panel.cancel_requested.connect(self.cancel_export)
         self.fit_panel.fit_requested.connect(self.start_fit)
         self.fit_panel.cancel_requested.connect(self.cancel_fit)
         self.fit_panel.folder_changed.connect(lambda _: self._sync_fit_panel())
@@ -218,6 +263,8 @@ class MainWindow(QMainWindow):
         self.record_panel.set_choices(settings.record_seconds, settings.record_fps, settings.countdown_s)
         self.source_panel.set_recent(settings.recent_files)
         self.fit_panel.set_presets(list(USER_PRESETS), settings.preset)
+        self.export_panel.last_folder = settings.last_export_folder
+        self._set_avatar_folder(settings.last_avatar_folder)
         geometry = settings.window_geometry
         if geometry is not None:
             self.restoreGeometry(geometry)
@@ -252,8 +299,11 @@ class MainWindow(QMainWindow):
         """Stop the current stream, then start ``make()``'s once the old thread has ended."""
         self.banner.hide()
         self._generation += 1
-        self._avatar_on_view = False
+        self._leave_avatar_view()
         self._set_fit_recording(None)
+        self._set_skeleton_recording(None)
+        self._last_images = None
+        self._last_cloud_index = None
         self.source_kind = kind
         self.source_panel.set_current(text)
         self._set_replay(None)
@@ -280,11 +330,16 @@ class MainWindow(QMainWindow):
         stream.start()
         self.statusBar().showMessage("Starting the source…", 3000)
 
+    def _reap_sender(self) -> Task | None:
+        """The worker whose ``stopped`` is being handled, its thread's last instant waited out."""
+        task = self.sender()
+        if not isinstance(task, Task):
+            return None
+        task.stop()
+        return task
+
     def _on_stream_stopped(self) -> None:
-        stopped = self.sender()
-        if isinstance(stopped, Task):
-            stopped.stop()  # its work is over; wait the thread's last instant out
-        if stopped is not self._stream:
+        if self._reap_sender() is not self._stream:
             return
         self._stream = None
         then, self._after_stream_stops = self._after_stream_stops, None
@@ -315,9 +370,11 @@ class MainWindow(QMainWindow):
             self.show_cloud(packet)
 
     def show_images(self, packet: FramePacket) -> None:
-        """Put one frame's colour and depth images on screen."""
+        """Put one frame's colour and depth images on screen, the fitted skeleton over the colour."""
         self.color_view.show_color(packet.frame.color)
         self.depth_view.show_depth(packet.frame.depth)
+        self._last_images = packet
+        self._draw_skeleton_2d(packet)
         self.image_rate.tick()
         self._show_rates()
         self.frame_shown.emit(packet.frame.index)
@@ -329,10 +386,23 @@ class MainWindow(QMainWindow):
             self.statusBar().showMessage(f"No person found in frame {packet.frame.index}: "
                                          "stand 0.5-4 m in front of the camera.", 3000)
             return
-        self.viewport.show_point_cloud(cloud.points, cloud.colors, cloud.normals)
+        self.viewport.show_point_cloud(cloud.points, cloud.colors, cloud.normals, tag=packet.frame.index)
+        self._last_cloud_index = packet.frame.index
+        if self._skeleton is not None:
+            self._draw_skeleton_3d(packet.frame.index)
+
+    def _on_cloud_rendered(self, index: int) -> None:
+        if self._avatar_on_view:
+            return
         self.cloud_rate.tick()
         self._show_rates()
-        self.cloud_shown.emit(packet.frame.index)
+        self.cloud_shown.emit(index)
+
+    def _leave_avatar_view(self) -> None:
+        """The user asked for frames again: the avatar's mesh leaves the viewport."""
+        if self._avatar_on_view:
+            self._avatar_on_view = False
+            self.viewport.clear()
 
     def _show_rates(self) -> None:
         self.fps_label.setText(f"images {self.image_rate.fps:.1f} frames/s   "
@@ -349,6 +419,8 @@ class MainWindow(QMainWindow):
 
     def _on_recording_opened(self, info: RecordingInfo) -> None:
         self._set_replay(info)
+        self._recording_info = info
+        self._set_skeleton_recording(info.path)
         colour = info.color_mode or "no colour"
         self.source_panel.set_current(f"{info.path.name}: {info.frame_count} frames at {info.fps} fps, "
                                       f"{info.duration_s:.1f} s, {info.depth_mode}, {colour}.")
@@ -358,14 +430,14 @@ class MainWindow(QMainWindow):
         self.recording_opened.emit(info)
 
     def _on_seek_requested(self, index: int) -> None:
-        self._avatar_on_view = False
+        self._leave_avatar_view()
         if isinstance(self._stream, ReplayTask):
             self._stream.seek(index)
 
     def _on_play_requested(self, play: bool) -> None:
         if not isinstance(self._stream, ReplayTask):
             return
-        self._avatar_on_view = False
+        self._leave_avatar_view()
         self._stream.play() if play else self._stream.pause()
         self.replay_state.playing = play
         self.replay_bar.sync()
@@ -454,11 +526,111 @@ class MainWindow(QMainWindow):
         self.show_error(message)
 
     def _on_recorder_stopped(self) -> None:
-        if self._recorder is not None:
-            self._recorder.stop()
+        self._reap_sender()
         self._recorder = None
         self._progress = None
         self.record_panel.set_can_record(self.source_kind.is_live)
+
+    # ------------------------------------------------------------------ fitted skeleton
+    @property
+    def skeleton(self) -> SkeletonTrack | None:
+        """The open recording's fitted skeleton, or None (no recording, no poses yet)."""
+        return self._skeleton
+
+    def _set_skeleton_recording(self, path: Path | None) -> None:
+        """Forget the old skeleton; for a recording, load its saved poses in the background."""
+        if self._pose_task is not None:
+            self._pose_task.cancel()
+        self._skeleton = None
+        self.color_view.show_skeleton(None)
+        self.viewport.show_skeleton(None)
+        if path is None:
+            self.pose_panel.set_state("Open a recording to see its fitted skeleton.", can_fit=False, running=False)
+            return
+        self.pose_panel.set_state(f"Looking for fitted poses of {path.name}…", can_fit=False, running=False)
+        self._start_pose_task(PoseTask(path, fit=False, device=self.settings.device))
+
+    def start_pose_fit(self) -> None:
+        """Fit poses to the open recording's frames (those a Fit with the chosen preset uses)."""
+        info = self._recording_info
+        if info is None or self._pose_task is not None or info.path != self._recording:
+            return
+        task = PoseTask(info.path, fit=True, frame_count=info.frame_count, preset=self.fit_panel.preset(),
+                        device=self.settings.device)
+        task.progress.connect(self._on_pose_progress)
+        self.pose_panel.set_state(f"Fitting the poses of {info.path.name}…", can_fit=False, running=True)
+        self._start_pose_task(task)
+
+    def cancel_pose_fit(self) -> None:
+        """Stop the pose fit after its current batch of frames; nothing is saved."""
+        if self._pose_task is not None:
+            self._pose_task.cancel()
+            self.pose_panel.status.setText("Cancelling after the current frames…")
+
+    def _start_pose_task(self, task: PoseTask) -> None:
+        if self._pose_task is not None:  # the previous recording's: start once it has stopped
+            self._pose_task.stopped.connect(lambda: self._start_pose_task(task))
+            return
+        self._pose_task = task
+        task.done.connect(self._on_skeleton_done)
+        task.errored.connect(self._on_pose_error)
+        task.stopped.connect(self._on_pose_stopped)
+        task.start()
+
+    def _on_pose_progress(self, progress: tuple[int, int]) -> None:
+        if self.sender() is self._pose_task:
+            self.pose_panel.show_progress(*progress)
+
+    def _on_skeleton_done(self, skeleton: SkeletonTrack | None) -> None:
+        task = self.sender()
+        if not isinstance(task, PoseTask) or task.recording != self._recording:
+            return  # another recording's, or none is open any more
+        self._skeleton = skeleton
+        name = task.recording.name
+        if skeleton is None:
+            text = "Pose fit cancelled." if task.cancelled else f"No fitted poses for {name} yet."
+        else:
+            text = f"Fitted skeleton of {name}: {len(skeleton.frame_indices)} frames."
+        self.pose_panel.set_state(text, can_fit=skeleton is None, running=False)
+        self._redraw_skeleton()
+        self.skeleton_loaded.emit(skeleton)
+
+    def _on_pose_error(self, message: str) -> None:
+        self.pose_panel.set_state("The pose fit stopped with an error (see above).",
+                                  can_fit=self._recording is not None, running=False)
+        self.show_error(message)
+
+    def _on_pose_stopped(self) -> None:
+        if self._reap_sender() is self._pose_task:
+            self._pose_task = None
+
+    def _on_skeleton_toggled(self, _on: bool) -> None:
+        self._redraw_skeleton()
+
+    def _redraw_skeleton(self) -> None:
+        """Draw (or hide) the skeleton of the frame on screen, e.g. after it was loaded or toggled."""
+        if self._last_images is not None:
+            self._draw_skeleton_2d(self._last_images)
+        if self._last_cloud_index is not None and not self._avatar_on_view:
+            self._draw_skeleton_3d(self._last_cloud_index)
+
+    def _skeleton_joints(self, frame_index: int):
+        """(24, 3) joints (depth-camera frame) of a replayed frame while the overlay is on, else None."""
+        if self._skeleton is None or not self.pose_panel.show_box.isChecked():
+            return None
+        return self._skeleton.joints_at(frame_index)
+
+    def _draw_skeleton_3d(self, frame_index: int) -> None:
+        joints = self._skeleton_joints(frame_index)
+        self.viewport.show_skeleton(joints, self._skeleton.parents if joints is not None else ())
+
+    def _draw_skeleton_2d(self, packet: FramePacket) -> None:
+        joints = self._skeleton_joints(packet.frame.index) if packet.frame.color is not None else None
+        if joints is None:
+            self.color_view.show_skeleton(None)
+            return
+        pixels, valid = color_pixels(joints, packet.calibration)
+        self.color_view.show_skeleton(pixels, valid, self._skeleton.bones())
 
     # ------------------------------------------------------------------ fit
     @property
@@ -513,8 +685,11 @@ class MainWindow(QMainWindow):
         self.fit_panel.show_monitor(None)
         self._fit = FitTask(self._recording, folder, preset=self.settings.preset, config=config,
                             device=self.settings.device, resume=resume,
-                            mesh_resolution=self.settings.mesh_resolution)
+                            mesh_resolution=self.settings.mesh_resolution,
+                            preview_every=self.settings.preview_every,
+                            preview_resolution=self.settings.preview_resolution)
         self._fit.configured.connect(self._on_fit_configured)
+        self._fit.preview_ready.connect(self._on_fit_preview)
         self._fit.progressed.connect(self._on_fit_progressed)
         self._fit.done.connect(self._on_fit_done)
         self._fit.errored.connect(self._on_fit_error)
@@ -551,6 +726,15 @@ class MainWindow(QMainWindow):
         self.fit_panel.show_monitor(self._fit_monitor)
         self.fit_progressed.emit()
 
+    def _on_fit_preview(self) -> None:
+        """A live mesh of the fit in progress: into the viewport in place of the frames."""
+        if self.sender() is not self._fit:
+            return
+        mesh = self._fit.preview_slot.take()
+        if mesh is not None:
+            self.show_avatar_mesh(mesh)
+            self.fit_mesh_updated.emit()
+
     def _on_fit_done(self, result: FitResult | None) -> None:
         self._take_fit_reports()
         if result is None:
@@ -562,12 +746,16 @@ class MainWindow(QMainWindow):
             self.fit_panel.show_monitor(self._fit_monitor)
         self.show_avatar_mesh(result.mesh)
         self.fit_panel.show_status(f"Avatar written to {result.folder}.")
+        self._set_avatar_folder(result.folder)
+        if self._recording is not None and self._skeleton is None:  # the fit saved the recording's poses
+            self._set_skeleton_recording(self._recording)
         self.fit_finished.emit(result)
 
     def show_avatar_mesh(self, mesh) -> None:
         """Show a canonical-frame ``trimesh.Trimesh`` upright in the viewport, in place of the live cloud."""
-        self._avatar_on_view = True
-        self.viewport.clear()
+        if not self._avatar_on_view:
+            self._avatar_on_view = True
+            self.viewport.clear()  # the frames' cloud and skeleton go; the view fits the mesh
         self.viewport.show_mesh(canonical_to_view(mesh.vertices), mesh.faces)
 
     def _on_fit_error(self, message: str) -> None:
@@ -576,15 +764,184 @@ class MainWindow(QMainWindow):
         self.show_error(message)
 
     def _on_fit_stopped(self) -> None:
-        task = self.sender()
-        if isinstance(task, Task):
-            task.stop()
-        if task is not self._fit:
+        if self._reap_sender() is not self._fit:
             return
         self._take_fit_reports()
         self._fit = None
         self._sync_fit_panel()
         self.fit_stopped.emit(self._fit_cancelled)
+
+    # ------------------------------------------------------------------ animate
+    def _set_avatar_folder(self, folder: Path | None) -> None:
+        """The avatar that Animate and Export work on (the last fitted or chosen one)."""
+        self.animate_panel.avatar.set_folder(folder)
+        self.export_panel.avatar.set_folder(folder)
+        if folder is not None:
+            self.settings.last_avatar_folder = folder
+
+    @property
+    def animation(self) -> AnimationClip | None:
+        """The motion being (or last) played on the avatar, or None."""
+        return self._clip
+
+    def _on_motion_names(self, names: list[str]) -> None:
+        self.animate_panel.set_motions(names)
+        self.export_panel.set_motions(names)
+
+    def start_animation(self) -> None:
+        """Compute the chosen motion's frames on the avatar in the background; play as they come."""
+        folder, motion = self.animate_panel.avatar.folder(), self.animate_panel.motion()
+        if self._animate is not None or folder is None or motion is None:
+            if folder is None or motion is None:
+                self.animate_panel.work.status.setText("Choose an avatar folder and a motion first.")
+            return
+        self.banner.hide()
+        self._set_avatar_folder(folder)
+        self._clip_timer.stop()
+        self._clip = None
+        self.animate_panel.show_clip(None)
+        panel = self.animate_panel
+        self._animate = AnimateTask(folder, motion, mode=panel.mode(), resolution=panel.resolution.value(),
+                                    device=self.settings.device)
+        self._animate.started.connect(self._on_animation_started)
+        self._animate.progressed.connect(self._on_animation_frames)
+        self._animate.errored.connect(self._on_animation_error)
+        self._animate.stopped.connect(self._on_animation_stopped)
+        panel.work.set_running(True)
+        panel.work.show_progress(0.0, "Loading the avatar and the motion…")
+        self._animate.start()
+
+    def cancel_animation(self) -> None:
+        """Stop computing frames; those computed so far stay playable."""
+        if self._animate is not None:
+            self._animate.cancel()
+
+    def _on_animation_started(self, started: tuple[str, float, int]) -> None:
+        if self.sender() is self._animate:
+            name, fps, total = started
+            self._clip = AnimationClip(name, fps, total)
+            self._clip_timer.setInterval(max(1, round(1000 / max(fps, 1e-3))))
+
+    def _on_animation_frames(self) -> None:
+        if self.sender() is self._animate:
+            self._take_animation_frames()
+
+    def _take_animation_frames(self) -> None:
+        """Add the frames computed since the last call; the first one starts playing."""
+        clip = self._clip
+        if clip is None or self._animate is None:
+            return
+        first = clip.ready == 0
+        clip.frames.extend(self._animate.mailbox.take_all())
+        self.animate_panel.work.show_progress(clip.ready / max(clip.total, 1),
+                                              f"{clip.ready} / {clip.total} frames computed")
+        if first and clip.frames:
+            self.side_tabs.setCurrentWidget(self.animate_panel)
+            self.play_animation(True)
+        self.animate_panel.show_clip(clip)
+
+    def play_animation(self, play: bool) -> None:
+        """Play (at the motion's frame rate) or pause the animation."""
+        if self._clip is None or not self._clip.frames:
+            return
+        self._clip.playing = play
+        if play:
+            self._show_animation_frame()
+            self._clip_timer.start()
+        else:
+            self._clip_timer.stop()
+        self.animate_panel.show_clip(self._clip)
+
+    def seek_animation(self, index: int) -> None:
+        """Show frame ``index`` of the animation (the newest computed one if it is not in yet)."""
+        if self._clip is not None:
+            self._clip.seek(index)
+            self._show_animation_frame()
+            self.animate_panel.show_clip(self._clip)
+
+    def _on_clip_tick(self) -> None:
+        if self._clip is not None and self._clip.step():
+            self._show_animation_frame()
+            self.animate_panel.show_clip(self._clip)
+
+    def _show_animation_frame(self) -> None:
+        frame = self._clip.current() if self._clip is not None else None
+        if frame is None:
+            return
+        first = self._framed_clip is not self._clip  # a new clip frames the view afresh
+        if first:
+            # The fitted mesh's view (maybe orbited, its clipping planes set by a mesh at the
+            # canonical origin) would cut a motion's body, which stands elsewhere: start over.
+            self._framed_clip = self._clip
+            self._avatar_on_view = True
+            self.viewport.clear()
+        self.viewport.show_mesh(canonical_to_view(frame.vertices), frame.faces)
+        if first:
+            self.viewport.reset_view(ANIMATION_ZOOM)
+        self.animation_frame_shown.emit(frame.index)
+
+    def _on_animation_error(self, message: str) -> None:
+        self.animate_panel.work.status.setText("The animation stopped with an error (see above).")
+        self.show_error(message)
+
+    def _on_animation_stopped(self) -> None:
+        if self._reap_sender() is not self._animate:
+            return
+        self._take_animation_frames()
+        self._animate = None
+        clip = self._clip
+        self.animate_panel.work.set_running(False)
+        if clip is not None:
+            self.animate_panel.work.status.setText(
+                f"{clip.name}: {clip.ready} of {clip.total} frames at {clip.fps:g} frames/s"
+                + ("." if clip.complete else " (cancelled)."))
+        self.animation_stopped.emit()
+
+    # ------------------------------------------------------------------ export
+    def start_export(self, path: str | Path) -> None:
+        """Export the avatar to ``path`` with the panel's options (the Export… button asks for it)."""
+        panel, folder = self.export_panel, self.export_panel.avatar.folder()
+        if self._export is not None:
+            return
+        if folder is None:
+            panel.work.status.setText("Choose an avatar folder first.")
+            return
+        self.banner.hide()
+        path = Path(path)
+        self.settings.last_export_folder = panel.last_folder = path.parent
+        self._export = ExportTask(folder, path, kind=panel.kind(), motions=panel.checked_motions(),
+                                  bake=panel.bake_box.isChecked(), resolution=panel.resolution.value(),
+                                  device=self.settings.device)
+        self._export.progress.connect(self._on_export_progress)
+        self._export.done.connect(self._on_export_done)
+        self._export.errored.connect(self._on_export_error)
+        self._export.stopped.connect(self._on_export_stopped)
+        panel.work.set_running(True)
+        panel.work.status.setText(f"Exporting to {path}…")
+        self._export.start()
+
+    def cancel_export(self) -> None:
+        if self._export is not None:
+            self._export.cancel()
+
+    def _on_export_progress(self, progress: tuple[float, str]) -> None:
+        if self.sender() is self._export:
+            self.export_panel.work.show_progress(*progress)
+
+    def _on_export_done(self, path: Path | None) -> None:
+        text = "Export cancelled; nothing was written." if path is None else \
+            f"Wrote {path} ({path.stat().st_size / 1e6:.1f} MB)."
+        self.export_panel.work.status.setText(text)
+        self.export_finished.emit(path)
+
+    def _on_export_error(self, message: str) -> None:
+        self.export_panel.work.status.setText("The export failed (see above).")
+        self.show_error(message)
+
+    def _on_export_stopped(self) -> None:
+        if self._reap_sender() is self._export:
+            self._export = None
+            self.export_panel.work.set_running(False)
 
     # ------------------------------------------------------------------ errors
     def show_error(self, message: str) -> None:
@@ -610,14 +967,23 @@ class MainWindow(QMainWindow):
         """Stop every worker (a recording keeps its frames, a fit its checkpoint), release the
         viewport, save settings."""
         self._countdown_timer.stop()
-        for task in (self._fit, self._recorder, self._stream, self._clouds):
+        self._clip_timer.stop()
+        for task in (self._fit, self._pose_task, self._animate, self._export, self._recorder, self._stream,
+                     self._clouds, self._motion_names):
             if task is not None:
                 task.stop(timeout_ms=60_000)  # a fit stops at its next iteration, after a checkpoint
-        self._fit = self._recorder = self._stream = None
+        self._fit = self._pose_task = self._animate = self._export = self._recorder = self._stream = None
         self._after_stream_stops = None
         self.settings.window_geometry = self.saveGeometry()
         self.viewport.close_renderer()
         super().closeEvent(event)
+
+
+def _shipped_motions(_cancelled: Callable[[], bool]) -> list[str]:
+    """Names of the shipped motions (:func:`core.motion.shipped_motions`), for a CallTask."""
+    from core.motion import shipped_motions
+
+    return shipped_motions()
 
 
 def _dropped_recording(event: QDragEnterEvent | QDropEvent) -> Path | None:

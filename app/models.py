@@ -289,3 +289,97 @@ class FitMonitor:
 def _previous_stage(stage: str) -> str | None:
     index = FIT_STAGES.index(stage)
     return FIT_STAGES[index - 1] if index > 0 else None
+
+
+# ---------------------------------------------------------------------- fitted skeleton
+@dataclass
+class SkeletonTrack:
+    """The fitted skeleton of a recording: joint positions per fitted frame.
+
+    ``frame_indices`` (N,) ascending recording frame indices; ``joints`` (N, 24, 3) metres in
+    the depth-camera frame (x right, y down, z forward), the body model posed by the
+    recording's :class:`core.pose_init.PoseTrack`; ``parents`` (24,) each joint's parent
+    (−1 for the root), :data:`core.skeleton.PARENTS`. Poses may be fitted on every k-th
+    frame only; frames in between get the linear blend of their two neighbours.
+    """
+
+    frame_indices: np.ndarray
+    joints: np.ndarray
+    parents: tuple[int, ...]
+
+    def joints_at(self, frame_index: int) -> np.ndarray | None:
+        """(24, 3) joints at ``frame_index``, or None outside the fitted frames."""
+        indices = self.frame_indices
+        if len(indices) == 0 or not indices[0] <= frame_index <= indices[-1]:
+            return None
+        after = int(np.searchsorted(indices, frame_index))
+        if indices[after] == frame_index:
+            return self.joints[after]
+        weight = (frame_index - indices[after - 1]) / (indices[after] - indices[after - 1])
+        return (1.0 - weight) * self.joints[after - 1] + weight * self.joints[after]
+
+    def bones(self) -> np.ndarray:
+        """(24 − 1, 2) joint index pairs (child, parent), one per bone."""
+        return np.array([(child, parent) for child, parent in enumerate(self.parents) if parent >= 0])
+
+
+def color_pixels(joints: np.ndarray, calibration) -> tuple[np.ndarray, np.ndarray]:
+    """Depth-camera joints ((J, 3) metres) → colour-image pixels ((J, 2), pixel centres at
+    integers) and a (J,) mask of those in front of the colour camera and inside its image,
+    through ``calibration`` (:class:`capture.calibration.Calibration`: extrinsics, then the
+    colour camera's distortion model)."""
+    return calibration.color.project(calibration.depth_to_color(np.asarray(joints, np.float64)))
+
+
+# ---------------------------------------------------------------------- animate and export
+EXPORT_KINDS = {"glb": ("glTF binary, rigged", ".glb"), "ply": ("PLY mesh", ".ply"), "obj": ("OBJ mesh", ".obj")}
+"""What the Export panel writes: kind → (label, file suffix)."""
+
+
+@dataclass
+class AnimationClip:
+    """A motion played on the avatar: the frames computed so far and the player's position.
+
+    ``frames`` are :class:`core.animate.AnimationFrame` (vertices metres, canonical y-up
+    world frame), appended as the worker yields them; ``total`` is the motion's frame
+    count and ``fps`` its rate. Playing shows the frames in order and loops once all are
+    in; until then it waits at the newest computed frame.
+    """
+
+    name: str
+    fps: float
+    total: int
+    frames: list = field(default_factory=list)
+    index: int = 0
+    playing: bool = False
+
+    @property
+    def ready(self) -> int:
+        """Frames computed so far."""
+        return len(self.frames)
+
+    @property
+    def complete(self) -> bool:
+        return self.ready >= self.total
+
+    def current(self):
+        """The frame at :attr:`index` (the newest computed one while it is not in yet), or None."""
+        return self.frames[min(self.index, self.ready - 1)] if self.frames else None
+
+    def seek(self, index: int) -> None:
+        self.index = max(0, min(index, self.total - 1))
+
+    def step(self) -> bool:
+        """Advance one frame while playing; False when nothing changed (waiting for frames)."""
+        if self.index + 1 < self.ready:
+            self.index += 1
+            return True
+        if self.complete and self.total > 1:
+            self.index = 0
+            return True
+        return False
+
+    def label(self) -> str:
+        """``walk: frame 3 / 120   45 computed`` (``all computed`` once complete)."""
+        computed = "all computed" if self.complete else f"{self.ready} computed"
+        return f"{self.name}: frame {self.index + 1} / {self.total}   {computed}"

@@ -46,6 +46,25 @@ class StudioSettings:
         self._set("folders/open", str(folder))
 
     @property
+    def last_avatar_folder(self) -> Path | None:
+        """The avatar Animate and Export start with (the last one fitted or used), or None."""
+        value = self._get("folders/avatar", "")
+        return Path(str(value)) if value else None
+
+    @last_avatar_folder.setter
+    def last_avatar_folder(self, folder: Path) -> None:
+        self._set("folders/avatar", str(folder))
+
+    @property
+    def last_export_folder(self) -> Path:
+        """Folder the Export save dialog starts in."""
+        return Path(str(self._get("folders/export", Path.home())))
+
+    @last_export_folder.setter
+    def last_export_folder(self, folder: Path) -> None:
+        self._set("folders/export", str(folder))
+
+    @property
     def recordings_folder(self) -> Path:
         """Folder new recordings are written to."""
         return Path(str(self._get("folders/recordings", DEFAULT_RECORDINGS_DIR)))
@@ -98,6 +117,24 @@ class StudioSettings:
     @mesh_resolution.setter
     def mesh_resolution(self, cells: int) -> None:
         self._set("fit/mesh_resolution", int(cells))
+
+    @property
+    def preview_every(self) -> int:
+        """Training iterations between two live meshes of the canonical shape during a fit (0: none)."""
+        return int(self._get("fit/preview_every", 25))
+
+    @preview_every.setter
+    def preview_every(self, iterations: int) -> None:
+        self._set("fit/preview_every", int(iterations))
+
+    @property
+    def preview_resolution(self) -> int:
+        """Marching-cubes cells per axis of the live mesh during a fit (coarse: it is meshed between iterations)."""
+        return int(self._get("fit/preview_resolution", 64))
+
+    @preview_resolution.setter
+    def preview_resolution(self, cells: int) -> None:
+        self._set("fit/preview_resolution", int(cells))
 
     @property
     def record_seconds(self) -> float:

@@ -8,7 +8,9 @@ cloud shown, and the UI's longest stall while a heavy job runs in a background w
    in the real MainWindow (play pressed, real-time clock). Reported: frames per second of
    the colour + depth views and of the person's point cloud in the Open3D viewport
    (segmented in its own worker, latest frame first), and each stage's cost per frame:
-   decode and ``person_cloud`` (workers), image update and viewport render (GUI).
+   decode and ``person_cloud`` (workers), the GUI thread's display (image updates, the
+   cloud handed to the viewport) and the viewport's round trip (the render process's
+   Open3D render until its picture is back; off the GUI thread).
    Target (issue 6): at least 25 frames/s.
 2. **Stall.** A QTimer asks to fire every 5 ms; the longest gap between its ticks, minus
    5 ms, is the event loop's longest stall. Measured idle, during the replay, and while a
@@ -123,13 +125,16 @@ def fit_like_load(seconds: float):
     return run
 
 
-def stage_costs(path: Path, window, frames: int = 20) -> dict[str, float]:
-    """Median ms per frame of decode, person_cloud, and the window's display of a packet."""
+def stage_costs(app, path: Path, window, frames: int = 20) -> dict[str, float]:
+    """Median ms per frame of decode, person_cloud, the window's display of a packet (GUI
+    thread) and the viewport's round trip until that frame's picture is back."""
     from app.workers import FramePacket
     from capture.mkv_reader import MkvReader
     from core.pointcloud import person_cloud
 
-    decode, cloud_ms, show = [], [], []
+    decode, cloud_ms, show, round_trip = [], [], [], []
+    pictures: list[float] = []
+    window.viewport.rendered.connect(lambda: pictures.append(time.perf_counter()))
     with MkvReader(path) as reader:
         for i in range(frames):
             t0 = time.perf_counter()
@@ -140,9 +145,13 @@ def stage_costs(path: Path, window, frames: int = 20) -> dict[str, float]:
             window.show_images(FramePacket(frame, reader.calibration))
             window.show_cloud(FramePacket(frame, reader.calibration, cloud))
             t3 = time.perf_counter()
+            count = len(pictures)
+            run_loop_for(app, 5.0, until=lambda: len(pictures) > count)
             decode.append(t1 - t0), cloud_ms.append(t2 - t1), show.append(t3 - t2)
+            round_trip.append((pictures[-1] if len(pictures) > count else time.perf_counter()) - t3)
     return {name: 1000 * float(np.median(v)) for name, v in
-            (("decode", decode), ("person_cloud", cloud_ms), ("display", show))}
+            (("decode", decode), ("person_cloud", cloud_ms), ("display (GUI thread)", show),
+             ("viewport round trip", round_trip))}
 
 
 def main() -> int:
@@ -187,7 +196,7 @@ def main() -> int:
     print(f"replay of {count} frames at 30 fps (NFOV 640x576 + 720p) took {elapsed:.2f} s: colour+depth views "
           f"{len(images) / elapsed:.1f} frames/s (target >= 25), point cloud in the viewport "
           f"{len(clouds) / elapsed:.1f} frames/s; longest UI stall {stall.worst_ms:.1f} ms")
-    costs = stage_costs(recording, window)
+    costs = stage_costs(app, recording, window)
     print("per frame (median): " + ", ".join(f"{k} {v:.1f} ms" for k, v in costs.items()))
 
     stall.reset()

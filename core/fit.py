@@ -20,6 +20,7 @@ import hashlib
 import math
 import os
 import tempfile
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -97,7 +98,11 @@ PRESETS: dict[str, FitConfig] = {
 class FitProgress:
     """One iteration's report: stage ("pretrain" | "fit" | "done"), 1-based iteration
     within the stage, the stage's total, each loss term (unweighted), seconds elapsed in
-    this run and the estimated seconds left for the whole fit."""
+    this run and the estimated seconds left for the whole fit.
+
+    ``model`` is the :class:`PinaModel` being trained (pretrain and fit reports): read it
+    only while handling the report, before the next iteration changes it (e.g. to mesh a
+    preview of the canonical shape, as the GUI does)."""
 
     stage: str
     iteration: int
@@ -106,6 +111,7 @@ class FitProgress:
     elapsed_s: float
     eta_s: float
     message: str = ""
+    model: PinaModel | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass
@@ -279,6 +285,9 @@ def fit(data: FitData, config: FitConfig, body_model, out_dir: str | Path, *, de
         yield from _fit(data, config, body_model, Path(out_dir), device, resume, should_stop)
 
 
+_cpu_compute_active = threading.local()  # .on: a cpu_compute is active in this thread
+
+
 @contextlib.contextmanager
 def cpu_compute(device: torch.device, threads: int = 0) -> Iterator[None]:
     """On a CPU ``device``: run with ``threads`` torch threads (0: all cores but one, so a GUI
@@ -288,17 +297,20 @@ def cpu_compute(device: torch.device, threads: int = 0) -> Iterator[None]:
     Softplus(β=100) in both networks underflows into denormals far from its kink, and x86
     arithmetic on denormals is slow: flushing halves the skinning-grid bake (measured with
     ``bench/fit_step_bench.py --flush-denormal``). The flag is reset to torch's default
-    (off) afterwards.
+    (off) afterwards. Nested in another ``cpu_compute`` of the same thread (e.g. a mesh
+    preview while fitting) it changes nothing, so the outer settings hold until it ends.
     """
-    if torch.device(device).type != "cpu":
+    if torch.device(device).type != "cpu" or getattr(_cpu_compute_active, "on", False):
         yield
         return
     before = torch.get_num_threads()
     torch.set_num_threads(threads or max(1, (os.cpu_count() or 2) - 1))
     torch.set_flush_denormal(True)
+    _cpu_compute_active.on = True
     try:
         yield
     finally:
+        _cpu_compute_active.on = False
         torch.set_flush_denormal(False)
         torch.set_num_threads(before)
 
@@ -357,7 +369,7 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
         elapsed = time.perf_counter() - start
         remaining = (total - state.iteration) + (config.iterations if state.stage == "pretrain" else 0)
         yield FitProgress(state.stage, state.iteration, total, losses, elapsed,
-                          elapsed / done_this_run * remaining)
+                          elapsed / done_this_run * remaining, model=model)
     yield FitProgress("done", 0, 0, {}, time.perf_counter() - start, 0.0)
 
 

@@ -6,10 +6,13 @@ Stages: ``01-live.png`` (synthetic live capture with the person's point cloud),
 ``02-recording.png`` (a recording in progress: countdown over, figures counting),
 ``03-replay.png`` (the new recording replayed, scrubbed to its middle),
 ``04-orbit.png`` (the viewport after a mouse orbit and the wireframe toggle),
-``05-error.png`` (a corrupt ``.mkv`` opened: the error banner), ``06-fitting.png`` (the
-recording being fitted: stage bars and live loss curves; a ``tiny`` fit lengthened to
-100 + 30 iterations), ``07-mesh.png`` (its canonical mesh in the viewport, 64-cell
-grid). Without ``DISPLAY`` the
+``05-error.png`` (a corrupt ``.mkv`` opened: the error banner), ``06-skeleton.png`` (the
+recording replayed with its fitted skeleton over the colour image and the cloud, after
+Fit poses), ``07-fitting.png`` (the recording being fitted: stage bars, live loss curves
+and the live canonical mesh; a ``tiny`` fit lengthened to 100 + 30 iterations),
+``08-mesh.png`` (its canonical mesh in the viewport, 64-cell grid), ``09-animation.png``
+(a shipped motion playing on it, fast mode), ``10-export.png`` (a rigged ``.glb`` with
+that motion written). Without ``DISPLAY`` the
 script starts its own ``Xvfb`` (Debian package ``xvfb``) and runs Qt on ``xcb``.
 Settings and recordings go to a temporary folder, never the user's.
 """
@@ -47,18 +50,20 @@ def ensure_display() -> subprocess.Popen | None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("screenshots"))
+    parser.add_argument("--avatar", type=Path, default=None,
+                        help="animate and export this fitted avatar (default: the screenshot session's tiny fit)")
     args = parser.parse_args()
     server = ensure_display()
     os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
     try:
-        return take_screenshots(args.out)
+        return take_screenshots(args.out, args.avatar)
     finally:
         if server is not None:
             server.terminate()
             server.wait()
 
 
-def take_screenshots(out: Path) -> int:
+def take_screenshots(out: Path, avatar: Path | None = None) -> int:
     from PySide6.QtCore import QEventLoop, QPoint, Qt, QTimer
     from PySide6.QtTest import QTest
     from PySide6.QtWidgets import QApplication
@@ -124,6 +129,7 @@ def take_screenshots(out: Path) -> int:
     save("05-error.png")
 
     fit_stages(window, wait, save, recording=work / "recordings", avatar=work / "avatar")
+    avatar_stages(window, wait, save, export=work / "avatar.glb", avatar=avatar)
     print(f"stages took {time.perf_counter() - started:.1f} s")
     window.close()
     shutil.rmtree(work, ignore_errors=True)
@@ -137,19 +143,48 @@ def fit_stages(window, wait, save, recording: Path, avatar: Path) -> None:
     from core.fit import PRESETS
 
     take = sorted(recording.glob("*.mkv"))[-1]
-    window.open_recording(take)
-    wait(window.recording_opened)
-    window.settings.mesh_resolution = 64
     window.wireframe_action.setChecked(False)
     window.fit_panel.set_presets(["fast", "standard", "best"], "tiny")
+    window.open_recording(take)
+    wait(window.skeleton_loaded)  # none yet: Fit poses
+    window.pose_panel.fit_button.click()
+    wait(window.skeleton_loaded, timeout_s=600.0)
+    window.replay_bar.slider.setValue(window.replay_state.frame_count // 3)
+    wait(window.cloud_shown, lambda index: index == window.replay_state.frame_count // 3)
+    save("06-skeleton.png")
+
+    window.settings.mesh_resolution, window.settings.preview_every = 64, 10
     window.fit_panel.set_folder(avatar)
     config = dataclasses.replace(PRESETS["tiny"], pretrain_iterations=100, iterations=30, checkpoint_every=10)
     window.start_fit(config)
-    wait(window.fit_progressed, lambda: window.fit_monitor is not None and window.fit_monitor.stages["fit"].done >= 12,
-         timeout_s=600.0)
-    save("06-fitting.png")
+    wait(window.fit_mesh_updated, lambda: window.fit_monitor.stages["fit"].done >= 10, timeout_s=600.0)
+    wait(window.viewport.rendered)
+    save("07-fitting.png")
     wait(window.fit_finished, timeout_s=600.0)
-    save("07-mesh.png")
+    wait(window.viewport.rendered)
+    save("08-mesh.png")
+
+
+def avatar_stages(window, wait, save, export: Path, avatar: Path | None) -> None:
+    """Play a shipped motion on the fitted avatar (``avatar`` when given), then export it
+    with that motion as a clip."""
+    panel = window.animate_panel
+    if avatar is not None:
+        panel.avatar.set_folder(avatar)
+        window.export_panel.avatar.set_folder(avatar)
+    resolution = 64 if avatar is None else 128
+    panel.motion_box.setCurrentText("arm_raises")
+    panel.resolution.setValue(resolution)
+    panel.work.start_button.click()
+    wait(window.animation_stopped, timeout_s=600.0)  # every frame computed; it plays on
+    wait(window.animation_frame_shown, lambda index: index == 40, timeout_s=60.0)
+    save("09-animation.png")
+    window.side_tabs.setCurrentWidget(window.export_panel)
+    window.export_panel.set_checked_motions(["arm_raises"])
+    window.export_panel.resolution.setValue(resolution)
+    window.start_export(export)
+    wait(window.export_finished, timeout_s=600.0)
+    save("10-export.png")
 
 
 if __name__ == "__main__":

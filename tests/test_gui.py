@@ -189,6 +189,13 @@ def test_settings_persist_between_runs(qtbot, tmp_path, synthetic_recording):
 
 
 # ---------------------------------------------------------------------- Open3D viewport
+def _rendered(viewport, qtbot, action) -> np.ndarray:
+    """Run ``action`` and return the picture the renderer sends back for it."""
+    with qtbot.waitSignal(viewport.rendered, timeout=SIGNAL_TIMEOUT_MS):
+        action()
+    return viewport.rendered_image()
+
+
 def test_viewport_shows_a_lit_mesh_with_wireframe_and_mouse_orbit(qtbot):
     import trimesh
     from PySide6.QtCore import QPoint, Qt
@@ -200,52 +207,102 @@ def test_viewport_shows_a_lit_mesh_with_wireframe_and_mouse_orbit(qtbot):
     qtbot.addWidget(viewport)
     viewport.resize(640, 480)
     viewport.show()
+    shaded = _rendered(viewport, qtbot, lambda: viewport.show_trimesh(trimesh.creation.box((0.4, 0.6, 0.2))))
     assert viewport.available, viewport.unavailable_reason
-    viewport.show_trimesh(trimesh.creation.box((0.4, 0.6, 0.2)))
-    shaded = viewport.rendered_image()
     assert _variance(shaded) > 50.0
     # Lit shading: the box's visible faces are drawn in different greys.
     assert len(np.unique(shaded.reshape(-1, 3)[:, 0])) > 3
 
-    viewport.set_wireframe(True)
-    assert np.abs(viewport.rendered_image().astype(int) - shaded).sum() > 0
-    viewport.set_wireframe(False)
+    wireframe = _rendered(viewport, qtbot, lambda: viewport.set_wireframe(True))
+    assert np.abs(wireframe.astype(int) - shaded).sum() > 0
+    before = _rendered(viewport, qtbot, lambda: viewport.set_wireframe(False))
 
-    before = viewport.rendered_image()
-    with qtbot.waitSignal(viewport.rendered):
+    def drag() -> None:
         QTest.mousePress(viewport, Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier, QPoint(300, 240))
         QTest.mouseMove(viewport, QPoint(400, 260))
-    QTest.mouseRelease(viewport, Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier, QPoint(400, 260))
-    assert not np.array_equal(before, viewport.rendered_image())
-    before = viewport.rendered_image()
-    viewport.zoom(3)
-    assert not np.array_equal(before, viewport.rendered_image())
+        QTest.mouseRelease(viewport, Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier, QPoint(400, 260))
+    orbited = _rendered(viewport, qtbot, drag)
+    assert not np.array_equal(before, orbited)
+    assert not np.array_equal(orbited, _rendered(viewport, qtbot, lambda: viewport.zoom(3)))
+    viewport.close_renderer()
+    assert not viewport.available
+
+
+def test_viewport_drops_old_clouds_instead_of_queueing_them(qtbot):
+    """Clouds sent while a picture is being rendered wait in the outbox, newest only."""
+    from app.views.viewport import Open3DViewport
+
+    viewport = Open3DViewport()
+    qtbot.addWidget(viewport)
+    with qtbot.waitSignal(viewport.ready, timeout=SIGNAL_TIMEOUT_MS):
+        pass
+    shown: list[int] = []
+    viewport.cloud_rendered.connect(shown.append)
+    points = np.random.default_rng(0).normal([0.0, 0.0, 2.0], 0.2, (5000, 3))
+    for tag in range(20):  # one goes out at once; the rest replace each other while it renders
+        viewport.show_point_cloud(points + 0.01 * tag, tag=tag)
+    qtbot.waitUntil(lambda: bool(shown) and shown[-1] == 19, timeout=SIGNAL_TIMEOUT_MS)
+    assert shown == [0, 19]
+    viewport.close_renderer()
+
+
+def test_viewport_draws_a_skeleton_and_removes_it(qtbot):
+    from app.views.viewport import Open3DViewport
+    from core.skeleton import PARENTS
+
+    viewport = Open3DViewport()
+    qtbot.addWidget(viewport)
+    joints = np.column_stack([np.linspace(-0.4, 0.4, 24), np.linspace(-0.8, 0.8, 24), np.full(24, 2.0)])
+    drawn = _rendered(viewport, qtbot, lambda: viewport.show_skeleton(joints, PARENTS))
+    assert _variance(drawn) > 50.0
+    removed = _rendered(viewport, qtbot, lambda: viewport.show_skeleton(None))
+    assert len(np.unique(removed.reshape(-1, 3), axis=0)) == 1  # the background only
     viewport.close_renderer()
 
 
 def test_viewport_without_opengl_says_so_instead_of_crashing(qtbot, monkeypatch):
-    import app.views.viewport as viewport_module
+    from app.views.viewport import Open3DViewport
 
-    monkeypatch.setattr(viewport_module, "_create_visualizer", lambda width, height: None)
-    viewport = viewport_module.Open3DViewport()
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.setenv("__EGL_VENDOR_LIBRARY_FILENAMES", "/nonexistent/egl-vendor.json")  # no EGL driver
+    viewport = Open3DViewport()
     qtbot.addWidget(viewport)
-    assert not viewport.available
+    with qtbot.waitSignal(viewport.ready, timeout=SIGNAL_TIMEOUT_MS) as ready:
+        pass
+    assert ready.args == [False] and not viewport.available
     assert "could not create an OpenGL context" in viewport.unavailable_reason
     viewport.show_point_cloud(np.zeros((10, 3)), np.zeros((10, 3), np.uint8))
     viewport.show_mesh(np.eye(3), np.array([[0, 1, 2]]))
     assert viewport.rendered_image() is None
     assert not viewport.grab().isNull()
+    viewport.close_renderer()
+
+
+def test_viewport_says_so_when_its_renderer_dies(qtbot):
+    from app.views.viewport import RENDERER_DIED, Open3DViewport
+
+    viewport = Open3DViewport()
+    qtbot.addWidget(viewport)
+    with qtbot.waitSignal(viewport.ready, timeout=SIGNAL_TIMEOUT_MS):
+        pass
+    viewport._process.kill()
+    qtbot.waitUntil(lambda: not viewport.available, timeout=SIGNAL_TIMEOUT_MS)
+    assert viewport.unavailable_reason == RENDERER_DIED
+    viewport.show_mesh(np.eye(3), np.array([[0, 1, 2]]))  # a no-op, no exception
+    viewport.close_renderer()
 
 
 def test_window_renders_under_xvfb_with_xcb(xvfb_display, synthetic_recording, tmp_path):
     """The real X11 path: the window on xcb, the recording replayed, the viewport's picture not blank."""
     child = textwrap.dedent(f"""
+        import faulthandler
         import sys
         import numpy as np
         from PySide6.QtWidgets import QApplication
         from PySide6.QtCore import QTimer
         from app.main_window import MainWindow
         from app.settings import StudioSettings
+        faulthandler.dump_traceback_later(120, exit=True)  # a hang shows its threads' stacks, then fails
         app = QApplication([])
         assert app.platformName() == "xcb", app.platformName()
         window = MainWindow(StudioSettings({str(tmp_path / 'settings.ini')!r}))

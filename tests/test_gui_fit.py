@@ -43,6 +43,7 @@ def fit_recording_path(tmp_path_factory) -> Path:
 def fit_window(window, qtbot, studio_settings, fit_recording_path, tmp_path):
     """The window replaying the 4-frame recording, set for ``tiny`` fits into ``tmp_path/avatar``."""
     studio_settings.preset, studio_settings.mesh_resolution = "tiny", 32
+    studio_settings.preview_every, studio_settings.preview_resolution = 25, 32
     window.fit_panel.set_presets(["fast", "standard", "best"], "tiny")
     with qtbot.waitSignal(window.recording_opened, timeout=FIT_TIMEOUT_MS):
         window.open_recording(fit_recording_path)
@@ -108,7 +109,8 @@ def _variance(image: np.ndarray | None) -> float:
 
 
 def test_fit_cancel_resume_then_the_mesh_appears(fit_window, qtbot, tmp_path):
-    """Fit through the window, cancel it mid-pretraining, Resume to the end: curves and mesh."""
+    """Fit through the window, cancel it mid-pretraining, Resume to the end: curves, live meshes
+    every 25 iterations, the final mesh."""
     from core.fit import PRESETS
 
     window, panel = fit_window, fit_window.fit_panel
@@ -133,9 +135,12 @@ def test_fit_cancel_resume_then_the_mesh_appears(fit_window, qtbot, tmp_path):
     assert panel.fit_button.isEnabled() and panel.fit_button.text() == "Resume"
     assert not window.banner.isVisible()
 
+    live_meshes: list[int] = []  # the iteration of the fit at each live mesh
+    window.fit_mesh_updated.connect(lambda: live_meshes.append(window.fit_monitor.stages["pretrain"].done))
     with qtbot.waitSignal(window.fit_finished, timeout=FIT_TIMEOUT_MS) as finished:
         window.start_fit(config)
     qtbot.waitUntil(lambda: not window.fit_is_running(), timeout=FIT_TIMEOUT_MS)
+    assert len(live_meshes) >= 2 and live_meshes[0] < 100               # meshes came during the fit, not at its end
     result = finished.args[0]
     assert result.folder == tmp_path / "avatar" and (result.folder / CANONICAL_MESH_FILE).exists()
     curves = window.fit_monitor.losses

@@ -51,11 +51,21 @@ class ImagePanel(QWidget):
         return self.image.image is not None
 
 
+SKELETON_PEN = (255, 140, 26)
+"""Bones and joints of the fitted skeleton on the colour image (orange, as in the 3D view)."""
+
+
 class ColorView(ImagePanel):
-    """The colour camera's RGB image."""
+    """The colour camera's RGB image, with the fitted skeleton drawn over it."""
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__("Colour", parent)
+        self._stride = 1
+        self.bones = pg.PlotDataItem(connect="pairs", pen=pg.mkPen(SKELETON_PEN, width=3))
+        self.joints = pg.ScatterPlotItem(size=7, brush=pg.mkBrush(SKELETON_PEN), pen=pg.mkPen("w", width=1))
+        for item in (self.bones, self.joints):
+            item.setZValue(10)
+            self.view.addItem(item)
 
     def show_color(self, color: np.ndarray | None) -> None:
         """Show an ``(H, W, 3)`` uint8 RGB image; None (a depth-only recording) clears the view."""
@@ -63,9 +73,30 @@ class ColorView(ImagePanel):
             self.clear()
             return
         stride = -(-color.shape[1] // COLOR_DISPLAY_MAX_WIDTH)
+        self._stride = stride
         shown = color[::stride, ::stride] if stride > 1 else color
         self.image.setImage(shown, autoLevels=False, levels=(0, 255))
         self._fit_on_new_shape(shown.shape)
+
+
+    def show_skeleton(self, pixels: np.ndarray | None, valid: np.ndarray | None = None,
+                      bones: np.ndarray | None = None) -> None:
+        """Draw joints at colour-image ``pixels`` ((J, 2), full-resolution pixel centres at
+        integers) where ``valid``, and the ``bones`` ((K, 2) joint pairs) between valid
+        joints; None hides the skeleton."""
+        if pixels is None:
+            self.bones.setData([], [])
+            self.joints.setData([], [])
+            return
+        scene = np.asarray(pixels, np.float64) / self._stride + 0.5  # the ImageItem's pixel (0, 0) spans 0..1
+        pairs = bones[valid[bones].all(1)]
+        lines = scene[pairs.reshape(-1)]
+        self.bones.setData(lines[:, 0], lines[:, 1])
+        self.joints.setData(scene[valid, 0], scene[valid, 1])
+
+    def skeleton_points(self) -> int:
+        """How many joints are drawn (for tests and the screenshot script)."""
+        return len(self.joints.data)
 
 
 class DepthView(ImagePanel):

@@ -1,125 +1,106 @@
-"""An Open3D viewport inside a Qt widget: point clouds and meshes, orbit/pan/zoom by mouse.
+"""An Open3D viewport inside a Qt widget: point clouds, meshes and a skeleton; orbit/pan/zoom.
 
-Open3D's legacy ``Visualizer`` renders into a hidden window (GLFW/GLX under X11, Mesa's
-EGL offscreen context where no display exists, e.g. ``QT_QPA_PLATFORM=offscreen``); each
-frame is read back with ``capture_screen_float_buffer`` and painted as a QImage scaled
-to the widget. On this class of CPU-only machine that costs ~30 ms a frame at 640×480.
-Where neither EGL nor GLX works, ``create_window`` returns False (no exception): the
-widget then shows :attr:`unavailable_reason` instead of a picture and every call is a no-op.
+The pictures come from Open3D's legacy ``Visualizer`` rendering offscreen (Mesa's EGL
+where no display exists, GLX under X11) in a child process, :mod:`app.views.render_server`:
+Open3D holds the GIL while it renders (~30 ms a frame), which in-process stalled the GUI
+for every frame. The widget sends geometry and camera commands down a socket and paints
+the pictures that come back, read into one preallocated buffer that a QImage wraps.
 
-The Visualizer's GL context belongs to the GUI thread: call this widget from it only.
-Geometry is given in metres; point clouds in the depth-camera frame (x right, y down,
-z forward), which the default view looks at from the camera's own position.
+Frames are dropped, never queued: while a picture is being rendered, new commands wait
+in an outbox where a newer cloud, mesh or skeleton replaces an older one; the outbox goes
+out as one batch when the picture arrives, so at most one render is in flight. Where the
+child finds no OpenGL context (or dies) the widget shows :attr:`unavailable_reason`
+instead of a picture and every call is a no-op.
+
+Geometry is in metres, in the depth-camera frame (x right, y down, z forward), which the
+default view looks at from the camera's own position.
 """
 
 from __future__ import annotations
 
 import logging
+import socket
+import subprocess
+import sys
+import time
+from multiprocessing.connection import Connection
 
 import numpy as np
-from PySide6.QtCore import QPointF, QRect, Qt, Signal
+from PySide6.QtCore import QPointF, QRect, QSocketNotifier, Qt, Signal
 from PySide6.QtGui import QColor, QImage, QMouseEvent, QPainter, QWheelEvent
 from PySide6.QtWidgets import QSizePolicy, QWidget
+
+from app.views.render_server import BACKGROUND, DEFAULT_ZOOM
 
 log = logging.getLogger(__name__)
 
 RENDER_SIZE = (640, 480)
 """Width, height of Open3D's render target in pixels (the picture is scaled to the widget)."""
-BACKGROUND = (0.13, 0.14, 0.16)
-UNAVAILABLE = ("The 3D viewport is off: Open3D could not create an OpenGL context (no EGL or GLX). "
-               "Install Mesa's EGL and GL drivers (Debian: libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri).")
-# ViewControl.rotate/translate take a drag in render-target pixels (rotate: 0.003 rad
-# per pixel); scale takes wheel steps. One mouse pixel is one drag pixel, one notch one step.
-_O3D_ROTATE_PER_PIXEL = 1.0
-_ZOOM_PER_WHEEL_STEP = 1.0
-
-
-def _create_visualizer(width: int, height: int):
-    """An Open3D legacy Visualizer with a hidden window, or None when no GL context exists."""
-    import open3d as o3d
-
-    visualizer = o3d.visualization.Visualizer()
-    if not visualizer.create_window(window_name="PINA Studio viewport", width=width, height=height, visible=False):
-        return None
-    return visualizer
+RENDERER_DIED = "The 3D viewport's renderer stopped unexpectedly; restart PINA Studio to get it back (details in the log)."
+_REPLACEABLE = ("cloud", "mesh", "skeleton")  # a newer one of these makes a waiting older one pointless
 
 
 class Open3DViewport(QWidget):
-    """A QWidget showing one Open3D scene: the latest point cloud and/or mesh.
+    """A QWidget showing one Open3D scene: the latest point cloud, mesh and skeleton.
 
-    API: :meth:`show_point_cloud`, :meth:`show_mesh`, :meth:`clear`, :meth:`set_wireframe`,
-    :meth:`reset_view`, :meth:`rendered_image`. Mouse: left drag orbits, right or middle
-    drag (or shift+left) pans, the wheel zooms. ``rendered`` fires after every new picture.
+    API: :meth:`show_point_cloud`, :meth:`show_mesh`, :meth:`show_trimesh`,
+    :meth:`show_skeleton`, :meth:`clear`, :meth:`set_wireframe`, :meth:`reset_view`,
+    :meth:`rendered_image`. Mouse: left drag orbits, right or middle drag (or shift+left)
+    pans, the wheel zooms. Signals: ``ready(bool)`` once the renderer said whether it
+    works, ``rendered()`` after every new picture, ``cloud_rendered(tag)`` after a picture
+    that holds a newly shown cloud (its ``tag``, e.g. the frame index).
     """
 
+    ready = Signal(bool)
     rendered = Signal()
+    cloud_rendered = Signal(int)
 
     def __init__(self, parent: QWidget | None = None, render_size: tuple[int, int] = RENDER_SIZE) -> None:
         super().__init__(parent)
         self.setMinimumSize(320, 240)
         self.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
-        self.setMouseTracking(False)
         self._render_size = render_size
-        self._image: QImage | None = None
-        self._pixels: np.ndarray | None = None
-        self._cloud = None
-        self._mesh = None
-        self._needs_view_reset = True
+        width, height = render_size
+        self._buffer = bytearray(width * height * 3)
+        self._pixels = np.frombuffer(self._buffer, np.uint8).reshape(height, width, 3)
+        self._image = QImage(self._buffer, width, height, 3 * width, QImage.Format.Format_RGB888)
+        self._has_picture = False
+        self._outbox: list[tuple] = []
+        self._cloud_tags: list[int | None] = [None, None]  # tag of the cloud in the outbox, in flight
+        self._waiting = True  # for the child's "ready", then for each picture
         self._drag_from: QPointF | None = None
-        self._visualizer = _create_visualizer(*render_size)
-        self.unavailable_reason = "" if self._visualizer is not None else UNAVAILABLE
-        if self._visualizer is None:
-            log.warning(UNAVAILABLE)
-        else:
-            self._configure_render_options()
+        self.unavailable_reason = ""
+        self._conn, self._process = _start_render_server(width, height)
+        self._notifier = QSocketNotifier(self._conn.fileno(), QSocketNotifier.Type.Read, self)
+        self._notifier.activated.connect(self._on_message)
 
     # ------------------------------------------------------------------ state
     @property
     def available(self) -> bool:
-        """False where Open3D found no OpenGL context; the widget then shows a message."""
-        return self._visualizer is not None
+        """False where the renderer found no OpenGL context or stopped; the widget then shows why."""
+        return not self.unavailable_reason
 
-    def _configure_render_options(self) -> None:
-        options = self._visualizer.get_render_option()
-        options.background_color = np.array(BACKGROUND)
-        options.light_on = True
-        options.point_size = 2.0
-        options.mesh_show_back_face = True
+    def rendered_image(self) -> np.ndarray | None:
+        """The last rendered picture, ``(H, W, 3)`` uint8 RGB, or None before the first."""
+        return self._pixels.copy() if self._has_picture else None
 
     # ------------------------------------------------------------------ content
     def show_point_cloud(self, points: np.ndarray, colors: np.ndarray | None = None,
-                         normals: np.ndarray | None = None) -> None:
+                         normals: np.ndarray | None = None, tag: int | None = None) -> None:
         """Show ``points`` ((N, 3) metres) with ``colors`` ((N, 3) uint8 RGB or floats in 0..1)
-        and optional ``normals`` ((N, 3), lit shading), replacing the previous cloud."""
-        if not self.available:
-            return
-        import open3d as o3d
-
-        cloud = self._cloud if self._cloud is not None else o3d.geometry.PointCloud()
-        cloud.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64).reshape(-1, 3))
-        cloud.colors = o3d.utility.Vector3dVector(_unit_colors(colors, len(points)))
-        if normals is not None:
-            cloud.normals = o3d.utility.Vector3dVector(np.nan_to_num(np.asarray(normals, np.float64)))
-        self._put(cloud, "_cloud")
+        and optional ``normals`` ((N, 3), lit shading), replacing the previous cloud;
+        ``cloud_rendered(tag)`` follows once it is on screen (unless a newer cloud replaced it)."""
+        self._cloud_tags[0] = tag
+        points = np.asarray(points, np.float32).reshape(-1, 3)
+        normals = None if normals is None else np.asarray(normals, np.float32)
+        self._send(("cloud", points, _byte_colors(colors, len(points)), normals))
 
     def show_mesh(self, vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None = None) -> None:
         """Show a triangle mesh (``vertices`` (V, 3) metres, ``faces`` (F, 3) indices,
-        optional ``vertex_colors`` (V, 3)), lit with smooth vertex normals."""
-        if not self.available:
-            return
-        import open3d as o3d
-
-        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                         o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
-        mesh.compute_vertex_normals()
-        if vertex_colors is not None:
-            mesh.vertex_colors = o3d.utility.Vector3dVector(_unit_colors(vertex_colors, len(vertices)))
-        else:
-            mesh.paint_uniform_color((0.75, 0.72, 0.68))
-        if self._mesh is not None:
-            self._visualizer.remove_geometry(self._mesh, reset_bounding_box=False)
-            self._mesh = None
-        self._put(mesh, "_mesh")
+        optional ``vertex_colors`` (V, 3)), lit with smooth vertex normals, replacing the previous one."""
+        vertices = np.asarray(vertices, np.float32)
+        colors = None if vertex_colors is None else _byte_colors(vertex_colors, len(vertices))
+        self._send(("mesh", vertices, np.asarray(faces, np.int32), colors))
 
     def show_trimesh(self, mesh) -> None:
         """Show a ``trimesh.Trimesh`` (its vertex colours when it has them)."""
@@ -129,94 +110,137 @@ class Open3DViewport(QWidget):
             colors = np.asarray(visual.vertex_colors)[:, :3]
         self.show_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
 
+    def show_skeleton(self, joints: np.ndarray | None, parents: tuple[int, ...] = ()) -> None:
+        """Show joints ((J, 3) metres) as spheres and bones to ``parents[j]`` (−1: none) as
+        lines; None removes the skeleton."""
+        self._send(("skeleton", None if joints is None else np.asarray(joints, np.float32), tuple(parents)))
+
     def clear(self) -> None:
         """Remove every geometry; the next one shown resets the view."""
-        if not self.available:
-            return
-        self._visualizer.clear_geometries()
-        self._cloud = self._mesh = None
-        self._needs_view_reset = True
-        self.render()
-
-    def _put(self, geometry, attribute: str) -> None:
-        if getattr(self, attribute) is None:
-            self._visualizer.add_geometry(geometry, reset_bounding_box=self._needs_view_reset)
-            setattr(self, attribute, geometry)
-        else:
-            self._visualizer.update_geometry(geometry)
-        if self._needs_view_reset:
-            self.reset_view()
-        self.render()
+        self._send(("clear",))
 
     # ------------------------------------------------------------------ view
-    def reset_view(self) -> None:
-        """Look from the depth camera's position along +z, image-up (−y) up, at everything shown."""
-        if not self.available:
-            return
-        self._visualizer.reset_view_point(True)
-        control = self._visualizer.get_view_control()
-        control.set_front((0.0, 0.0, -1.0))
-        control.set_up((0.0, -1.0, 0.0))
-        control.set_zoom(0.7)
-        self._needs_view_reset = False
-        self.render()
+    def reset_view(self, zoom: float = DEFAULT_ZOOM) -> None:
+        """Look from the depth camera's position along +z, image-up (−y) up, at everything shown
+        (``zoom`` 1: all of it just fits; smaller is nearer)."""
+        self._send(("reset", float(zoom)))
 
     def set_wireframe(self, on: bool) -> None:
         """Draw mesh edges over the shaded surface."""
-        if not self.available:
-            return
-        self._visualizer.get_render_option().mesh_show_wireframe = bool(on)
-        self.render()
+        self._send(("wireframe", bool(on)))
 
     def set_point_size(self, pixels: float) -> None:
-        if not self.available:
-            return
-        self._visualizer.get_render_option().point_size = float(pixels)
-        self.render()
+        self._send(("point_size", float(pixels)))
 
     def orbit(self, dx_px: float, dy_px: float) -> None:
-        """Rotate the camera about the scene centre by a drag of (dx, dy) widget pixels."""
-        if self.available:
-            self._visualizer.get_view_control().rotate(dx_px * _O3D_ROTATE_PER_PIXEL, dy_px * _O3D_ROTATE_PER_PIXEL)
-            self.render()
+        """Rotate the camera about the scene centre by a drag of (dx, dy) render-target pixels."""
+        self._send(("orbit", float(dx_px), float(dy_px)))
 
     def pan(self, dx_px: float, dy_px: float) -> None:
-        """Move the camera sideways by a drag of (dx, dy) widget pixels."""
-        if self.available:
-            self._visualizer.get_view_control().translate(dx_px, dy_px)
-            self.render()
+        """Move the camera sideways by a drag of (dx, dy) render-target pixels."""
+        self._send(("pan", float(dx_px), float(dy_px)))
 
     def zoom(self, steps: float) -> None:
         """Zoom in (positive ``steps``, wheel notches away from the user) or out."""
-        if self.available:
-            self._visualizer.get_view_control().scale(-steps * _ZOOM_PER_WHEEL_STEP)
-            self.render()
+        self._send(("zoom", float(steps)))
 
-    # ------------------------------------------------------------------ rendering
-    def render(self) -> None:
-        """Render the scene now and repaint the widget with the picture."""
+    # ------------------------------------------------------------------ the pipe
+    def _send(self, command: tuple) -> None:
+        """Send ``command`` now when no picture is awaited, else keep it (newest of its kind) for the next batch."""
         if not self.available:
             return
-        self._visualizer.poll_events()
-        self._visualizer.update_renderer()
-        buffer = np.asarray(self._visualizer.capture_screen_float_buffer(do_render=True))
-        self._pixels = np.ascontiguousarray((np.clip(buffer, 0.0, 1.0) * 255).astype(np.uint8))
-        height, width, _ = self._pixels.shape
-        self._image = QImage(self._pixels.data, width, height, 3 * width, QImage.Format.Format_RGB888)
+        if command[0] in _REPLACEABLE:
+            self._outbox = [waiting for waiting in self._outbox if waiting[0] != command[0]]
+        self._outbox.append(command)
+        if not self._waiting:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._outbox:
+            return
+        batch, self._outbox = self._outbox, []
+        self._cloud_tags = [None, self._cloud_tags[0]]
+        try:
+            self._conn.send(batch)
+        except OSError:
+            self._renderer_died()
+            return
+        self._waiting = True
+
+    def _on_message(self) -> None:
+        try:
+            message = self._conn.recv()
+            if message[0] == "frame":
+                self._conn.recv_bytes_into(self._buffer)
+        except (EOFError, OSError):
+            self._renderer_died()
+            return
+        if message[0] == "ready":
+            self._on_ready(*message[1:])
+            return
+        self._has_picture = True
+        self._waiting = False
+        cloud_tag = self._cloud_tags[1]
+        self._flush()
         self.update()
         self.rendered.emit()
+        if cloud_tag is not None:
+            self.cloud_rendered.emit(cloud_tag)
 
-    def rendered_image(self) -> np.ndarray | None:
-        """The last rendered picture, ``(H, W, 3)`` uint8 RGB, or None before the first."""
-        return None if self._pixels is None else self._pixels.copy()
+    def _on_ready(self, ok: bool, reason: str) -> None:
+        self._waiting = False
+        if ok:
+            self._flush()
+        else:
+            log.warning(reason)
+            self._stop(reason)
+        self.ready.emit(ok)
 
+    def _renderer_died(self) -> None:
+        log.error("The viewport's render process ended (exit code %s).", self._process.poll())
+        self._stop(RENDERER_DIED)
+
+    def _stop(self, reason: str) -> None:
+        self.unavailable_reason = reason
+        self._notifier.setEnabled(False)
+        self._outbox = []
+        self._has_picture = False
+        self.update()
+
+    def close_renderer(self) -> None:
+        """End the render process (the window calls this when it closes)."""
+        if self._process.poll() is None:
+            try:
+                self._conn.send([("close",)])  # small: it fits the socket even while the child writes
+                self._drain_until_exit(timeout_s=5.0)
+            except (OSError, subprocess.TimeoutExpired):
+                self._process.kill()
+                self._process.wait()
+        if self.available:
+            self._stop("The 3D viewport was closed.")
+        self._conn.close()
+
+    def _drain_until_exit(self, timeout_s: float) -> None:
+        """Read and drop what the child still sends (a picture it is writing would block it)
+        until it has ended; TimeoutExpired after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        try:
+            while self._process.poll() is None and time.monotonic() < deadline:
+                if self._conn.poll(0.05):
+                    self._conn.recv_bytes()
+        except EOFError:  # it closed its end: it is exiting
+            pass
+        self._process.wait(max(0.0, deadline - time.monotonic()))
+
+    # ------------------------------------------------------------------ painting
     def paintEvent(self, event) -> None:
         painter = QPainter(self)
         painter.fillRect(self.rect(), QColor.fromRgbF(*BACKGROUND))
-        if self._image is None:
+        if not self._has_picture:
             painter.setPen(QColor(220, 220, 220))
             text = self.unavailable_reason or "The segmented person appears here when frames arrive."
-            painter.drawText(self.rect().adjusted(16, 16, -16, -16), Qt.AlignmentFlag.AlignCenter | Qt.TextFlag.TextWordWrap, text)
+            flags = Qt.AlignmentFlag.AlignCenter | Qt.TextFlag.TextWordWrap
+            painter.drawText(self.rect().adjusted(16, 16, -16, -16), flags, text)
         else:
             painter.drawImage(self._fit_rect(), self._image)
         painter.end()
@@ -255,19 +279,23 @@ class Open3DViewport(QWidget):
     def wheelEvent(self, event: QWheelEvent) -> None:
         self.zoom(event.angleDelta().y() / 120.0)
 
-    def close_renderer(self) -> None:
-        """Release Open3D's window and GL context (the window calls this when it closes)."""
-        if self._visualizer is not None:
-            self._visualizer.destroy_window()
-            self._visualizer = None
-            self.unavailable_reason = "The 3D viewport was closed."
+
+def _start_render_server(width: int, height: int) -> tuple[Connection, subprocess.Popen]:
+    """Start ``python -m app.views.render_server`` with one end of a socket pair; returns
+    the other end as a ``multiprocessing`` Connection, and the process. (A fresh
+    interpreter, not ``multiprocessing``'s spawn, which would re-run the caller's main script.)"""
+    ours, theirs = socket.socketpair()
+    with theirs:
+        process = subprocess.Popen([sys.executable, "-m", "app.views.render_server", str(theirs.fileno()),
+                                    str(width), str(height)], pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+    return Connection(ours.detach()), process
 
 
-def _unit_colors(colors: np.ndarray | None, count: int) -> np.ndarray:
-    """``(N, 3)`` float64 colours in 0..1 from uint8 or float input (grey when None)."""
+def _byte_colors(colors: np.ndarray | None, count: int) -> np.ndarray:
+    """``(N, 3)`` uint8 RGB from uint8 or 0..1 float input (grey when None)."""
     if colors is None:
-        return np.full((count, 3), 0.7)
+        return np.full((count, 3), 178, np.uint8)
     colors = np.asarray(colors)
     if colors.dtype == np.uint8:
-        return colors[:, :3].astype(np.float64) / 255.0
-    return np.clip(colors[:, :3].astype(np.float64), 0.0, 1.0)
+        return np.ascontiguousarray(colors[:, :3])
+    return (np.clip(colors[:, :3], 0.0, 1.0) * 255).astype(np.uint8)
