@@ -113,6 +113,10 @@ def main() -> None:
     start = time.perf_counter()
     rig = rig_avatar(avatar, args.rig_resolution)
     print(f"rig at {args.rig_resolution}³: {rig.num_vertices} vertices, built in {time.perf_counter() - start:.1f} s")
+    start = time.perf_counter()
+    field = avatar.guide_field(rig)
+    print(f"exact mode's guide: {len(field.samples)} canonical samples, built in {time.perf_counter() - start:.1f} s "
+          "(once per rig)")
     fps = fast_fps(avatar, rig, "walk_in_place")
     print(f"fast:  {fps:.1f} frames/s ({rig.num_vertices} vertices, normals included)")
     for resolution in args.exact_resolutions:

@@ -234,13 +234,7 @@ class Deformer(abc.ABC):
         """
         analytic = getattr(self._require_prepared(), "weights_and_jacobian", None)
         if analytic is not None:
-            weights, weight_jacobian = analytic(xc)  # (k, J), (k, J, 3)
-            flat_tfs = tfs[:, :, :3, :].flatten(-2)  # (B, J, 12)
-            rows = torch.arange(xc.shape[0], device=xc.device)
-            blended = torch.einsum("kj,bjx->kbx", weights, flat_tfs)[rows, batch].unflatten(-1, (3, 4))
-            along = torch.einsum("kjc,bjx->kbcx", weight_jacobian, flat_tfs)[rows, batch].unflatten(-1, (3, 4))
-            columns = _apply(along, xc[:, None, :])  # (k, 3, 3): column c = (Σ_j ∂w_j/∂x_c B_j) x
-            return _apply(blended, xc), blended[..., :3] + columns.transpose(1, 2)
+            return skin_with_jacobian(xc, *analytic(xc), tfs, batch)
         with torch.enable_grad():
             points = xc.detach().requires_grad_(True)
             posed = _apply(self._blended_transforms(points, batch, tfs), points)
@@ -249,6 +243,29 @@ class Deformer(abc.ABC):
                 for axis in range(3)
             ]
         return posed.detach(), torch.stack(rows, dim=1).detach()
+
+    def roots_near(self, xd: Tensor, start: Tensor, inverse_jacobian: Tensor, tfs: Tensor, tolerance: float,
+                   max_steps: int, divergence: float) -> tuple[Tensor, Tensor]:
+        """Roots of (k, 3) posed points of frame 0 of ``tfs`` from starts already close to them.
+
+        For a caller that knows, per point, a start ``start`` (k, 3) canonical metres near the
+        root and a good inverse Jacobian (k, 3, 3) there (e.g. linearised from a nearby point
+        whose root is known): Broyden on the exact skinning field (the network itself, not a
+        baked grid), so a start within millimetres needs one evaluation and no Newton polish.
+        A search whose residual exceeds ``divergence`` metres stops. Returns the roots (k, 3)
+        and whether each is valid: residual below ``tolerance`` metres and inside the
+        canonical box. No autograd.
+        """
+        self._check_transforms(tfs)
+        frames = torch.zeros(len(xd), dtype=torch.long, device=xd.device)
+
+        def residual(candidates: Tensor, index: Tensor) -> Tensor:
+            return _apply(self._blended_transforms(candidates, frames[index], tfs), candidates) - xd[index]
+
+        with torch.no_grad():
+            found = broyden(residual, start, inverse_jacobian, max_steps, tolerance, divergence)
+        valid = (found.residual_norm < tolerance) & self.box.contains(found.root)
+        return found.root, valid
 
     def _require_prepared(self) -> SkinningNetwork:
         if self._skinning is None:
@@ -417,6 +434,20 @@ def posed_sdf(
         gradient = torch.zeros_like(flat_xc, dtype=gradients.dtype).index_put((index,), gradients)
         gradient = torch.gather(gradient.reshape(correspondences.xc.shape), 2, chosen)[:, :, 0]
     return PosedSDF(sdf=sdf, xc=xc, valid=valid, gradient=gradient)
+
+
+def skin_with_jacobian(xc: Tensor, weights: Tensor, weight_jacobian: Tensor, tfs: Tensor,
+                       batch: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """(k, 3) posed points ``Σ_j w_j B_j x`` and (k, 3, 3) their exact ∂/∂x at (k, 3) canonical
+    points ``xc`` of frames ``batch`` (k,) (default: all frame 0), given the weights (k, J)
+    and their Jacobians ∂w/∂x (k, J, 3) per metre there: ``J = Σ_j w_j R_j + Σ_j (B_j x) ∂w_j/∂xᵀ``."""
+    batch = torch.zeros(len(xc), dtype=torch.long, device=xc.device) if batch is None else batch
+    flat_tfs = tfs[:, :, :3, :].flatten(-2)  # (B, J, 12)
+    rows = torch.arange(xc.shape[0], device=xc.device)
+    blended = torch.einsum("kj,bjx->kbx", weights, flat_tfs)[rows, batch].unflatten(-1, (3, 4))
+    along = torch.einsum("kjc,bjx->kbcx", weight_jacobian, flat_tfs)[rows, batch].unflatten(-1, (3, 4))
+    columns = _apply(along, xc[:, None, :])  # (k, 3, 3): column c = (Σ_j ∂w_j/∂x_c B_j) x
+    return _apply(blended, xc), blended[..., :3] + columns.transpose(1, 2)
 
 
 def _apply(transforms: Tensor, points: Tensor) -> Tensor:

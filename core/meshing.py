@@ -44,6 +44,8 @@ Gradient = Callable[[torch.Tensor], torch.Tensor]
 """``gradient(points (N, 3) metres) -> (N, 3)`` spatial gradient of the SDF (outward near the surface)."""
 
 _UNEVALUATED, _PENDING, _EVALUATED = 0, 1, 2
+LEAK_VOTE_SHARE = 0.05  # a region outside the band whose minority sign has this share of its votes leaks
+LEAK_CLOSINGS = 2  # cells by which a leaking band is grown to close its gaps
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.int64)  # (8, 3)
 
 
@@ -141,7 +143,7 @@ def extract_mesh_near(
     grid._evaluate(band_points)
     _fill_outside_band(grid)
     member = band.reshape(-1)
-    around = np.argwhere(scipy.ndimage.binary_dilation(band, structure=np.ones((3, 3, 3), bool)) & ~band)
+    around = grid._cells_around(band_points, 1, member)
     while len(around):
         values = grid.values[grid._corner_points(around, 1)].reshape(-1, 8)
         new = around[(values.min(axis=1) <= 0.0) & (values.max(axis=1) >= 0.0)]
@@ -170,16 +172,49 @@ def _band_cells(points: np.ndarray, low: np.ndarray, voxel: np.ndarray, resoluti
 def _fill_outside_band(grid: "_SparseGrid") -> None:
     """Give every unevaluated point of ``grid`` the sign of its region (26-connected points
     outside the band): the majority sign of the evaluated points next to the region, with
-    magnitude one voxel (only signs matter away from evaluated cells)."""
+    magnitude one voxel (only signs matter away from evaluated cells).
+
+    A region with many votes of both signs reaches both sides of the surface through a gap
+    in the band (cells the surface crosses that hold no near point); growth from the band
+    would then sweep through all of the wrongly signed side. Such gaps are closed instead:
+    the band is grown by a cell (up to ``LEAK_CLOSINGS`` times) for telling regions apart,
+    and the points it grew by take the sign of their nearest evaluated point.
+    """
     volume = grid.volume()
     evaluated = grid.state.reshape(volume.shape) == _EVALUATED
-    regions, count = scipy.ndimage.label(~evaluated, structure=np.ones((3, 3, 3), bool))
     signs = np.where(evaluated, np.sign(volume), 0.0).astype(np.float32)
-    neighbour_votes = scipy.ndimage.uniform_filter(signs, size=3, mode="constant")
-    votes = np.bincount(regions.reshape(-1), weights=neighbour_votes.reshape(-1), minlength=count + 1)
-    region_sign = np.where(votes >= 0.0, 1.0, -1.0)  # a region nothing votes on (none here) reads outside
+    barrier = evaluated
+    regions, region_sign, leaking = _region_signs(barrier, signs)
+    for _ in range(LEAK_CLOSINGS if leaking else 0):
+        if barrier is evaluated:  # first closing: sign every point by its nearest evaluated one
+            nearest = scipy.ndimage.distance_transform_cdt(~evaluated, metric="chessboard", return_distances=False,
+                                                           return_indices=True)
+            signs = np.where(volume[tuple(nearest)] < 0.0, -1.0, 1.0).astype(np.float32)
+        barrier = scipy.ndimage.binary_dilation(barrier, structure=np.ones((3, 3, 3), bool))
+        regions, region_sign, leaking = _region_signs(barrier, np.where(barrier, signs, 0.0))
+        if not leaking:
+            break
+    fill = np.where(barrier, signs, region_sign[regions])
     outside = ~evaluated
-    volume[outside] = (region_sign[regions[outside]] * float(grid.voxel.min())).astype(np.float32)
+    volume[outside] = (fill[outside] * float(grid.voxel.min())).astype(np.float32)
+
+
+def _region_signs(barrier: np.ndarray, signs: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Label the 26-connected regions of the points off ``barrier`` and give each the majority
+    of the ``signs`` (±1 on the barrier, 0 elsewhere) next to it: region labels (grid shape),
+    sign per label (label 0, the barrier, unused), and whether a region leaks: its minority
+    sign holds a ``LEAK_VOTE_SHARE`` of its own votes and of all votes (a pocket with both
+    signs around it is no leak; a gap joining inside and outside is)."""
+    regions, count = scipy.ndimage.label(~barrier, structure=np.ones((3, 3, 3), bool))
+    votes = scipy.ndimage.uniform_filter(signs, size=3, mode="constant").reshape(-1)
+    voting = np.flatnonzero(votes)
+    labels, votes = regions.reshape(-1)[voting], votes[voting].astype(np.float64)
+    net = np.bincount(labels, weights=votes, minlength=count + 1)
+    total = np.bincount(labels, weights=np.abs(votes), minlength=count + 1)
+    minority = (total - np.abs(net)) / 2
+    region_sign = np.where(net >= 0.0, 1.0, -1.0)  # a region nothing votes on reads outside
+    leaks = (minority[1:] > LEAK_VOTE_SHARE * total[1:]) & (minority[1:] > LEAK_VOTE_SHARE * total[1:].sum())
+    return regions, region_sign, bool(leaks.any())
 
 
 def autograd_gradient(sdf: SDF) -> Gradient:
@@ -332,9 +367,14 @@ class _SparseGrid:
         ijk = np.stack(np.unravel_index(points, (self.size,) * 3), axis=1) // stride
         cells = (ijk[:, None, :] - _CORNERS).reshape(-1, 3)
         cells = cells[((cells >= 0) & (cells < count)).all(axis=1)]
-        ids = np.unique(_cell_ids(cells, count))
+        ids = _cell_ids(cells, count)
         ids = ids[~member[ids]]
-        return np.stack(np.unravel_index(ids, (count,) * 3), axis=1)
+        if len(ids) == 0:
+            return np.zeros((0, 3), dtype=np.int64)
+        first = int(ids.min())  # distinct ids by marking (faster than sorting eight-fold repeats)
+        marked = np.zeros(int(ids.max()) - first + 1, dtype=bool)
+        marked[ids - first] = True
+        return np.stack(np.unravel_index(first + np.flatnonzero(marked), (count,) * 3), axis=1)
 
 
 def _cell_ids(cells: np.ndarray, count: int) -> np.ndarray:

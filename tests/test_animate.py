@@ -22,9 +22,12 @@ from core.animate import animate, pose_distance, write_mesh_sequence
 from core.avatar import AVATAR_FILE, Avatar
 from core.body import BodyModel
 from core.body_sdf import BodySDF
+from core.deformer import posed_sdf
 from core.fit import PRESETS, cpu_compute
+from core.guide import PosedGuide
 from core.metrics import evaluate
 from core.motion import Motion
+from core.networks import pose_condition
 from core.pina import PinaModel, canonical_body
 from core.rig import pose_transforms, rig_avatar, skin
 from core.skeleton import JOINT_INDEX
@@ -136,6 +139,63 @@ def test_exact_follows_the_pose_dependent_shape_and_fast_does_not(model, body_mo
     far = np.linalg.norm(exact.vertices - BULGE_CENTRE, axis=1) > 0.2
     distance = BodySDF(fast.vertices, fast.faces).signed_distance(torch.from_numpy(exact.vertices[far])).abs()
     assert float(distance.mean()) < 0.005
+
+
+def test_the_guided_posed_sdf_is_the_nine_bone_search_near_the_surface(model, body_model):
+    """Near the posed surface the guide's roots (its nearest vertex's, plus the samples' in
+    overlaps) give the same posed SDF as SNARF's search from all nine starting bones."""
+    avatar = make_avatar(model, body_model, bulge=True)
+    motion = knee_motion(1)
+    rig = rig_avatar(avatar, RESOLUTION)
+    fast = next(animate(avatar, motion, "fast", rig=rig))
+    offsets = np.random.default_rng(0).uniform(-0.01, 0.01, (len(fast.vertices), 1))
+    points = torch.from_numpy(fast.vertices + offsets * fast.normals).float()
+    pose = torch.as_tensor(motion.poses[:1], dtype=torch.float32)
+    with torch.no_grad(), cpu_compute(torch.device("cpu"), 1):
+        tfs = avatar.model.transforms(pose, torch.zeros(1, 3))
+        avatar.model.deformer.prepare(avatar.model.skinning, tfs)
+        condition = pose_condition(pose)
+        guide = PosedGuide(avatar.guide_field(rig), tfs, avatar.model.deformer, avatar.model.sdf, condition)
+        guided = guide.sdf(points)
+        searched = posed_sdf(avatar.model.sdf, avatar.model.deformer, points[None], tfs, condition)
+    found = searched.valid[0]
+    assert found.float().mean() > 0.99
+    assert ((guided - searched.sdf[0]).abs()[found] < 1e-3).float().mean() > 0.99
+
+
+def winding_numbers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Generalised winding numbers of a closed, possibly self-intersecting mesh at (N, 3)
+    points: about 0 outside, 1 inside one layer, 2 where two parts of it overlap, half
+    that on its surface."""
+    corners = torch.as_tensor(vertices, dtype=torch.float64)[torch.as_tensor(faces)]
+    numbers = []
+    for chunk in torch.as_tensor(points, dtype=torch.float64).split(256):
+        a, b, c = (corners[None, :, k] - chunk[:, None] for k in range(3))
+        la, lb, lc = a.norm(dim=-1), b.norm(dim=-1), c.norm(dim=-1)
+        det = (a * torch.linalg.cross(b, c, dim=-1)).sum(-1)
+        den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
+        numbers.append(torch.atan2(det, den).sum(-1) / (2 * math.pi))  # solid angles / 4π
+    return torch.cat(numbers).numpy()
+
+
+def test_exact_meshes_the_outside_of_a_self_contact_without_inner_shells(model, body_model):
+    """A knee bent to 2.6 rad pushes the calf into the thigh: the skinned rig overlaps
+    itself there. The posed SDF is the minimum over every root, so the exact mesh is the
+    outer surface of the union; had the search kept only the nearest part's root, the
+    calf's surface inside the thigh would come out as an inner shell (a hollow)."""
+    avatar = make_avatar(model, body_model, bulge=False)
+    poses = np.zeros((1, 24, 3))
+    poses[0, JOINT_INDEX["left_knee"], 0] = 2.6
+    motion = Motion(poses, np.zeros((1, 3)), 30.0, "kneel")
+    rig = rig_avatar(avatar, RESOLUTION)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the pose is far from the training poses
+        fast = next(animate(avatar, motion, "fast", rig=rig))
+        exact = next(animate(avatar, motion, "exact", RESOLUTION, rig=rig))
+    overlapped = winding_numbers(fast.vertices, fast.vertices, fast.faces) > 1.25
+    assert overlapped.sum() > 50  # the rig's calf does run through its thigh
+    buried = winding_numbers(exact.vertices, fast.vertices, fast.faces) > 1.25
+    assert buried.mean() < 0.001  # the nearest part's root alone buries 0.7 % of them
 
 
 def test_cancel_stops_before_the_next_frame(model, body_model):

@@ -101,6 +101,30 @@ def test_fast_and_reference_deformers_agree(scene: dict) -> None:
     assert (gap < 1e-3).float().mean() > 0.97
 
 
+@pytest.mark.parametrize("kind", KINDS)
+def test_roots_near_a_known_root_come_from_a_linearised_start(kind: str, scene: dict) -> None:
+    """Posed points 1 cm (canonical) from points with a known root and Jacobian: Broyden
+    from the linearised start lands on their own roots; points with no root are given up."""
+    tfs = scene["tfs"][:1]
+    deformer = make_deformer(DeformerConfig(kind=kind), *scene["box"])
+    deformer.prepare(scene["skinning"], tfs)
+    known = scene["xc"][0]
+    _, jacobian = deformer._posed_and_jacobian(known, torch.zeros(len(known), dtype=torch.long), tfs)
+    inverse = torch.linalg.inv(jacobian)
+    generator = torch.Generator().manual_seed(1)
+    offset = 0.01 * torch.nn.functional.normalize(torch.randn(known.shape, generator=generator), dim=-1)
+    truth = known + offset
+    xd = deformer.forward_skin(truth[None], tfs)[0]
+    start = known + (inverse @ (xd - deformer.forward_skin(known[None], tfs)[0])[..., None])[..., 0]
+    roots, valid = deformer.roots_near(xd, start, inverse, tfs, tolerance=1e-4, max_steps=8, divergence=0.05)
+    assert valid.float().mean() > 0.97
+    residual = (deformer.forward_skin(roots[None], tfs)[0] - xd).norm(dim=-1)
+    assert residual[valid].max() < 1e-4
+    assert ((roots - truth).norm(dim=-1) < 1e-3).float().mean() > 0.97  # (a fold may hold another root)
+    _, valid = deformer.roots_near(xd + 5.0, start, inverse, tfs, tolerance=1e-4, max_steps=8, divergence=0.05)
+    assert not valid.any()
+
+
 def test_fast_deformer_rejects_stale_transforms(scene: dict) -> None:
     deformer = prepared("fast", scene)
     xd = deformer.forward_skin(scene["xc"], scene["tfs"])

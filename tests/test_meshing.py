@@ -13,7 +13,7 @@ import pytest
 import torch
 import trimesh
 
-from core.meshing import MiseStats, autograd_gradient, extract_mesh, largest_component
+from core.meshing import MiseStats, autograd_gradient, extract_mesh, extract_mesh_near, largest_component
 
 BOX = ((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5))
 RESOLUTION = 128
@@ -187,3 +187,31 @@ def test_bad_grids_are_refused(kwargs: dict, message: str) -> None:
 def test_bad_fields_are_refused(sdf, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         extract_mesh(sdf, BOX, resolution=32, coarse_resolution=8)
+
+
+def sphere_points(count: int = 200_000, radius: float = 0.4) -> np.ndarray:
+    """(count, 3) random points on the sphere of :func:`sphere` (a fixed seed)."""
+    directions = np.random.default_rng(0).normal(size=(count, 3))
+    return radius * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+
+
+def test_a_band_around_near_points_meshes_like_dense_marching_cubes() -> None:
+    sdf = sphere()
+    near = extract_mesh_near(sdf, BOX, sphere_points(), resolution=RESOLUTION, dilation=0)
+    dense = extract_mesh(sdf, BOX, resolution=RESOLUTION, coarse_resolution=RESOLUTION)
+    assert near.is_watertight and len(near.faces) == len(dense.faces)
+    assert hausdorff(near, dense) < 1e-6
+    assert near.metadata["mise"].evaluations < 0.05 * near.metadata["mise"].dense_evaluations
+
+
+def test_a_gap_in_the_band_is_closed_not_flooded() -> None:
+    """Near points missing within 2 voxels of the z axis leave holes in the band at both
+    poles, through which the inside and the outside are one region; the mesh is still the
+    dense one and the evaluations stay about those of the whole band (the inside is not
+    swept point by point)."""
+    sdf, points = sphere(), sphere_points()
+    whole = extract_mesh_near(sdf, BOX, points, resolution=RESOLUTION, dilation=0)
+    holed = points[np.linalg.norm(points[:, :2], axis=1) > 2 * VOXEL]
+    gapped = extract_mesh_near(sdf, BOX, holed, resolution=RESOLUTION, dilation=0)
+    assert len(gapped.faces) == len(whole.faces) and gapped.is_watertight
+    assert gapped.metadata["mise"].evaluations < 1.2 * whole.metadata["mise"].evaluations
