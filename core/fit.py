@@ -27,6 +27,8 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
+import scipy.ndimage
+import scipy.spatial
 import torch
 
 from core.body_sdf import BodySDF
@@ -42,12 +44,21 @@ class FitError(Exception):
 
 @dataclass
 class LossWeights:
-    """λ of each named loss term (SDF terms are in metres, hence the large weights)."""
+    """λ of each named loss term (SDF terms are in metres, hence the large weights).
+
+    Eikonal 1.0 rather than the 0.1 of related code, whose SDFs are in unit-sphere units:
+    next to λ_sdf = 100 on metres, 0.1 let the field flatten around the surface (median
+    ‖∇f‖ 0.17 just inside it), where ``f ≈ 0`` fits noisy observations cheaply, and the
+    surface went blobby. GT-pose ``fast`` fit of the skirt capture: IoU 0.76 → 0.83,
+    Chamfer 1.6 → 1.2 cm; 3.0 gave the same as 1.0. Off-surface 30: its targets are sound
+    (see :func:`_off_surface_pools`), so they may carve free space harder than at 10: IoU
+    0.86 → 0.88, Chamfer 0.94 → 0.77 cm, NC 0.914 → 0.933 on that fit; 100 the same as 30.
+    """
 
     sdf: float = 100.0
     normal: float = 1.0
-    off: float = 10.0
-    eikonal: float = 0.1
+    off: float = 30.0
+    eikonal: float = 1.0
     skinning: float = 10.0
     smooth: float = 10.0
 
@@ -63,12 +74,14 @@ class FitConfig:
     iterations: int = 2000
     lr: float = 1e-3
     pose_lr: float = 1e-4
+    lr_decay: float = 0.1            # stage 2's learning rates decay exponentially to this fraction at its end
+                                     # (GT-pose fast skirt fit: IoU 0.83 → 0.86, Chamfer 1.2 → 0.94 cm; 0.03 the same)
     optimise_pose: bool = True
     frames_per_step: int = 4
     points_per_frame: int = 1024     # observed points per frame per step
     off_points_per_frame: int = 256
     off_pool_per_frame: int = 2048   # precomputed off-surface samples per frame
-    off_margin_m: float = 0.05       # "far from the body": |SDF_body| above this
+    off_margin_m: float = 0.05       # "far from the surface": |SDF_body| and the gap to the observed one above this
     eikonal_points: int = 1024
     body_points: int = 1024          # canonical body samples for the skinning regulariser
     pretrain_points: int = 4096
@@ -181,13 +194,13 @@ class _Sampler:
                   * self.count[frames, None]).long()
         rows = self.start[frames, None] + offset
         off_rows = self._randint(self.off_points.shape[1], (c.frames_per_step, c.off_points_per_frame))
-        eik = self._randint(len(self.canonical["points"]), (c.eikonal_points,))
+        eik = self._randint(len(self.canonical["uniform"]), (c.eikonal_points,))
         body = self._randint(len(self.canonical["surface"]), (c.body_points,))
         return {
             "frames": frames, "points": self.points[rows], "normals": self.normals[rows],
             "off_points": torch.gather(self.off_points[frames], 1, off_rows[..., None].expand(-1, -1, 3)),
             "off_sdf": torch.gather(self.off_sdf[frames], 1, off_rows),
-            "eik_points": self.canonical["uniform"][eik % len(self.canonical["uniform"])],
+            "eik_points": self.canonical["uniform"][eik],
             "body_points": self.canonical["surface"][body], "body_weights": self.canonical["surface_weights"][body],
         }
 
@@ -200,21 +213,79 @@ class _Sampler:
 
 def _off_surface_pools(data: FitData, body_model, config: FitConfig,
                        generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """(F, P, 3) posed-space samples far from each frame's fitted body and (F, P) their body
-    SDF (the paper's pseudo ground truth), computed once before the fit."""
+    """(F, P, 3) posed-space samples far from each frame's surface and (F, P) their pseudo
+    ground-truth SDF (metres, camera frame), computed once before the fit.
+
+    The paper's off-surface term: points far (``off_margin_m``) from the fitted body, with
+    its signed distance ``SDF_body`` as the target. Clothes enclose the body, so outside the
+    body that target is only an upper bound of the clothed distance, and it has the wrong
+    sign where clothes fill space away from the body, e.g. in a skirt around the legs. Two
+    refinements keep every target sound (on the skirt capture: no wrong signs instead of
+    0.3-1.4 % of the samples, and half the mean target error, 1-1.7 cm instead of 2-3 cm):
+
+    * a point outside the body is kept only where its depth frame saw free space there
+      (:func:`_seen_free`): the clothing may fill what the observed surface hides;
+    * its target is ``min(SDF_body, distance to the frame's observed points)``, both upper
+      bounds of the distance to the clothed surface.
+
+    Points inside the body keep ``SDF_body``.
+    """
     pool = config.off_pool_per_frame
     points = torch.zeros(len(data.frames), pool, 3)
     sdf = torch.zeros(len(data.frames), pool)
     with torch.no_grad():
-        for k in range(len(data.frames)):
+        for k, frame in enumerate(data.frames):
             posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0].cpu()
             low, high = posed.min(0).values - 0.3, posed.max(0).values + 0.3
             candidates = low + (high - low) * torch.rand(pool * 4, 3, generator=generator)
-            distance = BodySDF(posed, data.body.faces).signed_distance(candidates)
-            keep = torch.nonzero(distance.abs() > config.off_margin_m)[:, 0]
+            target = _off_surface_targets(candidates.numpy(), BodySDF(posed, data.body.faces).signed_distance(candidates),
+                                          data.frameset.frame(int(frame))[0], config.off_margin_m)
+            keep = torch.from_numpy(np.flatnonzero(np.isfinite(target)))
             keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
-            points[k], sdf[k] = candidates[keep], distance[keep]
+            points[k], sdf[k] = candidates[keep], torch.from_numpy(target[keep.numpy()]).float()
     return points, sdf
+
+
+def _off_surface_targets(candidates: np.ndarray, body_sdf: torch.Tensor, observed: np.ndarray,
+                         margin: float) -> np.ndarray:
+    """(P,) pseudo ground-truth SDF (metres) of one frame's candidate points (P, 3), NaN
+    where a candidate is not used: near the body, or outside it but not seen free (see
+    :func:`_off_surface_pools`). ``body_sdf`` (P,) the fitted body's SDF there, ``observed``
+    (M, 3) the frame's observed points (camera frame)."""
+    target = body_sdf.numpy().astype(np.float64)
+    free = (target > margin) & _seen_free(observed, candidates, margin)
+    observed_distance = scipy.spatial.cKDTree(observed).query(candidates[free])[0]
+    target[free] = np.minimum(target[free], observed_distance)
+    target[~free & (target > -margin)] = np.nan
+    return target
+
+
+RAY_CELL = 0.006  # camera rays binned by (x/z, y/z) in cells this wide: 1.2 cm at 2 m, twice a FrameSet's point spacing
+
+
+def _seen_free(observed: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
+    """(P,) bool: each of ``points`` (P, 3) lies at least ``margin`` metres in front of the
+    observed surface ``observed`` (M, 3) along its camera ray, or on a ray that misses the
+    person (camera frame: camera at the origin, z forward).
+
+    The observed depth is kept per ray cell (the nearest point's), then each cell takes the
+    nearest depth of its 3 × 3 neighbourhood, which closes the gaps between the subsampled
+    points and errs towards "not seen free" at the silhouette.
+    """
+    def ray_cells(xyz: np.ndarray) -> np.ndarray:
+        return np.floor(xyz[:, :2] / xyz[:, 2:3] / RAY_CELL).astype(np.int64)
+
+    seen = ray_cells(observed)
+    corner = seen.min(0) - 1
+    shape = seen.max(0) - corner + 2
+    depth = np.full(shape, np.inf)
+    np.minimum.at(depth, tuple((seen - corner).T), observed[:, 2])
+    depth = scipy.ndimage.minimum_filter(depth, size=3, mode="constant", cval=np.inf)
+    query = ray_cells(points) - corner
+    on_grid = ((query >= 0) & (query < shape)).all(1)
+    surface = np.full(len(points), np.inf)
+    surface[on_grid] = depth[tuple(query[on_grid].T)]
+    return points[:, 2] < surface - margin
 
 
 def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
@@ -268,7 +339,18 @@ def _make_optimizer(model: PinaModel, config: FitConfig, stage: str, lr_scale: f
         groups = model.param_groups(config.lr * lr_scale, 0.0, optimise_pose=False)
     else:
         groups = model.param_groups(config.lr * lr_scale, config.pose_lr * lr_scale, config.optimise_pose)
-    return torch.optim.Adam(groups)
+    optimizer = torch.optim.Adam(groups)
+    for group in optimizer.param_groups:
+        group["base_lr"] = group["lr"]
+    return optimizer
+
+
+def _lr_factor(config: FitConfig, state: _RunState) -> float:
+    """The learning-rate schedule: constant in stage 1; in stage 2 an exponential decay from
+    1 to ``config.lr_decay``, so late steps average the noisy per-frame batches out."""
+    if state.stage != "fit":
+        return 1.0
+    return config.lr_decay ** (state.iteration / max(1, config.iterations))
 
 
 # ---------------------------------------------------------------------- the loop
@@ -377,6 +459,8 @@ def _step(model: PinaModel, optimizer, sampler: _Sampler, config: FitConfig,
           state: _RunState) -> tuple[dict[str, float], torch.Tensor]:
     """One optimisation step; returns the unweighted terms and the weighted total."""
     optimizer.zero_grad(set_to_none=True)
+    for group in optimizer.param_groups:
+        group["lr"] = group["base_lr"] * _lr_factor(config, state)
     if state.stage == "pretrain":
         terms = model.pretrain_loss_dict(sampler.pretrain_batch())
     else:

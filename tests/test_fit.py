@@ -10,7 +10,7 @@ import torch
 from capture.synthetic import SyntheticSource, write_synthetic_capture
 from core.avatar import AVATAR_FILE, Avatar, AvatarError
 from core.body import BodyModel
-from core.fit import CHECKPOINT, PRESETS, FitData, FitError, fit
+from core.fit import CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, fit
 from core.frameset import build_frameset
 from core.pina import PinaModel, canonical_body
 from core.pipeline import CANONICAL_MESH, fit_recording
@@ -146,3 +146,35 @@ def test_posed_mesh_sits_where_the_frame_was_seen(data, body_model, tmp_path):
     assert len(mesh.faces) > 100
     # the avatar is posed into the camera frame: its centre is near the observed person's
     assert np.linalg.norm(mesh.vertices.mean(0) - observed.mean(0)) < 0.25
+
+
+def test_free_space_is_in_front_of_the_observed_surface_or_off_the_person():
+    # observed: a 40 cm square patch of a wall 2 m in front of the camera (points 5 mm apart)
+    grid = np.stack(np.meshgrid(np.linspace(-0.2, 0.2, 81), np.linspace(-0.2, 0.2, 81)), -1).reshape(-1, 2)
+    wall = np.column_stack([grid, np.full(len(grid), 2.0)])
+    queries = np.array([[0.0, 0.0, 1.5],    # in front of the wall: seen free
+                        [0.0, 0.0, 1.98],   # within the margin of it: not far enough
+                        [0.0, 0.0, 2.5],    # behind it: hidden, maybe filled
+                        [0.5, 0.0, 2.5]])   # on a ray that misses the patch: seen free
+    assert _seen_free(wall, queries, margin=0.05).tolist() == [True, False, False, True]
+
+
+def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_model):
+    points, sdf = _off_surface_pools(data, body_model, TINY, torch.Generator().manual_seed(0))
+    assert points.shape == (4, TINY.off_pool_per_frame, 3) and sdf.shape == points.shape[:2]
+    assert (sdf[sdf <= 0] < -TINY.off_margin_m).all()  # inside the body: far inside it
+    for k in range(4):
+        observed = torch.from_numpy(data.frameset.frame(k)[0])
+        nearest = torch.cdist(points[k], observed).min(1).values
+        outside = sdf[k] > 0
+        assert (sdf[k][outside] <= nearest[outside] + 1e-5).all()
+
+
+def test_stage_two_learning_rates_decay_to_the_configured_fraction(data, body_model, tmp_path):
+    config = replace(TINY, iterations=5, lr_decay=0.1)
+    run(data, body_model, tmp_path, config)
+    groups = torch.load(tmp_path / CHECKPOINT, weights_only=False)["optimizer"]["param_groups"]
+    assert {group["name"] for group in groups} == {"networks", "pose"}
+    for group in groups:  # the last of the 5 steps ran at 0.1 ** (4 / 5) of the initial rate
+        assert group["lr"] == pytest.approx(group["base_lr"] * 0.1 ** 0.8)
+    assert groups[0]["base_lr"] == config.lr
