@@ -19,7 +19,10 @@ Two optimisers share the terms below:
 * every later frame is fitted by :class:`GaussNewtonTracker`: Gauss–Newton with closed-form
   skinning Jacobians, from a constant-velocity prediction, in a handful of iterations; a frame
   whose residual jumps above the recent frames' is refitted from the previous frame turned by
-  a few headings (:meth:`PoseFitter.track`).
+  a few headings (:meth:`PoseFitter.track`); an arm the camera sees where the fit has none
+  (its stray points jump above their recent level) is refitted from candidate arm poses (its
+  last good pose, its constant-velocity prediction, the first frame's A-pose arm, the mirror of
+  the other arm), the lowest misfit kept (:meth:`PoseFitter._recover_arms`).
 
 Terms (Gauss–Newton; the Adam energy :meth:`PoseFitter.energy` has the data terms, with the
 same hidden points, in an older, symmetric form):
@@ -41,7 +44,9 @@ same hidden points, in an older, symmetric form):
 * pose prior: weighted L2 towards zero for joints the depth barely sees (spine, neck,
   collars, wrists, hands, feet) and a hinge beyond per-joint angle bounds;
 * temporal smoothness to the previous frame, per joint stiffer where the camera does not see
-  the joint's body part now (a hidden limb holds its pose instead of drifting);
+  the joint's body part now (a hidden limb holds its pose instead of drifting); an arm hidden
+  while the other is seen is smoothed towards the mirror image of the other arm instead (seen
+  side-on the far arm hides behind the torso or the near arm; capture routines move both alike);
 * gravity, where the segmentation found the floor: the pelvis's up axis near the floor's
   normal (robust, so that a real lean costs little more than a few degrees), no body point
   below the floor and the lowest one on it (this pins the height and the legs that a skirt
@@ -131,6 +136,11 @@ class PoseFitOptions:
         body_to_points_weight, free_space_weight, silhouette_weight, prior_weight, smooth_weight,
             keypoint_weight: term weights.
         smooth_scale_rad, smooth_scale_m: expected frame-to-frame change (30 fps).
+        local_velocity: share of each arm joint's last frame-to-frame change that the smoothness
+            expects again (1: constant velocity; 0: the pose held), times the share of its body
+            part the camera sees (a hidden arm holds still): 60–130 of the 300-frame routine,
+            body, 22.0 → 14.3 mm (the near arm lagged 0.35 rad behind a raise when held). Other
+            joints hold: legs under a skirt, half seen, drifted with it (skirt knees 82 → 140 mm).
         min_points: frames with fewer person points are not fitted (flagged).
         silhouette_margin_px: the silhouette is dilated by this much before testing body points.
         bad_start_residual_mm: a first frame whose residual exceeds this is refitted from
@@ -140,6 +150,18 @@ class PoseFitOptions:
             the previous frame turned by each of ``recovery_headings``; the best fit is kept.
         recovery_margin_mm: see ``recovery_ratio`` (mm).
         recovery_headings: turns (radians) about the body's up axis of the recovery starts.
+        hidden_arm_seen, twin_arm_seen: an arm whose seen share (:meth:`GaussNewtonTracker.seen_fraction`
+            of its shoulder) is below ``hidden_arm_seen`` while the other arm's is at least
+            ``twin_arm_seen`` is smoothed towards the mirror image of the other arm instead of its
+            previous pose (seen side-on, the far arm hides behind the torso or the near arm, and
+            capture routines move both arms alike); 60–130 of the 300-frame routine, body: the far
+            arm held while it rose cost 370 mm at the wrist.
+        lost_arm_gap_m, lost_arm_share: an arm is lost when the observed points farther than
+            ``lost_arm_gap_m`` from the body, above the pelvis, within the arm's reach and nearer
+            its shoulder than the other's (an arm the camera sees where the fit has none) exceed
+            their recent median by ``lost_arm_share`` of the observed points; it is then refitted
+            from several candidate arm poses.
+        arm_recovery_iterations: Gauss–Newton iterations of the best candidate of a lost arm.
         seed: seed of the point subsampling.
     """
 
@@ -181,6 +203,12 @@ class PoseFitOptions:
     recovery_ratio: float = 1.4
     recovery_margin_mm: float = 3.0
     recovery_headings: tuple[float, ...] = (0.0, -0.35, 0.35, -0.7, 0.7)
+    hidden_arm_seen: float = 0.2
+    twin_arm_seen: float = 0.6
+    local_velocity: float = 1.0
+    lost_arm_gap_m: float = 0.04
+    lost_arm_share: float = 0.015
+    arm_recovery_iterations: int = 3
     seed: int = 0
 
 
@@ -366,6 +394,9 @@ class PoseFitter:
         self._tracker: GaussNewtonTracker | None = None
         self.floor: Plane | None = None  # the clip's floor (see :meth:`clip_floor`)
         self._recent_residuals: list[float] = []  # residuals (mm) of the last tracked frames
+        self._start_local = np.zeros((NUM_JOINTS - 1, 3))  # the first frame's local pose (the A-pose arms)
+        self._good_arms: dict[str, np.ndarray] = {}  # each arm's local pose (23, 3) when last seen and explained
+        self._recent_strays: dict[str, list[int]] = {}  # each arm's stray point counts of recent frames
 
     # ------------------------------------------------------------------ shape
     def set_phenotype(self, phenotype: torch.Tensor) -> None:
@@ -593,6 +624,7 @@ class PoseFitter:
         pose refitted from the Gauss–Newton one."""
         options = self.options
         self._recent_residuals = []
+        self._good_arms = {}
         self.floor = observation.floor
         self.set_phenotype(self.stature_phenotype(observation.stature_m))
         root, local_pose, trans = initial_guesses(observation, headings=(0.0,), arm_drops=(A_POSE_ARM_DROP,))
@@ -601,6 +633,9 @@ class PoseFitter:
             torch.cat([skeleton.matrix_to_axis_angle(root)[:, None], local_pose], 1), trans, trans.new_zeros(1)))
         if float(result.residual_mm[0]) > options.bad_start_residual_mm:
             result = self._fit_from_candidates(observation)
+        self._start_local = FrameState.of(result, 0).local
+        strays = self._tracker.stray_points(observation, FrameState.of(result, 0))
+        self._recent_strays = {side: [count] for side, count in strays.items()}
         if options.shape_iterations == 0:
             return result
         root = skeleton.axis_angle_to_matrix(result.pose[:, 0])
@@ -672,7 +707,10 @@ class PoseFitter:
             state, residual_mm = self._tracker.fit_frame(observation, history[-1], history[-2] if len(history) > 1 else None)
             if self._residual_jumped(residual_mm):
                 state, residual_mm = self._recover(observation, history[-1], state, residual_mm)
+            state, residual_mm, recovered = self._recover_arms(observation, history, state, residual_mm)
             self._recent_residuals = (self._recent_residuals + [residual_mm])[-_RECENT_FRAMES:]
+            for side in recovered:  # a recovered arm starts again without velocity
+                history[-1] = dataclasses.replace(history[-1], local=_with_arm(history[-1].local, state.local, side))
             history = [history[-1], state]
             poses.append(state.pose())
             translations.append(state.trans)
@@ -702,6 +740,72 @@ class PoseFitter:
             if candidate[1] < best[1]:
                 best = candidate
         return best
+
+
+    def _recover_arms(self, observation: Observation, history: list[FrameState], tracked: FrameState,
+                      residual_mm: float) -> tuple[FrameState, float, list[str]]:
+        """The tracked fit, or for each arm judged lost (:meth:`_lost_arms`) the lowest-cost fit
+        (:meth:`GaussNewtonTracker.cost_mm`) of the tracked one and the candidates of
+        :meth:`_arm_candidates`: each candidate takes one Gauss–Newton step, smoothed towards its
+        own arm held still (not the lost one), and the best goes on for ``arm_recovery_iterations``. Arms
+        seen and explained are remembered as their last good pose. Returns the fit, its residual
+        (mm) and the sides of the arms a candidate replaced."""
+        tracker, previous = self._tracker, history[-1]
+        before = history[-2] if len(history) > 1 else None
+        lost = self._lost_arms(observation, tracked)
+        best, best_cost = tracked, tracker.cost_mm(tracked, observation) if lost else 0.0
+        recovered = []
+        for side in lost:
+            starts = []
+            for local in self._arm_candidates(side, best, previous, before):
+                anchors = [None if frame is None else  # the candidate arm held still
+                           dataclasses.replace(frame, local=_with_arm(frame.local, local, side))
+                           for frame in (previous, before)]
+                stepped, _ = tracker.fit_frame(observation, *anchors, start=dataclasses.replace(best, local=local),
+                                               iterations=1)
+                starts.append((tracker.cost_mm(stepped, observation), stepped, anchors))
+            _, start, anchors = min(starts, key=lambda entry: entry[0])
+            candidate, candidate_residual = tracker.fit_frame(observation, *anchors, start=start,
+                                                              iterations=self.options.arm_recovery_iterations)
+            cost = tracker.cost_mm(candidate, observation)
+            if cost < best_cost:
+                best, best_cost, residual_mm = candidate, cost, candidate_residual
+                recovered.append(side)
+        for side in set(_ARM_CHAINS) - set(lost):
+            self._good_arms[side] = best.local.copy()
+        return best, residual_mm, recovered
+
+    def _lost_arms(self, observation: Observation, state: FrameState) -> list[str]:
+        """Sides of the arms judged lost: their count of stray points
+        (:meth:`GaussNewtonTracker.stray_points`) exceeds the median of their recent frames'
+        (clothing off the body strays steadily; the first frame, fitted from the A-pose the
+        capture starts in, seeds it) by ``lost_arm_share`` of the observed points."""
+        counts = self._tracker.stray_points(observation, state)
+        margin = self.options.lost_arm_share * len(observation.points)
+        recent = {side: self._recent_strays.get(side) or [count] for side, count in counts.items()}
+        lost = [side for side, count in counts.items() if count > np.median(recent[side]) + margin]
+        for side, count in counts.items():
+            self._recent_strays[side] = (recent[side] + [count])[-_RECENT_FRAMES:]
+        return lost
+
+    def _arm_candidates(self, side: str, state: FrameState, previous: FrameState,
+                        before: FrameState | None) -> list[np.ndarray]:
+        """Local poses (23, 3) of ``state`` with the ``side`` arm replaced by: its last good pose,
+        its constant-velocity prediction, the first frame's (A-pose) arm and the mirror image of
+        the other arm."""
+        sources = [self._good_arms.get(side), self._start_local]
+        if before is not None:
+            sources.append(previous.local + (previous.local - before.local))
+        candidates = [_with_arm(state.local, source, side) for source in sources if source is not None]
+        return candidates + [mirrored_arms(state.local, state.local, [side])]
+
+
+def _with_arm(local: np.ndarray, source: np.ndarray, side: str) -> np.ndarray:
+    """A copy of ``local`` (23, 3) whose ``side`` arm joints come from ``source`` (23, 3)."""
+    rows = np.array(_ARM_CHAINS[side]) - 1
+    result = local.copy()
+    result[rows] = source[rows]
+    return result
 
 
 @dataclasses.dataclass
@@ -755,7 +859,23 @@ class _Normal:
 
 
 _PARAMS = 3 * NUM_JOINTS + 3
+_ARM_CHAINS = {side: [JOINT_INDEX[f"{side}_{part}"] for part in ("shoulder", "elbow", "wrist", "hand")]
+               for side in ("left", "right")}  # joints (0..23) of each arm, from the shoulder down
+_ARM_ROWS = np.isin(np.arange(1, NUM_JOINTS), sum(_ARM_CHAINS.values(), [])).astype(np.float64)  # (23,) 1 on arms
 _SEEN_WHEN_VISIBLE = 0.3  # share of a body part's points the camera sees when the part is in plain view
+
+
+def mirrored_arms(local: np.ndarray, source: np.ndarray, sides: list[str]) -> np.ndarray:
+    """A copy of ``local`` (23, 3) axis-angle of joints 1..23 whose arms on ``sides`` take the
+    mirror image (through the body's sagittal plane: canonical x → −x) of the other arm of
+    ``source`` (23, 3); T-pose-zero local frames are mirror-symmetric, so an axis-angle
+    ``(x, y, z)`` mirrors to ``(x, −y, −z)``."""
+    result = local.copy()
+    for side in sides:
+        twin = "right" if side == "left" else "left"
+        rows, twin_rows = np.array(_ARM_CHAINS[side]) - 1, np.array(_ARM_CHAINS[twin]) - 1
+        result[rows] = source[twin_rows] * np.array([1.0, -1.0, -1.0])
+    return result
 
 
 class GaussNewtonTracker:
@@ -788,6 +908,7 @@ class GaussNewtonTracker:
         self.rest_world = _rest_world(body.tpose_corrections.detach().cpu().double().numpy())
         self.prior_weights = fitter.prior_weights.detach().cpu().double().numpy()
         self.angle_bounds = fitter.angle_bounds.detach().cpu().double().numpy()
+        self._last_posed: tuple[FrameState, _PosedFrame] | None = None
 
     def _bind(self) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
         """The fitter's bind joints (torch, for FK) and bind points and normals (numpy)."""
@@ -795,7 +916,16 @@ class GaussNewtonTracker:
         return joints, points.detach().cpu().double().numpy(), normals.detach().cpu().double().numpy()
 
     def posed(self, state: FrameState) -> _PosedFrame:
-        """Body points, normals, joints and Jacobians of a state."""
+        """Body points, normals, joints and Jacobians of a state (the last state's kept: a fit's
+        result is posed again to judge it)."""
+        if self._last_posed is not None and self._last_posed[0] is state:
+            return self._last_posed[1]
+        posed = self._posed(state)
+        self._last_posed = (state, posed)
+        return posed
+
+    def _posed(self, state: FrameState) -> _PosedFrame:
+        """:meth:`posed` itself."""
         bind_joints, bind_points, bind_normals = self._bind()
         pose = torch.zeros(1, NUM_JOINTS, 3, dtype=bind_joints.dtype, device=bind_joints.device)
         pose[0, 1:] = torch.as_tensor(state.local, dtype=pose.dtype, device=pose.device)
@@ -820,21 +950,28 @@ class GaussNewtonTracker:
 
     def fit_frame(self, observation: Observation, previous: FrameState, before: FrameState | None,
                   start: FrameState | None = None, iterations: int | None = None) -> tuple[FrameState, float]:
-        """One frame's state and residual (mm), smoothed towards ``previous`` (local pose) and the
-        constant-velocity prediction from ``before`` and ``previous`` (root, trans), starting from
-        ``start`` (default: the prediction)."""
+        """One frame's state and residual (mm), smoothed towards ``previous`` (local pose; the arms
+        moving on as in ``before`` → ``previous`` where seen, a hidden arm towards the mirror of a
+        seen one) and the constant-velocity prediction from ``before`` and ``previous`` (root,
+        trans), starting from ``start`` (default: the prediction)."""
         predicted = _predict(previous, before)
         floor = self.fitter.clip_floor(observation)
         state = predicted if start is None else start
         view = _ProjectiveView(observation)
         stiffness = np.ones(NUM_JOINTS - 1)
+        twinned: list[str] = []
         for iteration in range(iterations or self.options.gauss_newton_iterations):
             posed = self.posed(state)
             normal = _Normal()
             seen = self._data_terms(normal, posed, observation, view)
             if iteration == 0:
-                stiffness = self._hidden_stiffness(seen)
-            self._pose_terms(normal, posed, state, previous, predicted, stiffness)
+                fraction = self.seen_fraction(seen)
+                stiffness = self._hidden_stiffness(fraction)
+                twinned = self._twinned_arms(fraction)
+                moving = previous.local if before is None else previous.local + (
+                    self.options.local_velocity * (_ARM_ROWS * fraction)[:, None] * (previous.local - before.local))
+            anchor = dataclasses.replace(previous, local=mirrored_arms(moving, state.local, twinned))
+            self._pose_terms(normal, posed, state, anchor, predicted, stiffness)
             if observation.keypoints is not None:
                 self._keypoint_terms(normal, posed, observation.keypoints.detach().cpu().double().numpy())
             if floor is not None:
@@ -893,20 +1030,27 @@ class GaussNewtonTracker:
         """Adds, for body points projecting beside the silhouette onto pixels where the camera saw
         the scene behind them (or nothing), their offset to the nearest silhouette pixel's ray."""
         options = self.options
-        pixels = ray.pixels
-        outside = ray.in_image & ~view.silhouette[pixels[:, 1].clip(0, view.height - 1),
-                                                  pixels[:, 0].clip(0, view.width - 1)]
-        outside &= view.sees_behind(pixels, posed.points[:, 2] + options.free_space_margin_m)
+        outside, offset = self._beside_silhouette(posed, view, ray)
         if not outside.any():
             return
-        nearest_pixel = view.nearest_silhouette_pixel(pixels[outside])
-        depth = posed.points[outside, 2]
-        target_xy = (nearest_pixel - view.centre) / view.focal * depth[:, None]
-        offset = posed.points[outside, :2] - target_xy
         weight = options.silhouette_weight / len(posed.points) / options.robust_scale_m**2
         for axis in range(2):
             normal.add(posed.jacobian[outside, axis], offset[:, axis],
                        weight * _gm_weight(offset[:, axis], options.robust_scale_m))
+
+    def _beside_silhouette(self, posed: _PosedFrame, view: "_ProjectiveView",
+                           ray: "_RayLookup") -> tuple[np.ndarray, np.ndarray]:
+        """(M,) bool: body points projecting beside the silhouette onto pixels where the camera saw
+        the scene behind them (or nothing); (K, 2) metres: those points' x, y offsets to the ray
+        of their nearest silhouette pixel (at their own depth)."""
+        pixels = ray.pixels
+        outside = ray.in_image & ~view.silhouette[pixels[:, 1].clip(0, view.height - 1),
+                                                  pixels[:, 0].clip(0, view.width - 1)]
+        outside &= view.sees_behind(pixels, posed.points[:, 2] + self.options.free_space_margin_m)
+        if not outside.any():
+            return outside, np.zeros((0, 2))
+        target = (view.nearest_silhouette_pixel(pixels[outside]) - view.centre) / view.focal
+        return outside, posed.points[outside, :2] - target * posed.points[outside, 2:3]
 
     def _clothing_weight(self, outside: np.ndarray) -> np.ndarray:
         """IRLS weights (1/m²) of signed point-to-body distances, ``outside`` > 0 where the observed
@@ -919,14 +1063,26 @@ class GaussNewtonTracker:
         scale = np.where(outside > 0.0, options.outside_scale_m, options.robust_scale_m)
         return _gm_weight(outside, scale) / options.robust_scale_m**2
 
-    def _hidden_stiffness(self, seen: np.ndarray) -> np.ndarray:
-        """(23,) smoothness multipliers of joints 1..23: 1 for joints whose body part (their
-        subtree's skinning weight) faces the camera unoccluded, up to ``hidden_stiffness``
-        for joints the camera does not see now (behind clothing or turned away)."""
+    def seen_fraction(self, seen: np.ndarray) -> np.ndarray:
+        """(23,) share, 0..1, of each of joints 1..23's body part (its subtree's skinning weight)
+        that the camera sees now, relative to ``_SEEN_WHEN_VISIBLE``; ``seen`` (M,) bool body points."""
         seen_weight = self.subtree_weights[seen].sum(0)[1:]
         total = np.maximum(self.subtree_weights.sum(0)[1:], 1e-9)
-        fraction = np.clip(seen_weight / (_SEEN_WHEN_VISIBLE * total), 0.0, 1.0)
+        return np.clip(seen_weight / (_SEEN_WHEN_VISIBLE * total), 0.0, 1.0)
+
+    def _hidden_stiffness(self, fraction: np.ndarray) -> np.ndarray:
+        """(23,) smoothness multipliers of joints 1..23 from their :meth:`seen_fraction`: 1 for
+        joints whose body part faces the camera unoccluded, up to ``hidden_stiffness`` for joints
+        the camera does not see now (behind clothing or turned away)."""
         return 1.0 + (self.options.hidden_stiffness - 1.0) * (1.0 - fraction)
+
+    def _twinned_arms(self, fraction: np.ndarray) -> list[str]:
+        """Sides (``"left"``, ``"right"``) of the arms the camera does not see while it sees the
+        other arm: seen side-on, the far arm lies behind the torso or right behind the near arm."""
+        options = self.options
+        shoulder = {side: fraction[JOINT_INDEX[f"{side}_shoulder"] - 1] for side in _ARM_CHAINS}
+        return [side for side, twin in (("left", "right"), ("right", "left"))
+                if shoulder[side] < options.hidden_arm_seen and shoulder[twin] >= options.twin_arm_seen]
 
     def _pose_terms(self, normal: _Normal, posed: _PosedFrame, state: FrameState, previous: FrameState,
                     predicted: FrameState, stiffness: np.ndarray) -> None:
@@ -989,6 +1145,38 @@ class GaussNewtonTracker:
             weight = options.keypoint_weight / options.robust_scale_m**2 * _gm_weight(
                 np.linalg.norm(offset), options.robust_scale_m)
             normal.add(rows, offset, weight)
+
+    def stray_points(self, observation: Observation, state: FrameState) -> dict[str, int]:
+        """Per arm side, the observed points that the camera sees where the fitted body has
+        nothing: farther than ``lost_arm_gap_m`` from every body point, above the pelvis, within
+        the arm's reach (shoulder to hand, plus half) and nearer its shoulder than the other's."""
+        posed = self.posed(state)
+        observed = observation.points.detach().cpu().double().numpy()
+        distance = cKDTree(posed.points).query(observed)[0]
+        above_pelvis = (observed - posed.joints[0]) @ state.root[:, 1] > 0.0
+        stray = observed[(distance > self.options.lost_arm_gap_m) & above_pelvis]
+        to_shoulder = {side: np.linalg.norm(stray - posed.joints[chain[0]], axis=1)
+                       for side, chain in _ARM_CHAINS.items()}
+        counts = {}
+        for side, twin in (("left", "right"), ("right", "left")):
+            chain = _ARM_CHAINS[side]
+            reach = 1.5 * np.linalg.norm(np.diff(posed.joints[chain], axis=0), axis=1).sum()
+            counts[side] = int(((to_shoulder[side] < reach) & (to_shoulder[side] < to_shoulder[twin])).sum())
+        return counts
+
+    def cost_mm(self, state: FrameState, observation: Observation) -> float:
+        """A state's misfit (mm) for comparing candidate fits of one frame: the residual of
+        :meth:`_residual_mm` plus the body points' mean free-space violation (each capped at
+        100 mm): how far they stand in front of the observed surface, or beside the silhouette
+        where the camera saw the scene behind them."""
+        options = self.options
+        posed = self.posed(state)
+        view = _ProjectiveView(observation)
+        ray = _RayLookup.of(posed.points, posed.normals, view, options.occlusion_gap_m)
+        violation = np.where(ray.has_depth, np.maximum(-ray.gap - options.free_space_margin_m, 0.0), 0.0)
+        outside, offset = self._beside_silhouette(posed, view, ray)
+        violation[outside] = np.linalg.norm(offset, axis=1)
+        return self._residual_mm(posed, observation) + float(1000.0 * np.minimum(violation, 0.1).mean())
 
     def _residual_mm(self, posed: _PosedFrame, observation: Observation) -> float:
         """Mean distance (mm, each capped at 100) of the observed points to the body's tangent planes."""

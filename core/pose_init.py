@@ -43,7 +43,7 @@ from core.pointcloud import PointCloud, person_cloud_and_floor
 from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
 
-POSES_VERSION = 3  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype
+POSES_VERSION = 4  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery
 KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
 """Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
 
