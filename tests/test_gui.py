@@ -90,14 +90,15 @@ def test_record_three_seconds_then_replay_and_scrub(window, qtbot, studio_settin
     assert window.record_panel.record_button.isEnabled()
     assert _variance(window.viewport.rendered_image()) > 50.0  # the live person cloud is drawn
 
+    # Armed before the click: the new recording may open right after it is finished.
+    opened = qtbot.waitSignal(window.recording_opened, timeout=SIGNAL_TIMEOUT_MS)
     with qtbot.waitSignal(window.recording_finished, timeout=SIGNAL_TIMEOUT_MS) as finished:
         window.record_panel.record_button.click()
     summary = finished.args[0]
     assert (summary.frames, summary.dropped) == (15, 0)  # 3 s at 5 frames/s
     assert summary.path.parent == studio_settings.recordings_folder and summary.path.exists()
 
-    with qtbot.waitSignal(window.recording_opened, timeout=SIGNAL_TIMEOUT_MS) as opened:
-        pass
+    opened.wait()
     assert opened.args[0].frame_count == 15
     assert studio_settings.recent_files[0] == str(summary.path.resolve())
     assert not window.record_panel.record_button.isEnabled()  # a recording replays; it is not re-recorded
