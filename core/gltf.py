@@ -16,9 +16,18 @@ the canonical Da-pose, and one animation per motion. A viewer's skinning then re
 A *baked* motion also carries the pose-dependent shape (the point of PINA): for up to
 ``max_targets`` frames of it, the rig's canonical vertices are moved onto that frame's
 pose-conditioned zero level set by Newton steps ``v ← v − f ∇f / |∇f|²``; each frame's
-displacements become one morph target (sparse where most vertices barely move), and the
-clip animates the mesh's morph weights so that frame k shows its own target, blended
-linearly between kept frames.
+displacements become one morph target, and the clip animates the mesh's morph weights so
+that frame k shows its own target, blended linearly between kept frames.
+
+The targets are stored small with the ratified extension ``KHR_mesh_quantization`` (declared
+used and required): each displacement component as a normalized ``SHORT``, ``f = c / 32767``
+metres. The extension expects morph deltas to share the base positions' dequantisation
+transform; the base ``POSITION`` stays ``FLOAT`` in metres (identity transform), so the
+deltas are metres directly: range ±1 m (a baked delta is at most
+``NEWTON_STEPS · MAX_NEWTON_STEP_M`` = 0.1 m), step 30.5 µm, error at most 15.3 µm. Each
+element is padded to 8 bytes (the 4-byte alignment of vertex attributes): 8 bytes per
+vertex and target instead of 12 for ``FLOAT``, and no sparse indices (nearly every vertex
+moves).
 
 Every file is written under a temporary name beside its destination and renamed when
 complete. :func:`read_posed_vertices` evaluates a written file the way a viewer does (the
@@ -48,7 +57,9 @@ GLTF_INFLUENCES = 4  # JOINTS_0/WEIGHTS_0 hold four joints per vertex
 DEFAULT_MAX_TARGETS = 30  # morph targets of a baked motion (frames subsampled to this many)
 NEWTON_STEPS = 2
 MAX_NEWTON_STEP_M = 0.05  # a step longer than this is shortened (far from the surface Newton misleads)
-MORPH_THRESHOLD_M = 2e-4  # displacements shorter than this are stored as zero (sparse targets)
+MESH_QUANTIZATION = "KHR_mesh_quantization"  # glTF extension allowing SHORT morph-target deltas
+SHORT_MAX = 32767  # KHR_mesh_quantization's normalized SHORT: f = max(c / 32767, -1), c = round(f * 32767)
+QUANTIZED_VEC3_STRIDE = 8  # bytes per quantized VEC3 SHORT element: 6 padded to a multiple of 4
 MESH_SUFFIXES = (".ply", ".obj")
 _SKIN_COLOUR = (0.80, 0.66, 0.58, 1.0)  # base colour of the material, linear RGBA
 
@@ -192,19 +203,20 @@ class _GlbBuilder:
     """Accumulates accessors in one binary buffer and the glTF JSON that describes them."""
 
     _COMPONENT_TYPES = {np.dtype(np.float32): pygltflib.FLOAT, np.dtype(np.uint8): pygltflib.UNSIGNED_BYTE,
-                        np.dtype(np.uint16): pygltflib.UNSIGNED_SHORT, np.dtype(np.uint32): pygltflib.UNSIGNED_INT}
+                        np.dtype(np.int16): pygltflib.SHORT, np.dtype(np.uint16): pygltflib.UNSIGNED_SHORT,
+                        np.dtype(np.uint32): pygltflib.UNSIGNED_INT}
     _TYPES = {1: pygltflib.SCALAR, 3: pygltflib.VEC3, 4: pygltflib.VEC4, 16: pygltflib.MAT4}
 
     def __init__(self) -> None:
         self.gltf = pygltflib.GLTF2(asset=pygltflib.Asset(version="2.0", generator="PINA Studio"))
         self.blob = bytearray()
 
-    def buffer_view(self, array: np.ndarray, target: int | None = None) -> int:
-        """A tightly packed buffer view of ``array``'s bytes, 4-byte aligned."""
+    def buffer_view(self, array: np.ndarray, target: int | None = None, byte_stride: int | None = None) -> int:
+        """A buffer view of ``array``'s bytes, 4-byte aligned; tightly packed unless ``byte_stride``."""
         self.blob.extend(b"\0" * (-len(self.blob) % 4))
         data = np.ascontiguousarray(array).tobytes()
-        self.gltf.bufferViews.append(pygltflib.BufferView(buffer=0, byteOffset=len(self.blob),
-                                                          byteLength=len(data), target=target))
+        self.gltf.bufferViews.append(pygltflib.BufferView(buffer=0, byteOffset=len(self.blob), byteLength=len(data),
+                                                          byteStride=byte_stride, target=target))
         self.blob.extend(data)
         return len(self.gltf.bufferViews) - 1
 
@@ -219,19 +231,24 @@ class _GlbBuilder:
             accessor.min, accessor.max = _bounds(array)
         return self._append_accessor(accessor)
 
-    def sparse_vec3(self, values: np.ndarray) -> int:
-        """A float VEC3 accessor of (V, 3) ``values`` storing only its non-zero rows (sparse)."""
-        values = values.astype(np.float32)
-        rows = np.flatnonzero(np.abs(values).max(1) > 0).astype(np.uint32)
-        accessor = pygltflib.Accessor(byteOffset=None, componentType=pygltflib.FLOAT, count=len(values),
-                                      type=pygltflib.VEC3)
-        accessor.min, accessor.max = _bounds(values)
-        if len(rows):
-            accessor.sparse = pygltflib.Sparse(
-                count=len(rows), indices=pygltflib.AccessorSparseIndices(bufferView=self.buffer_view(rows),
-                                                                        componentType=pygltflib.UNSIGNED_INT),
-                values=pygltflib.AccessorSparseValues(bufferView=self.buffer_view(values[rows])))
+    def quantized_vec3(self, values: np.ndarray) -> int:
+        """A normalized SHORT VEC3 vertex accessor of (V, 3) ``values`` in [-1, 1] (see
+        :func:`quantize_normalized_short`), elements padded to :data:`QUANTIZED_VEC3_STRIDE` bytes;
+        declares :data:`MESH_QUANTIZATION`, which a reader then needs."""
+        shorts = quantize_normalized_short(values)
+        padded = np.pad(shorts, ((0, 0), (0, QUANTIZED_VEC3_STRIDE // shorts.itemsize - 3)))
+        accessor = pygltflib.Accessor(
+            bufferView=self.buffer_view(padded, pygltflib.ARRAY_BUFFER, byte_stride=QUANTIZED_VEC3_STRIDE),
+            byteOffset=0, componentType=pygltflib.SHORT, normalized=True, count=len(shorts), type=pygltflib.VEC3)
+        accessor.min, accessor.max = _bounds(shorts)  # glTF bounds are of the stored integers
+        self._require(MESH_QUANTIZATION)
         return self._append_accessor(accessor)
+
+    def _require(self, extension: str) -> None:
+        """List ``extension`` as used and required (once)."""
+        for declared in (self.gltf.extensionsUsed, self.gltf.extensionsRequired):
+            if extension not in declared:
+                declared.append(extension)
 
     def _append_accessor(self, accessor: pygltflib.Accessor) -> int:
         self.gltf.accessors.append(accessor)
@@ -302,7 +319,7 @@ def _mesh(builder: _GlbBuilder, rig: Rig, targets: dict[int, np.ndarray] | None)
         indices=builder.accessor(rig.faces.reshape(-1).astype(index_type), pygltflib.ELEMENT_ARRAY_BUFFER))
     mesh = pygltflib.Mesh(name="avatar", primitives=[primitive])
     if targets:
-        primitive.targets = [{"POSITION": builder.sparse_vec3(_drop_small(delta))} for delta in targets.values()]
+        primitive.targets = [{"POSITION": builder.quantized_vec3(delta)} for delta in targets.values()]
         mesh.weights = [0.0] * len(targets)
         mesh.extras = {"targetNames": [f"frame {frame}" for frame in targets]}
     return mesh
@@ -329,9 +346,14 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
     return np.where(length > 1e-12, vectors / np.maximum(length, 1e-12), [0.0, 1.0, 0.0]).astype(np.float32)
 
 
-def _drop_small(delta: np.ndarray) -> np.ndarray:
-    """Displacements shorter than :data:`MORPH_THRESHOLD_M` set to zero (they are not stored)."""
-    return np.where(np.linalg.norm(delta, axis=1, keepdims=True) < MORPH_THRESHOLD_M, 0.0, delta)
+def quantize_normalized_short(values: np.ndarray) -> np.ndarray:
+    """(N, k) values in [-1, 1] → (N, k) int16 ``round(f · 32767)``, the encoding that
+    ``KHR_mesh_quantization`` prescribes for normalized SHORT (error at most 1/65534).
+    Raises ``ValueError`` for a value outside [-1, 1], which that encoding cannot carry."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size and np.abs(values).max() > 1.0:
+        raise ValueError(f"a normalized SHORT holds values in [-1, 1], not {np.abs(values).max():.3g}")
+    return np.round(values * SHORT_MAX).astype(np.int16)
 
 
 def _animation(builder: _GlbBuilder, avatar, motion: Motion, name: str,
@@ -502,25 +524,36 @@ def _world_matrices(gltf: pygltflib.GLTF2, local: dict[int, np.ndarray]) -> dict
 
 
 def read_accessor(gltf: pygltflib.GLTF2, index: int) -> np.ndarray:
-    """An accessor's data of a loaded ``.glb`` as (count,) or (count, width) (dense, or zeros with
-    the sparse rows applied); reads the component and element types :func:`export_glb` writes."""
+    """An accessor's data of a loaded ``.glb`` as (count,) or (count, width): the component and
+    element types :func:`export_glb` writes, tightly packed or strided, dense or sparse (files of
+    earlier versions have sparse FLOAT morph targets); a normalized SHORT accessor dequantised to
+    float64 ``max(c / 32767, -1)`` as ``KHR_mesh_quantization`` specifies."""
     accessor = gltf.accessors[index]
-    dtype = {pygltflib.FLOAT: np.float32, pygltflib.UNSIGNED_BYTE: np.uint8,
-             pygltflib.UNSIGNED_SHORT: np.uint16, pygltflib.UNSIGNED_INT: np.uint32}[accessor.componentType]
+    dtype = {component: dtype for dtype, component in _GlbBuilder._COMPONENT_TYPES.items()}[accessor.componentType]
     width = {pygltflib.SCALAR: 1, pygltflib.VEC3: 3, pygltflib.VEC4: 4, pygltflib.MAT4: 16}[accessor.type]
     if accessor.bufferView is None:
         data = np.zeros((accessor.count, width), dtype)
     else:
-        data = _view(gltf, accessor, dtype, accessor.count * width).reshape(-1, width).copy()
+        data = _elements(gltf, accessor, dtype, width)
     if accessor.sparse is not None:
         sparse = accessor.sparse
-        rows = _view(gltf, sparse.indices, np.uint32, sparse.count)
-        data[rows] = _view(gltf, sparse.values, dtype, sparse.count * width).reshape(-1, width)
+        rows = _elements(gltf, sparse.indices, np.dtype(np.uint32), 1, sparse.count)[:, 0]
+        data[rows] = _elements(gltf, sparse.values, dtype, width, sparse.count)
+    if accessor.normalized:
+        if data.dtype != np.int16:
+            raise ExportError(f"accessor {index}: reading normalized {data.dtype} is not supported.")
+        data = np.maximum(data / SHORT_MAX, -1.0)
     return data[:, 0] if width == 1 else data
 
 
-def _view(gltf: pygltflib.GLTF2, reference, dtype, count: int) -> np.ndarray:
-    """``count`` values of ``dtype`` where ``reference`` (an accessor or sparse part) points."""
+def _elements(gltf: pygltflib.GLTF2, reference, dtype: np.dtype, width: int, count: int | None = None) -> np.ndarray:
+    """(count, width) writable components where ``reference`` (an accessor, or a sparse part with
+    ``count`` given) points, honouring its buffer view's byte stride."""
+    count = reference.count if count is None else count
     view = gltf.bufferViews[reference.bufferView]
+    element = dtype.itemsize * width
+    stride = view.byteStride or element
     offset = (view.byteOffset or 0) + (reference.byteOffset or 0)
-    return np.frombuffer(gltf.binary_blob(), dtype=dtype, count=count, offset=offset)
+    data = np.frombuffer(gltf.binary_blob(), dtype=np.uint8, count=stride * (count - 1) + element, offset=offset)
+    rows = np.lib.stride_tricks.as_strided(data, (count, element), (stride, 1), writeable=False)
+    return np.ascontiguousarray(rows).view(dtype).reshape(count, width)

@@ -29,7 +29,7 @@ from core.avatar import AVATAR_FILE, Avatar
 from core.body import BodyModel
 from core.fit import PRESETS, FitData, build_model
 from core.gltf import (ExportCancelled, ExportError, bake_morph_targets, export_glb, export_mesh,
-                       read_accessor, read_posed_vertices)
+                       quantize_normalized_short, read_accessor, read_posed_vertices)
 from core.motion import Motion, load_motion
 from core.networks import pose_condition
 from core.pina import canonical_body
@@ -210,6 +210,38 @@ def test_baked_targets_follow_each_frames_pose_conditioned_surface(gltf, export,
     sampler = gltf.animations[0].samplers[weights.sampler]
     np.testing.assert_allclose(read_accessor(gltf, sampler.input), kept / motion.fps, atol=1e-6)
     np.testing.assert_allclose(read_accessor(gltf, sampler.output).reshape(len(kept), -1), np.eye(len(kept)))
+
+
+def test_baked_targets_are_quantized_shorts_within_a_tenth_of_a_millimetre(gltf, avatar, rig, motions):
+    """KHR_mesh_quantization: normalized SHORT deltas (metres, the base positions' identity
+    transform), 8-byte elements, the extension used and required; decoded back within 0.1 mm."""
+    assert gltf.extensionsUsed == gltf.extensionsRequired == ["KHR_mesh_quantization"]
+    targets = bake_morph_targets(avatar, rig, motions[0], MAX_TARGETS)
+    for target, delta in zip(gltf.meshes[0].primitives[0].targets, targets.values()):
+        accessor = gltf.accessors[target["POSITION"]]
+        assert (accessor.componentType, accessor.normalized, accessor.type) == (pygltflib.SHORT, True, "VEC3")
+        assert gltf.bufferViews[accessor.bufferView].byteStride == 8
+        assert np.abs(delta).max() > 1 * MM  # a shape worth storing, not zeros
+        assert np.abs(read_accessor(gltf, target["POSITION"]) - delta).max() <= 0.1 * MM
+
+
+def test_quantization_refuses_values_a_normalized_short_cannot_hold():
+    np.testing.assert_array_equal(quantize_normalized_short(np.array([[-1.0, 0.0, 1.0]])), [[-32767, 0, 32767]])
+    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+        quantize_normalized_short(np.array([[0.0, 1.5, 0.0]]))
+
+
+def test_reader_reads_the_sparse_float_targets_of_earlier_files():
+    rows, values = np.array([1], np.uint32), np.array([[1.0, 2.0, 3.0]], np.float32)
+    gltf = pygltflib.GLTF2(bufferViews=[pygltflib.BufferView(buffer=0, byteOffset=0, byteLength=4),
+                                        pygltflib.BufferView(buffer=0, byteOffset=4, byteLength=12)],
+                           accessors=[pygltflib.Accessor(componentType=pygltflib.FLOAT, count=3, type="VEC3",
+                                                         sparse=pygltflib.Sparse(
+                                                             count=1, indices=pygltflib.AccessorSparseIndices(
+                                                                 bufferView=0, componentType=pygltflib.UNSIGNED_INT),
+                                                             values=pygltflib.AccessorSparseValues(bufferView=1)))])
+    gltf.set_binary_blob(rows.tobytes() + values.tobytes())
+    np.testing.assert_array_equal(read_accessor(gltf, 0), [[0, 0, 0], [1, 2, 3], [0, 0, 0]])
 
 
 def test_trimesh_loads_the_rest_geometry(export, rig):
