@@ -447,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", type=Path, default=Path("demo"))
     demo.add_argument("--subject", default="trousers", help="body, skirt, top, trousers or outfit")
     demo.add_argument("--seconds", type=_positive_float, default=None, help="length of the capture (default: the whole 12 s routine)")
-    demo.add_argument("--fps", type=int, choices=(5, 15, 30), default=5)
+    demo.add_argument("--fps", type=int, choices=(5, 15, 30), default=15)
     demo.add_argument("--preset", choices=("tiny", "fast", "standard", "best"), default="fast")
     demo.add_argument("--resolution", type=int, default=256, help="grid of the exported mesh (evaluation: half)")
     demo.add_argument("--device", default="cpu")
