@@ -20,7 +20,6 @@ changes the global orientation: :func:`pose_distance` compares the body joints a
 from __future__ import annotations
 
 import dataclasses
-import os
 import warnings
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -30,6 +29,7 @@ import torch
 import trimesh
 
 from core.avatar import Avatar
+from core.files import write_atomic
 from core.fit import cpu_compute
 from core.motion import Motion
 from core.rig import Rig, pose_transforms, rig_avatar, skin, vertex_normals
@@ -136,9 +136,7 @@ def write_mesh_sequence(frames: Iterable[AnimationFrame], folder: str | Path, fm
     for frame in frames:
         path = folder / f"frame_{frame.index:04d}.{fmt}"
         mesh = trimesh.Trimesh(frame.vertices, frame.faces, vertex_normals=frame.normals, process=False)
-        temporary = path.with_name(f".{path.name}.tmp")
-        mesh.export(temporary, file_type=fmt)
-        os.replace(temporary, path)
+        write_atomic(path, lambda file: mesh.export(file_obj=file, file_type=fmt))
         paths.append(path)
         if progress is not None:
             progress(frame)

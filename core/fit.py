@@ -19,7 +19,6 @@ import copy
 import hashlib
 import math
 import os
-import tempfile
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -32,6 +31,7 @@ import scipy.spatial
 import torch
 
 from core.body_sdf import BodySDF
+from core.files import write_atomic
 from core.frameset import FrameSet
 from core.pina import CanonicalBody, ModelConfig, PinaModel
 
@@ -311,14 +311,7 @@ def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
 # ---------------------------------------------------------------------- checkpoints
 def save_atomic(obj: object, path: Path) -> None:
     """torch.save to a temporary file beside ``path``, then rename: never a half file."""
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(handle)
-    try:
-        torch.save(obj, temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda file: torch.save(obj, file))
 
 
 @dataclass

@@ -23,8 +23,6 @@ samples a few thousand points per frame per step, so more would only cost memory
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
@@ -33,6 +31,7 @@ import numpy as np
 
 from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
+from core.files import write_atomic
 from core.pointcloud import person_cloud
 
 FORMAT_VERSION = 3  # 3: occluded leg pieces (below a skirt) join the person
@@ -173,11 +172,4 @@ def frameset_for_recording(recording: str | Path, *, max_points: int = 4000, reu
 
 def _atomic_savez(path: Path, **arrays: np.ndarray) -> None:
     """``np.savez`` to a temporary file in the same folder, then an atomic rename."""
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            np.savez(file, **arrays)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda file: np.savez(file, **arrays))

@@ -37,7 +37,6 @@ reference the tests and ``scripts/gltf_view`` compare against).
 from __future__ import annotations
 
 import os
-import secrets
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -48,6 +47,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from core import skeleton
+from core.files import write_atomic
 from core.fit import cpu_compute
 from core.motion import Motion
 from core.networks import pose_condition
@@ -431,20 +431,12 @@ def check_writable(path: Path) -> None:
 
 
 def _write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to a temporary file beside ``path`` and rename it: never a half file.
-    (The file gets the usual permissions of a new file, which ``tempfile.mkstemp`` would not.)"""
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    """Write ``data`` atomically (:func:`core.files.write_atomic`); a folder that cannot be
+    written is an ExportError."""
     try:
-        file = temporary.open("xb")
+        write_atomic(path, lambda file: file.write(data.encode() if isinstance(data, str) else data))
     except OSError as error:
         raise ExportError(f"cannot write {path}: {error.strerror}.") from None
-    try:
-        with file:
-            file.write(data.encode() if isinstance(data, str) else data)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
 
 
 def _raise_if(should_stop: Callable[[], bool]) -> None:
