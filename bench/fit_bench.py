@@ -5,7 +5,8 @@ For each subject (skirt, thick top, trousers by default) a capture of the captur
 then for each preset the pipeline runs end to end (preprocessing, pose initialisation,
 fit, canonical mesh) and the paper's reconstruction protocol is applied: the posed mesh at
 each of 10 evenly spaced training frames' optimised pose against that frame's ground-truth
-mesh — IoU, Chamfer-L2 (cm), normal consistency — plus wall time and peak memory. With
+mesh — IoU, Chamfer-L2 (cm), normal consistency — plus wall time, peak memory and the mean
+joint error of the training frames' poses before and after the fit's pose optimisation. With
 ``--ablation`` the same preset runs again with pose optimisation off; ``--true-poses``
 starts from the ground-truth poses, to tell the fit's errors from the pose initialisation's.
 
@@ -25,6 +26,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from capture.synthetic import load_ground_truth, write_synthetic_capture
 from core.avatar import Avatar
@@ -61,16 +63,36 @@ def ground_truth_poses(recording: Path) -> PoseTrack:
                      residual_mm=np.zeros(count, np.float32), frame_indices=np.arange(count))
 
 
+def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[float, float]:
+    """Mean joint error (mm) of the training frames' initial and optimised poses against the truth."""
+    truth = load_ground_truth(recording)
+    frames = np.asarray(avatar.frame_indices)
+    model = avatar.model
+
+    def joints(pose: torch.Tensor, trans: torch.Tensor, phenotype: torch.Tensor) -> np.ndarray:
+        return body(pose.float().cpu(), trans.float().cpu(), phenotype.float().cpu()).joints.numpy()
+
+    with torch.no_grad():
+        true = joints(torch.as_tensor(truth.pose[frames]), torch.as_tensor(truth.trans[frames]),
+                      torch.as_tensor(truth.phenotype))
+        start = joints(model.base_poses, model.base_trans, avatar.model_phenotype())
+        optimised = joints(*model.poses(), avatar.model_phenotype())
+    return (1000 * np.linalg.norm(start - true, axis=-1).mean(), 1000 * np.linalg.norm(optimised - true, axis=-1).mean())
+
+
 def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool) -> str:
     config = replace(PRESETS[preset], optimise_pose=optimise_pose)
     started = time.perf_counter()
     poses = ground_truth_poses(recording) if true_poses else None
     fit_recording(recording, out, preset=preset, config=config, resume=False, mesh_resolution=resolution, poses=poses)
     wall = time.perf_counter() - started
-    avatar = Avatar.load(out, BodyModel.load())
+    body = BodyModel.load()
+    avatar = Avatar.load(out, body)
     metrics = evaluate_avatar(avatar, load_ground_truth(recording), count=10, resolution=resolution).mean
+    start_mm, optimised_mm = joint_error_mm(avatar, body, recording)
     return (f"IoU {metrics.iou:.3f}  Chamfer-L2 {metrics.chamfer_l2_cm:5.2f} cm  NC {metrics.normal_consistency:.3f}  "
-            f"fit {wall / 60:5.1f} min  peak RSS {peak_rss_gib():.1f} GiB")
+            f"fit {wall / 60:5.1f} min  peak RSS {peak_rss_gib():.1f} GiB  "
+            f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm")
 
 
 def main() -> None:

@@ -73,7 +73,9 @@ class FitConfig:
     pretrain_iterations: int = 300
     iterations: int = 2000
     lr: float = 1e-3
-    pose_lr: float = 1e-4
+    pose_lr: float = 1e-3            # 1e-4 barely moved the poses (joint error 25.5 → 24.6 mm on the skirt capture);
+                                     # 1e-3: arms 61 → 49 mm, fast fit IoU 0.798 → 0.805, Chamfer 1.39 → 1.29 cm,
+                                     # NC 0.895 → 0.902; 3e-3 worse (joints 27.0 mm)
     lr_decay: float = 0.1            # stage 2's learning rates decay exponentially to this fraction at its end
                                      # (GT-pose fast skirt fit: IoU 0.83 → 0.86, Chamfer 1.2 → 0.94 cm; 0.03 the same)
     optimise_pose: bool = True
@@ -291,7 +293,8 @@ def _seen_free(observed: np.ndarray, points: np.ndarray, margin: float) -> np.nd
 def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
                     generator: torch.Generator) -> dict[str, torch.Tensor]:
     """Canonical-space samples for pretraining and regularisers: near-surface and uniform
-    points with the body's SDF and (closest-point) skinning weights; surface points."""
+    points with the body's SDF and diffused skinning weights (:func:`diffused_weights`);
+    surface points with the body's own weights."""
     vertices, faces, weights = body.vertices.cpu(), body.faces.cpu(), body.weights.cpu()
     surface_rows = torch.randint(len(vertices), (count,), generator=generator)
     surface = vertices[surface_rows]
@@ -301,11 +304,36 @@ def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
     uniform = low + (high - low) * torch.rand(count // 2, 3, generator=generator)
     points = torch.cat([near, uniform])
     sdf_scene = BodySDF(vertices, faces)
-    closest = sdf_scene.closest(points)
-    corner_weights = weights[faces[closest.triangles]]  # (N, 3, 24)
-    point_weights = (closest.barycentric[..., None] * corner_weights).sum(1)
-    return {"points": points, "sdf": sdf_scene.signed_distance(points), "weights": point_weights,
+    return {"points": points, "sdf": sdf_scene.signed_distance(points),
+            "weights": diffused_weights(points, vertices, weights),
             "uniform": uniform, "surface": surface, "surface_weights": weights[surface_rows]}
+
+
+def diffused_weights(points: torch.Tensor, vertices: torch.Tensor, vertex_weights: torch.Tensor, *,
+                     neighbours: int = 256, base_width_m: float = 0.01, growth: float = 0.5,
+                     chunk: int = 4096) -> torch.Tensor:
+    """(N, 24) skinning weights of canonical points (N, 3): the body's vertex weights blended
+    over a neighbourhood that widens with the distance from the body.
+
+    A vertex ``v`` at distance ``r_v`` weighs ``exp(-(r_v - r_0) / s)``, ``r_0`` the nearest
+    vertex's distance and ``s = max(base_width_m, growth · r_0)``: on the body that is the
+    nearest vertices' weights; between the legs, where a skirt fills space the body does not,
+    both thighs count alike, so the clothing there moves with the mean of the legs instead of
+    tearing along the midline (closest-point weights jump from one leg to the other). On the
+    estimated-pose ``fast`` fit of the skirt capture: the frame with the legs furthest apart
+    1.8 → 1.3 cm mean error (its skirt band 3.0 → 2.1 cm), the 10-frame means unchanged.
+    ``neighbours`` 256: 128 already truncates the blend between the legs (L1 0.14 off).
+    About 5 s for 65,536 points on one core.
+    """
+    tree = scipy.spatial.cKDTree(vertices.numpy())
+    blended = []
+    for start in range(0, len(points), chunk):
+        distance, index = tree.query(points[start:start + chunk].numpy(), k=neighbours)
+        width = np.maximum(base_width_m, growth * distance[:, :1])
+        kernel = torch.from_numpy(np.exp(-(distance - distance[:, :1]) / width)).float()
+        blended.append(torch.einsum("nk,nkj->nj", kernel, vertex_weights[torch.from_numpy(index)])
+                       / kernel.sum(1, keepdim=True))
+    return torch.cat(blended)
 
 
 # ---------------------------------------------------------------------- checkpoints

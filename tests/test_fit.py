@@ -10,7 +10,7 @@ import torch
 from capture.synthetic import SyntheticSource, write_synthetic_capture
 from core.avatar import AVATAR_FILE, Avatar, AvatarError
 from core.body import BodyModel
-from core.fit import CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, fit
+from core.fit import CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, diffused_weights, fit
 from core.frameset import build_frameset
 from core.pina import PinaModel, canonical_body
 from core.pipeline import CANONICAL_MESH, fit_recording
@@ -178,3 +178,20 @@ def test_stage_two_learning_rates_decay_to_the_configured_fraction(data, body_mo
     for group in groups:  # the last of the 5 steps ran at 0.1 ** (4 / 5) of the initial rate
         assert group["lr"] == pytest.approx(group["base_lr"] * 0.1 ** 0.8)
     assert groups[0]["base_lr"] == config.lr
+
+
+def test_diffused_skinning_weights_follow_the_body_near_it_and_blend_between_limbs():
+    """Two 'legs' (vertex rows 0.4 m apart) with one joint each: next to a leg its joint
+    dominates; midway the two blend equally (closest-point weights would jump there)."""
+    heights = torch.linspace(-0.5, 0.0, 26)
+    left = torch.stack([torch.full_like(heights, 0.2), heights, torch.zeros_like(heights)], 1)
+    right = left * torch.tensor([-1.0, 1.0, 1.0])
+    vertices = torch.cat([left, right])
+    weights = torch.zeros(len(vertices), 24)
+    weights[: len(left), 1], weights[len(left):, 2] = 1.0, 1.0
+    queries = torch.tensor([[0.19, -0.25, 0.0], [0.0, -0.25, 0.0], [0.05, -0.25, 0.0]])
+    blended = diffused_weights(queries, vertices, weights, neighbours=52)
+    assert torch.allclose(blended.sum(1), torch.ones(3))
+    assert blended[0, 1] > 0.99
+    assert blended[1, 1] == pytest.approx(0.5, abs=1e-3) and blended[1, 2] == pytest.approx(0.5, abs=1e-3)
+    assert 0.5 < blended[2, 1] < 0.9
