@@ -9,12 +9,12 @@ cd "$(dirname "$0")/.."
 
 # Debian packages: Open3D needs libusb and EGL/GL; the Qt window needs the xcb plugin's
 # libraries; the tests run the OpenGL views for real under Xvfb and play exported glTF files
-# in headless Chromium (scripts/gltf_view).
+# in headless Chromium (scripts/gltf_view) and in Blender (bpy needs the X libraries listed last).
 RUNTIME_PACKAGES="libusb-1.0-0 libegl1 libgl1 libglx-mesa0 libgl1-mesa-dri libegl-mesa0 libgomp1
   libxcb-cursor0 libxcb-icccm4 libxcb-keysyms1 libxcb-image0 libxcb-render-util0 libxcb-randr0
   libxcb-shape0 libxcb-xfixes0 libxcb-xkb1 libxkbcommon-x11-0 libx11-xcb1 libfontconfig1
   libglib2.0-0 fonts-dejavu-core"
-TEST_PACKAGES="xvfb xauth chromium"
+TEST_PACKAGES="xvfb xauth chromium libxrender1 libxfixes3 libxi6 libxkbcommon0 libxext6 libsm6"
 
 install_system_packages() {
     command -v dpkg-query >/dev/null || { echo "note: not a Debian system; install the equivalents of: $*" >&2; return 0; }
@@ -46,4 +46,17 @@ if [ -n "$extras" ]; then install_system_packages $RUNTIME_PACKAGES $TEST_PACKAG
 if [ -n "$extras" ]; then
     command -v npm >/dev/null || install_system_packages nodejs npm
     npm ci --prefix scripts/gltf_view --no-audit --no-fund --loglevel=error >/dev/null
+fi
+# Blender as a Python module (PyPI bpy 4.5 LTS: ~370 MB download, ~950 MB installed) in its own
+# venv (its numpy 1.x would clash with ours), so the glTF tests also import exported files with
+# Blender's own importer (scripts/blender_check.py). Its wheels are CPython 3.11 only; elsewhere
+# those tests skip and say why.
+if [ -n "$extras" ] && ! .venv-blender/bin/python -c "import bpy" >/dev/null 2>&1; then
+    if python3 -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then
+        rm -rf .venv-blender && python3 -m venv .venv-blender
+        .venv-blender/bin/python -m pip install -q --no-cache-dir "bpy==4.5.15" \
+            || { echo "warning: bpy did not install; the Blender checks will skip" >&2; rm -rf .venv-blender; }
+    else
+        echo "note: bpy needs Python 3.11; the Blender checks will skip" >&2
+    fi
 fi

@@ -8,6 +8,7 @@ some pose dependence given to its SDF so that baking has a shape to follow.
 """
 
 import dataclasses
+import importlib.util
 import json
 import shutil
 import subprocess
@@ -28,7 +29,7 @@ from core import skeleton
 from core.avatar import AVATAR_FILE, Avatar
 from core.body import BodyModel
 from core.fit import PRESETS, FitData, build_model
-from core.gltf import (ExportCancelled, ExportError, bake_morph_targets, export_glb, export_mesh,
+from core.gltf import (ExportCancelled, ExportError, bake_morph_targets, baked_frames, export_glb, export_mesh,
                        quantize_normalized_short, read_accessor, read_posed_vertices)
 from core.motion import Motion, load_motion
 from core.networks import pose_condition
@@ -36,6 +37,7 @@ from core.pina import canonical_body
 from core.rig import pose_transforms, rig_avatar, skin
 
 GLTF_VIEW = Path(__file__).resolve().parents[1] / "scripts" / "gltf_view"
+BLENDER_COMPARE = Path(__file__).resolve().parents[1] / "scripts" / "blender_compare.py"
 MAX_TARGETS = 6
 MM = 1e-3
 
@@ -335,3 +337,95 @@ def test_cli_errors_are_one_sentence_with_exit_code_2(avatar_dir, tmp_path, caps
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and error[0].startswith("pina-studio: error:")
     assert not out.exists()
+
+
+# ----------------------------------------------------------------------- Blender
+BLENDER_TOLERANCE = 0.1 * MM  # Blender deforms in float32 like three.js: measured 0.0005 mm
+
+
+@pytest.fixture(scope="module")
+def blender_compare():
+    """scripts/blender_compare.py as a module; skips, saying why, without a Python that has bpy
+    (``.venv-blender``, made by ``scripts/setup.sh dev``)."""
+    spec = importlib.util.spec_from_file_location("blender_compare", BLENDER_COMPARE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    reason = module.blender_missing(module.find_blender_python())
+    if reason:
+        pytest.skip(reason)
+    return module
+
+
+@pytest.fixture(scope="module")
+def blender_clips(blender_compare, export, motions, tmp_path_factory) -> list:
+    """Blender's import of the exported file posed at the first, a middle and the last keyframe
+    of each clip (the baked squat's middle keyframe lies between two kept frames)."""
+    out = tmp_path_factory.mktemp("blender")
+    return [blender_compare.run_blender_check(blender_compare.find_blender_python(), export[0], str(clip),
+                                              [0, motion.num_frames // 2, motion.num_frames - 1], out / str(clip))
+            for clip, motion in enumerate(motions)]
+
+
+def test_blender_imports_the_skeleton_mesh_shape_keys_and_clips(blender_clips, rig, motions):
+    report = blender_clips[0].report
+    assert report["importer_messages"] == []
+    objects = {entry["name"]: entry for entry in report["objects"]}
+    armatures = [entry for entry in report["objects"] if entry["type"] == "ARMATURE"]
+    assert len(armatures) == 1
+    assert armatures[0]["bones"] == {name: skeleton.JOINT_NAMES[parent] if parent >= 0 else None
+                                     for name, parent in zip(skeleton.JOINT_NAMES, skeleton.PARENTS)}
+    mesh = objects[report["skinned_mesh"]]
+    assert (mesh["vertices"], mesh["faces"], mesh["vertex_groups"]) == (rig.num_vertices, len(rig.faces), 24)
+    assert mesh["shape_keys"] == ["Basis"] + [f"frame {frame}" for frame in baked_frames(motions[0].num_frames,
+                                                                                         MAX_TARGETS)]
+    actions = {action["name"]: action for action in report["actions"]}
+    assert set(actions) == {"squat", "arm_raises"}
+    for motion in motions:  # Blender keys glTF second t at frame t · fps
+        assert actions[motion.name]["frame_range"] == pytest.approx([0, motion.duration * report["fps"]], abs=1e-3)
+    assert actions["squat"]["fcurves"] == {f"OB{armatures[0]['name']}": 24 * 4 + 3,
+                                           f"KE{report['skinned_mesh']}": MAX_TARGETS}
+
+
+@pytest.mark.parametrize("clip", [0, 1])
+def test_blender_plays_the_clips_like_our_fast_mesh(blender_compare, blender_clips, export, avatar, rig, motions,
+                                                    clip):
+    """Clip 1 is plain skinning, clip 0 baked: Blender's shape keys and armature give our mesh."""
+    targets = blender_compare.file_morph_targets(export[0]) if clip == 0 else None
+    rows = blender_compare.compare_clip(avatar, rig, motions[clip], blender_clips[clip], targets)
+    assert [row["keyframe"] for row in rows] == [0, motions[clip].num_frames // 2, motions[clip].num_frames - 1]
+    assert all(row["paired_by"] == "order" for row in rows)
+    assert max(row["max_mm"] for row in rows) < BLENDER_TOLERANCE / MM
+
+
+def test_blender_shows_the_baked_shape_not_the_bare_skin(blender_compare, blender_clips, avatar, rig, motions):
+    bare = blender_compare.fast_posed_mesh(avatar, rig, motions[0], 0)
+    assert np.linalg.norm(blender_clips[0].frames[0].vertices - bare, axis=1).max() > 1 * MM
+
+
+def test_blender_vertices_merged_on_import_are_paired_by_position(blender_compare, export, avatar, rig, motions,
+                                                                  tmp_path):
+    last = motions[1].num_frames - 1
+    merged = blender_compare.run_blender_check(blender_compare.find_blender_python(), export[0], "arm_raises",
+                                               [last], tmp_path, merge_vertices=True)
+    (row,) = blender_compare.compare_clip(avatar, rig, motions[1], merged)
+    assert row["paired_by"] == "nearest" and row["pairing_gap_mm"] < 0.01
+    assert row["max_mm"] < BLENDER_TOLERANCE / MM
+
+
+@pytest.mark.parametrize("case", ["not a glb", "truncated", "unknown clip", "keyframe past the end"])
+def test_blender_check_refuses_bad_input_in_one_sentence(blender_compare, export, tmp_path, case):
+    glb, extra = export[0], ["--clip", "arm_raises", "--keyframe", "0"]
+    if case in ("not a glb", "truncated"):
+        glb = tmp_path / "avatar.glb"
+        data = export[0].read_bytes()
+        glb.write_bytes(b"{}" if case == "not a glb" else data[: len(data) // 2])
+    elif case == "unknown clip":
+        extra = ["--clip", "walk"]
+    else:
+        extra = ["--clip", "arm_raises", "--keyframe", "999"]
+    result = subprocess.run([str(blender_compare.find_blender_python()), str(blender_compare.CHECK_SCRIPT), str(glb),
+                             *extra, "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and not (tmp_path / "out").exists()
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("blender_check.py: ") and line.endswith(".")
