@@ -81,7 +81,7 @@ class FitConfig:
     optimise_pose: bool = True
     frames_per_step: int = 4
     points_per_frame: int = 1024     # observed points per frame per step
-    off_points_per_frame: int = 256
+    off_points_per_frame: int = 128
     off_pool_per_frame: int = 2048   # precomputed off-surface samples per frame
     off_margin_m: float = 0.05       # "far from the surface": |SDF_body| and the gap to the observed one above this
     eikonal_points: int = 1024
@@ -238,14 +238,29 @@ def _off_surface_pools(data: FitData, body_model, config: FitConfig,
     with torch.no_grad():
         for k, frame in enumerate(data.frames):
             posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0].cpu()
-            low, high = posed.min(0).values - 0.3, posed.max(0).values + 0.3
-            candidates = low + (high - low) * torch.rand(pool * 4, 3, generator=generator)
+            candidates = _around(posed, pool * 4, generator)
             target = _off_surface_targets(candidates.numpy(), BodySDF(posed, data.body.faces).signed_distance(candidates),
                                           data.frameset.frame(int(frame))[0], config.off_margin_m)
             keep = torch.from_numpy(np.flatnonzero(np.isfinite(target)))
             keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
             points[k], sdf[k] = candidates[keep], torch.from_numpy(target[keep.numpy()]).float()
     return points, sdf
+
+
+OFF_SPREAD_M = 0.12  # off-surface candidates: body vertices moved by a normal offset of this standard deviation
+
+
+def _around(vertices: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
+    """(count, 3) points scattered around a posed body (V, 3): random vertices moved by
+    isotropic normal offsets of ``OFF_SPREAD_M`` metres.
+
+    Uniform samples in the body's box grown by 30 cm put most points where no canonical
+    root exists (beyond the canonical box's reach, e.g. far out between the arms and the
+    legs): only 37 % of them entered the loss. Points near the body find their roots and
+    carve the free space that matters, the gaps between limbs and around the clothing.
+    """
+    rows = torch.randint(len(vertices), (count,), generator=generator)
+    return vertices[rows] + OFF_SPREAD_M * torch.randn(count, 3, generator=generator)
 
 
 def _off_surface_targets(candidates: np.ndarray, body_sdf: torch.Tensor, observed: np.ndarray,
