@@ -164,7 +164,7 @@ class MainWindow(QMainWindow):
         self._clouds.packet_ready.connect(self._on_cloud_ready)
         self._clouds.errored.connect(self.show_error)
         self._clouds.start()
-        self._motion_names = CallTask(_shipped_motions)  # core.motion loads torch: not in the GUI thread
+        self._motion_names = CallTask(_shipped_motions, heavy_imports=("core.motion",))  # it loads torch
         self._motion_names.done.connect(self._on_motion_names)
         self._motion_names.stopped.connect(self._reap_sender)
         self._motion_names.start()
@@ -551,12 +551,11 @@ class MainWindow(QMainWindow):
         self._start_pose_task(PoseTask(path, fit=False, device=self.settings.device))
 
     def start_pose_fit(self) -> None:
-        """Fit poses to the open recording's frames (those a Fit with the chosen preset uses)."""
+        """Fit poses to every frame of the open recording (as a Fit does first)."""
         info = self._recording_info
         if info is None or self._pose_task is not None or info.path != self._recording:
             return
-        task = PoseTask(info.path, fit=True, frame_count=info.frame_count, preset=self.fit_panel.preset(),
-                        device=self.settings.device)
+        task = PoseTask(info.path, fit=True, device=self.settings.device)
         task.progress.connect(self._on_pose_progress)
         self.pose_panel.set_state(f"Fitting the poses of {info.path.name}…", can_fit=False, running=True)
         self._start_pose_task(task)

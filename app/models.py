@@ -153,7 +153,7 @@ class RateMeter:
 
 
 # ---------------------------------------------------------------------- fit
-FIT_STAGES = ("preprocess", "poses", "pretrain", "fit", "mesh")
+FIT_STAGES = ("poses", "preprocess", "pretrain", "fit", "mesh")
 """The stages of :func:`core.pipeline.fit_recording` in the order they run (``done`` ends it)."""
 FIT_STAGE_LABELS = {"preprocess": "Preprocess", "poses": "Poses", "pretrain": "Pretrain", "fit": "Fit",
                     "mesh": "Mesh"}

@@ -8,6 +8,10 @@ through a :class:`LatestSlot`: a slow display skips frames instead of queueing t
 
 Signals are connected to bound methods of widgets living in the GUI thread, so Qt
 delivers them there (queued connections); nothing in this module touches a widget.
+
+Keeping the event loop responsive (issue 6's stall target, < 100 ms): every worker thread
+runs below the GUI thread's priority, and a task that needs torch imports it and the ``core``
+modules it uses in a way that lets the GUI thread run (:mod:`app.background`).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from typing import Any
 import numpy as np
 from PySide6.QtCore import QObject, Qt, QThread, Signal
 
+from app.background import import_heavy, lower_thread_priority
 from app.models import RecordingInfo, SkeletonTrack
 from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
@@ -111,9 +116,13 @@ class Task(QObject):
     """A cancellable job run in its own QThread; subclasses implement :meth:`work`.
 
     Signals: ``errored(str)`` with :func:`user_message`; ``done(object)`` with ``work()``'s
-    result when it returned normally; ``stopped()`` last, in every case.
+    result when it returned normally; ``stopped()`` last, in every case. The thread runs at
+    a lower priority than the GUI's (:func:`~app.background.lower_thread_priority`); a
+    subclass whose work imports torch names the modules it needs in ``heavy_imports``, which
+    :func:`~app.background.import_heavy` imports first.
     """
 
+    heavy_imports: tuple[str, ...] = ()
     errored = Signal(str)
     done = Signal(object)
     stopped = Signal()
@@ -140,7 +149,9 @@ class Task(QObject):
         return self
 
     def _run(self) -> None:
+        lower_thread_priority()
         try:
+            import_heavy(self.heavy_imports)
             result = self.work()
         except Exception as error:  # every failure becomes a message, never a dead window
             if isinstance(error, _user_errors()):  # the user's problem, said in a sentence: no traceback
@@ -375,11 +386,13 @@ class ReplayTask(Task):
 class CallTask(Task):
     """Run one plain function in the background; ``done`` carries its return value.
 
-    For jobs without frames or progress (the benchmark's heavy load)."""
+    For jobs without frames or progress (the list of shipped motions, the benchmark's
+    heavy load); ``heavy_imports`` as for :class:`Task`."""
 
-    def __init__(self, function: Callable[[Callable[[], bool]], object]) -> None:
+    def __init__(self, function: Callable[[Callable[[], bool]], object], *, heavy_imports: tuple[str, ...] = ()) -> None:
         super().__init__()
         self._function = function
+        self.heavy_imports = heavy_imports
 
     def work(self) -> object:
         return self._function(lambda: self.cancelled)
@@ -450,6 +463,8 @@ class FitTask(Task):
     surface in the box yet (early pretraining) gives no preview.
     """
 
+    heavy_imports = ("core.pipeline",)
+
     configured = Signal(object)
     progressed = Signal()
     preview_ready = Signal()
@@ -515,26 +530,27 @@ def canonical_preview(model: Any, config: Any, resolution: int) -> Any:
 class PoseTask(Task):
     """The fitted skeleton of a recording: its saved poses, or (``fit=True``) new ones.
 
-    With ``fit`` it runs :func:`core.pose_init.fit_recording_poses` on the frames the Fit of
-    ``preset`` would use, of the recording's ``frame_count`` (saved poses of those frames are reused), ``progress((done, total))`` after each batch of frames and
-    cancellable between batches; without, it only loads the saved poses. Then it poses the
+    With ``fit`` it runs :func:`core.pose_init.fit_recording_poses` on every frame, as
+    :func:`core.pipeline.fit_recording` does first (so that a later Fit reuses the saved
+    poses; saved poses are reused here too), ``progress((done, total))`` after each batch
+    of frames and cancellable between batches; without, it only loads the saved poses. Then it poses the
     body model with them. ``done`` carries a :class:`~app.models.SkeletonTrack`, or None
     when there are no saved poses (without ``fit``) or the fit was cancelled.
     """
 
+    heavy_imports = ("core.pose_init",)
+
     progress = Signal(object)
 
-    def __init__(self, recording: Path, *, fit: bool, frame_count: int = 0, preset: str = "standard",
-                 device: str = "cpu") -> None:
+    def __init__(self, recording: Path, *, fit: bool, device: str = "cpu") -> None:
         super().__init__()
         self.recording, self._fit, self._device = Path(recording), fit, device
-        self._frame_count, self._preset = frame_count, preset
 
     def work(self) -> SkeletonTrack | None:
         from core.pose_init import fit_recording_poses, load_cached
 
         if self._fit:
-            track = fit_recording_poses(self.recording, device=self._device, frames=self._fit_frames(),
+            track = fit_recording_poses(self.recording, device=self._device,
                                         progress=lambda done, total: self.progress.emit((done, total)),
                                         should_stop=lambda: self.cancelled, reuse=True)
         else:
@@ -542,14 +558,6 @@ class PoseTask(Task):
         if track is None or self.cancelled:
             return None
         return skeleton_of(track, self._device)
-
-    def _fit_frames(self) -> range:
-        """The frames :func:`core.pipeline.fit_recording` fits poses on with this preset, so
-        that a later Fit reuses the saved poses."""
-        from core.fit import PRESETS
-        from core.pipeline import pose_step
-
-        return range(0, self._frame_count, pose_step(self._frame_count, PRESETS[self._preset].max_frames))
 
 
 def skeleton_of(track: Any, device: str = "cpu", chunk: int = 64) -> SkeletonTrack:
@@ -591,6 +599,8 @@ class AnimateTask(Task):
     are computed. Cancellable between frames; ``done`` carries the number of frames computed.
     """
 
+    heavy_imports = ("core.animate", "core.motion")
+
     started = Signal(object)
     progressed = Signal()
 
@@ -620,6 +630,8 @@ class ExportTask(Task):
     ``motions`` as clips, the first one's pose-dependent shape baked when ``bake``) or the
     canonical mesh as ``.ply``/``.obj``. ``progress((fraction, text))`` between stages;
     ``done`` carries the written path, or None when cancelled (nothing written)."""
+
+    heavy_imports = ("core.gltf", "core.motion")
 
     progress = Signal(object)
 

@@ -13,9 +13,13 @@ cloud shown, and the UI's longest stall while a heavy job runs in a background w
    Open3D render until its picture is back; off the GUI thread).
    Target (issue 6): at least 25 frames/s.
 2. **Stall.** A QTimer asks to fire every 5 ms; the longest gap between its ticks, minus
-   5 ms, is the event loop's longest stall. Measured idle, during the replay, and while a
-   ``CallTask`` runs a fit-like torch loop (MLP forward/backward/Adam, all cores but one).
-   Target: under 100 ms.
+   5 ms, is the event loop's longest stall. Measured while the window opens (from
+   ``show()`` until its start-up work in the background, which imports torch, is done,
+   plus a second idle), during the replay, and while a ``CallTask`` runs a fit-like torch
+   loop (MLP forward/backward/Adam, all cores but one). Target: under 100 ms.
+   On Linux each longest stall is split, from the GUI thread's ``schedstat``, into its own
+   work, waiting for a CPU (the machine's load, the app's other threads) and blocked (the
+   GIL, a blocking call): on a shared machine the middle part is not the app's doing.
 
 Runs on Qt's offscreen platform unless ``QT_QPA_PLATFORM`` is set (Open3D renders through
 EGL there; under Xvfb/xcb through GLX).
@@ -71,8 +75,20 @@ def make_recording(path: Path, seconds: float, fps: int = 30, distinct: int = 8)
     return path
 
 
+def gui_thread_times_ms() -> tuple[float, float] | None:
+    """The calling thread's CPU time and time spent waiting on a run queue so far (ms), from
+    Linux's ``/proc/thread-self/schedstat``; None elsewhere."""
+    try:
+        with open("/proc/thread-self/schedstat") as stats:
+            on_cpu_ns, waiting_ns, _ = stats.read().split()
+    except OSError:
+        return None
+    return int(on_cpu_ns) / 1e6, int(waiting_ns) / 1e6
+
+
 class StallMeter:
-    """Longest gap between ticks of a ``TICK_MS`` QTimer, in ms beyond the interval."""
+    """Longest gap between ticks of a ``TICK_MS`` QTimer, in ms beyond the interval, and what
+    the GUI thread did during it (see :meth:`describe`)."""
 
     def __init__(self) -> None:
         from PySide6.QtCore import QTimer
@@ -83,12 +99,26 @@ class StallMeter:
 
     def reset(self) -> None:
         self.last = time.perf_counter()
+        self.last_times = gui_thread_times_ms()
         self.worst_ms = 0.0
+        self.worst_split: tuple[float, float, float] | None = None  # own work, waiting for a CPU, blocked
 
     def _tick(self) -> None:
-        now = time.perf_counter()
-        self.worst_ms = max(self.worst_ms, (now - self.last) * 1000 - TICK_MS)
-        self.last = now
+        now, times = time.perf_counter(), gui_thread_times_ms()
+        gap_ms = (now - self.last) * 1000
+        if gap_ms - TICK_MS > self.worst_ms:
+            self.worst_ms = gap_ms - TICK_MS
+            if times is not None and self.last_times is not None:
+                work, waiting = (times[0] - self.last_times[0]), (times[1] - self.last_times[1])
+                self.worst_split = (work, waiting, max(0.0, gap_ms - work - waiting))
+        self.last, self.last_times = now, times
+
+    def describe(self) -> str:
+        """``"X ms"``, with the GUI thread's own work / waiting for a CPU / blocked where known."""
+        if self.worst_split is None:
+            return f"{self.worst_ms:.1f} ms"
+        work, waiting, blocked = self.worst_split
+        return f"{self.worst_ms:.1f} ms (GUI thread: {work:.0f} ms working, {waiting:.0f} ms waiting for a CPU, {blocked:.0f} ms blocked)"
 
 
 def run_loop_for(app, seconds: float, until=lambda: False) -> None:
@@ -168,16 +198,20 @@ def main() -> int:
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
     work = Path(tempfile.mkdtemp(prefix="pina-gui-bench-"))
-    print(f"platform {app.platformName()}, {os.cpu_count()} CPUs; writing the recording…", flush=True)
-    recording = make_recording(work / "nfov-720p.mkv", args.seconds)
+    print(f"platform {app.platformName()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}", flush=True)
     window = MainWindow(StudioSettings(work / "settings.ini"))
     window.resize(1500, 900)
     window.show()
     stall = StallMeter()
     stall.timer.start()
-
+    opening = time.perf_counter()
+    run_loop_for(app, 60.0, until=lambda: window.animate_panel.motion_box.count() > 0)  # its list loads torch
+    started_s = time.perf_counter() - opening
     run_loop_for(app, 1.0)
-    print(f"idle: longest stall {stall.worst_ms:.1f} ms")
+    print(f"window opening (start-up work in the background took {started_s:.1f} s) and 1 s idle: "
+          f"longest stall {stall.describe()}")
+    print("writing the recording…", flush=True)
+    recording = make_recording(work / "nfov-720p.mkv", args.seconds)
 
     opened = []
     window.recording_opened.connect(opened.append)
@@ -195,7 +229,7 @@ def main() -> int:
     elapsed = time.perf_counter() - started
     print(f"replay of {count} frames at 30 fps (NFOV 640x576 + 720p) took {elapsed:.2f} s: colour+depth views "
           f"{len(images) / elapsed:.1f} frames/s (target >= 25), point cloud in the viewport "
-          f"{len(clouds) / elapsed:.1f} frames/s; longest UI stall {stall.worst_ms:.1f} ms")
+          f"{len(clouds) / elapsed:.1f} frames/s; longest UI stall {stall.describe()}")
     costs = stage_costs(app, recording, window)
     print("per frame (median): " + ", ".join(f"{k} {v:.1f} ms" for k, v in costs.items()))
 
@@ -207,7 +241,7 @@ def main() -> int:
     run_loop_for(app, args.load_seconds + 30, until=lambda: not task.is_running())
     task.stop()
     print(f"fit-like torch load in a worker ({steps[0] if steps else '?'} steps in {args.load_seconds:.0f} s): "
-          f"longest UI stall {stall.worst_ms:.1f} ms (target < 100)")
+          f"longest UI stall {stall.describe()} (target < 100)")
     window.close()
     return 0
 

@@ -533,8 +533,9 @@ class _GroundTruthWriter:
         first = source.ground_truth(0)
         count = len(source)
         np.save(folder / "faces.npy", first.faces.astype(np.int32))
-        self.vertices = np.lib.format.open_memmap(folder / "vertices.npy", mode="w+", dtype=np.float32,
-                                                  shape=(count, len(first.vertices), 3))
+        self.vertices_path = folder / "vertices.npy"
+        self.shape = (count, len(first.vertices), 3)
+        np.lib.format.open_memmap(self.vertices_path, mode="w+", dtype=np.float32, shape=self.shape).flush()
         self.pose, self.trans, self.joints = np.zeros((count, 24, 3)), np.zeros((count, 3)), np.zeros((count, 24, 3))
         self.timestamps = np.zeros(count, np.int64)
         self.phenotype = first.body.phenotype
@@ -546,20 +547,19 @@ class _GroundTruthWriter:
 
     def add(self, frame: RGBDFrame) -> None:
         truth = self.source.ground_truth(frame.index)
-        self.vertices[frame.index] = truth.vertices
+        # Mapped for this frame only: one mapping held open keeps every frame written so far
+        # resident in this process (a 3-minute clothed capture: ~4 GB).
+        np.load(self.vertices_path, mmap_mode="r+")[frame.index] = truth.vertices
         body = truth.body
         self.pose[frame.index], self.trans[frame.index], self.joints[frame.index] = body.pose, body.trans, body.joints
         self.timestamps[frame.index] = frame.timestamp_us
         self.written = max(self.written, frame.index + 1)
 
     def close(self) -> None:
-        """Flush the vertices and write the poses and metadata (only the frames recorded)."""
-        self.vertices.flush()
+        """Trim the vertices and write the poses and metadata (only the frames recorded)."""
         count = self.written
-        if count < len(self.vertices):
-            trimmed = np.array(self.vertices[:count])
-            del self.vertices
-            np.save(self.folder / "vertices.npy", trimmed)
+        if count < self.shape[0]:
+            np.save(self.vertices_path, np.array(np.load(self.vertices_path, mmap_mode="r")[:count]))
         np.savez(self.folder / "poses.npz", pose=self.pose[:count], trans=self.trans[:count],
                  joints=self.joints[:count], phenotype=self.phenotype,
                  world_to_camera=self.world_to_camera, fps=float(self.source.fps),

@@ -1,7 +1,8 @@
 """FrameSet: the preprocessed person points of a recording, cached next to it.
 
-Preprocessing (:func:`core.pointcloud.person_cloud`) runs once per frame; everything
-after it (pose initialisation, the fit, the GUI's previews) reads the FrameSet.
+Preprocessing (:func:`core.pointcloud.person_cloud`) runs once per chosen frame — every
+frame, or a selection such as the fit's training frames (:mod:`core.pipeline`); the fit
+reads its points from the FrameSet.
 
 Layout: all frames' points are concatenated; frame ``k``'s points are the rows
 ``offsets[k]:offsets[k+1]``. Shapes (M = total points, F = frames):
@@ -16,16 +17,18 @@ Normals come from a 9×9 pixel window (``NORMAL_WINDOW``): at 2 m the sensor's n
 5×5 PCA normals ~30° wrong (median, measured on synthetic frames against the true
 surface), 9×9 ones ~11°; the fit's normal term needs the latter.
 
-Every frame keeps at most ``max_points`` points (a seeded uniform subsample): the fit
-samples a few thousand points per frame per step, so more would only cost memory (a
-3-minute capture at 4,000 points a frame is 5400 × 4000 × 27 B ≈ 0.6 GB).
+Every frame keeps at most ``max_points`` points (a uniform subsample seeded by its index): the fit
+samples a few thousand points per frame per step, so more would only cost memory (every
+frame of a 3-minute capture at 4,000 points a frame is 5400 × 4000 × 27 B ≈ 0.6 GB; its
+100 training frames are 11 MB).
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -34,7 +37,7 @@ from capture.frames import CaptureError, RGBDFrame
 from core.files import write_atomic
 from core.pointcloud import person_cloud
 
-FORMAT_VERSION = 3  # 3: occluded leg pieces (below a skirt) join the person
+FORMAT_VERSION = 4  # 3: occluded leg pieces (below a skirt) join the person; 4: subsample seeded per frame
 MIN_PERSON_POINTS = 200  # fewer points than this in a frame: no usable person in it
 NORMAL_WINDOW = 9  # pixels (see the module doc)
 
@@ -66,6 +69,15 @@ class FrameSet:
         rows = slice(self.offsets[k], self.offsets[k + 1])
         return self.points[rows], self.normals[rows], self.colors[rows]
 
+    def subset(self, frames: np.ndarray) -> FrameSet:
+        """A FrameSet of just ``frames`` (indices into this one, in that order), its arrays copied."""
+        frames = np.asarray(frames, np.int64)
+        starts, stops = self.offsets[frames], self.offsets[frames + 1]
+        rows = np.concatenate([np.arange(start, stop) for start, stop in zip(starts, stops)] + [np.zeros(0, np.int64)])
+        offsets = np.concatenate([[0], np.cumsum(stops - starts)]).astype(np.int64)
+        return FrameSet(self.points[rows], self.normals[rows], self.colors[rows], offsets,
+                        self.frame_indices[frames], self.timestamps_us[frames])
+
     def save(self, path: str | Path, key: dict[str, str] | None = None) -> None:
         """Write atomically as ``.npz`` (temporary name, then rename); ``key`` is stored
         alongside so :func:`load_cached_frameset` can tell whether it is still valid."""
@@ -91,7 +103,6 @@ def build_frameset(frames: Iterable[RGBDFrame], calibration: Calibration, *, max
     numbering stays aligned with the recording. ``progress(done, total)`` is called after
     every frame; ``should_stop()`` ends early with the frames done so far.
     """
-    rng = np.random.default_rng(seed)
     chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     indices, stamps = [], []
     for done, frame in enumerate(frames, start=1):
@@ -100,6 +111,7 @@ def build_frameset(frames: Iterable[RGBDFrame], calibration: Calibration, *, max
         cloud = person_cloud(frame, calibration, normal_window=NORMAL_WINDOW)
         keep = np.arange(len(cloud))
         if len(keep) > max_points:
+            rng = np.random.default_rng([seed, frame.index])  # a frame's points do not depend on the others chosen
             keep = np.sort(rng.choice(len(keep), max_points, replace=False))
         colors = cloud.colors if cloud.colors is not None else np.zeros((len(cloud), 3), np.uint8)
         chunks.append((cloud.points[keep], cloud.normals[keep], colors[keep]))
@@ -111,7 +123,7 @@ def build_frameset(frames: Iterable[RGBDFrame], calibration: Calibration, *, max
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
     def stacked(i: int, width: int, dtype) -> np.ndarray:
-        return np.concatenate([c[i] for c in chunks]).astype(dtype) if chunks else np.zeros((0, width), dtype)
+        return np.concatenate([c[i] for c in chunks], dtype=dtype) if chunks else np.zeros((0, width), dtype)
 
     return FrameSet(stacked(0, 3, np.float32), stacked(1, 3, np.float32), stacked(2, 3, np.uint8), offsets,
                     np.asarray(indices, np.int64), np.asarray(stamps, np.int64))
@@ -141,24 +153,27 @@ def load_cached_frameset(path: Path, key: dict[str, str]) -> FrameSet | None:
     return FrameSet.load(path) if meta == expected else None
 
 
-def frameset_for_recording(recording: str | Path, *, max_points: int = 4000, reuse: bool = True,
-                           progress: Callable[[int, int | None], None] | None = None,
+def frameset_for_recording(recording: str | Path, *, frames: Sequence[int] | None = None, max_points: int = 4000,
+                           reuse: bool = True, progress: Callable[[int, int | None], None] | None = None,
                            should_stop: Callable[[], bool] | None = None) -> FrameSet:
-    """The FrameSet of every frame of a k4a recording, from its cache when still valid.
+    """The FrameSet of a k4a recording's ``frames`` (indices, ascending; default every frame),
+    from its cache when still valid.
 
-    The cache (``NAME.frames.npz``) is rebuilt when the recording or ``max_points``
-    changes. Raises CaptureError for unreadable recordings and for recordings in which
-    no frame shows a person.
+    The cache (``NAME.frames.npz``) is rebuilt when the recording, the frames or
+    ``max_points`` change. Raises CaptureError for unreadable recordings, frames outside
+    the recording and when none of the frames shows a person.
     """
     from capture.mkv_reader import MkvReader
 
     path = Path(recording)
-    key = recording_key(path, max_points=max_points, normal_window=NORMAL_WINDOW)
+    key = recording_key(path, max_points=max_points, normal_window=NORMAL_WINDOW, frames=_frames_key(frames))
     cached = load_cached_frameset(frameset_path(path), key) if reuse else None
     if cached is not None:
         return cached
     with MkvReader(path) as reader:
-        frameset = build_frameset(reader, reader.calibration, max_points=max_points, total=reader.frame_count,
+        chosen = reader if frames is None else (reader.frame(int(index)) for index in frames)
+        total = reader.frame_count if frames is None else len(frames)
+        frameset = build_frameset(chosen, reader.calibration, max_points=max_points, total=total,
                                   progress=progress, should_stop=should_stop)
     if not frameset.has_person().any():
         raise CaptureError(f"No person was found in any frame of {path}; stand 0.5-4 m in front of the camera.")
@@ -168,6 +183,13 @@ def frameset_for_recording(recording: str | Path, *, max_points: int = 4000, reu
         except OSError:
             pass  # a read-only folder: the cache is an optimisation, not a requirement
     return frameset
+
+
+def _frames_key(frames: Sequence[int] | None) -> str:
+    """A short name of a frame selection for the cache key: ``all`` or a hash of the indices."""
+    if frames is None:
+        return "all"
+    return hashlib.sha256(np.asarray(frames, np.int64).tobytes()).hexdigest()[:16]
 
 
 def _atomic_savez(path: Path, **arrays: np.ndarray) -> None:

@@ -2,43 +2,46 @@
 
 :func:`fit_recording` is what ``pina-studio fit`` and the GUI's **Fit** button run. It
 reports every step through one callback of :class:`core.fit.FitProgress` (stages
-``preprocess``, ``poses``, ``pretrain``, ``fit``, ``mesh``, ``done``), honours a cancel
+``poses``, ``preprocess``, ``pretrain``, ``fit``, ``mesh``, ``done``, in this order), honours a cancel
 flag between steps, and resumes an interrupted fit from the avatar folder's checkpoint.
 
-Long captures: the fit trains on at most ``config.max_frames`` frames, evenly spread over
-the capture (the preset decides: fast 40, standard 100, best 300); poses are fitted on
-every ``pose_step``-th frame so that each training frame has its own fit while the pose
-tracker still sees the motion densely enough to follow it.
+Frame selection (long captures): poses are fitted on **every** frame first, because the
+pose tracker follows the person from one frame to the next at the sensor's 30 fps (on the
+capture routine, skirt: 21 mm mean joint error tracking every frame; every 2nd frame lost
+the person for a second, up to 210 mm; every 9th or 27th frame lost them for good, 160 mm
+mean). The fit then trains on at most ``config.max_frames`` of those frames (fast 40,
+standard 100, best 300), evenly spread over the capture among the frames whose pose fit
+succeeded, and only these are preprocessed into the FrameSet: a 3-minute capture at 30 fps
+tracks 5,400 frames and preprocesses and trains on 100 of them.
 """
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
 
 from core.avatar import Avatar
 from core.fit import PRESETS, CHECKPOINT, FitConfig, FitData, FitProgress, build_model, fit, select_frames
-from core.frameset import frameset_for_recording
+from core.frameset import FrameSet, frameset_for_recording
 from core.pina import canonical_body
+
+if TYPE_CHECKING:
+    from core.body import BodyModel
+    from core.pose_init import PoseTrack
 
 CANONICAL_MESH = "canonical.ply"
 
 Report = Callable[[FitProgress], None]
 
 
-def pose_step(frame_count: int, max_frames: int) -> int:
-    """Fit poses on every k-th frame: about two pose fits per training frame, at most every frame."""
-    return max(1, frame_count // (2 * max_frames))
-
-
 def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "standard",
                   config: FitConfig | None = None, device: str = "cpu", resume: bool = True,
                   report: Report | None = None, should_stop: Callable[[], bool] | None = None,
-                  mesh_resolution: int = 256, poses=None) -> Path | None:
+                  mesh_resolution: int = 256, poses: PoseTrack | None = None) -> Path | None:
     """Fit an avatar to a k4a recording; returns the avatar folder, or None when cancelled.
 
     ``config`` overrides the preset. ``poses`` (a :class:`core.pose_init.PoseTrack`) replaces
@@ -46,7 +49,6 @@ def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "
     FitError (divergence) with one sentence each.
     """
     from core.body import BodyModel
-    from core.pose_init import fit_recording_poses
 
     config = config or PRESETS[preset]
     report = report or (lambda progress: None)
@@ -59,16 +61,10 @@ def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "
             report(FitProgress(stage, done, total or done, {}, time.perf_counter() - started, float("nan")))
         return callback
 
-    frameset = frameset_for_recording(recording, progress=stage_report("preprocess"), should_stop=stopped)
-    if stopped():
-        return None
-    step = pose_step(len(frameset), config.max_frames)
-    track = poses or fit_recording_poses(recording, device=device, frames=range(0, len(frameset), step),
-                                         progress=stage_report("poses"), should_stop=stopped)
-    if stopped():
-        return None
     body_model = BodyModel.load(device)
-    data = fit_data(frameset, track, config, body_model)
+    data = training_data(recording, config, body_model, poses, stage_report, stopped)
+    if data is None:
+        return None
     for progress in fit(data, config, body_model, out, device=device, resume=resume, should_stop=stopped):
         if progress.stage != "done":  # the pipeline's own "done" comes after the mesh
             report(progress)
@@ -84,15 +80,32 @@ def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "
     return out
 
 
-def fit_data(frameset, track, config: FitConfig, body_model) -> FitData:
-    """Training frames: frames with a person and a pose fit of their own, evenly spread."""
-    row_of_frame = {int(index): row for row, index in enumerate(frameset.frame_indices)}
-    rows = np.array([row_of_frame[int(index)] for index in track.frame_indices])
-    usable = track.valid & frameset.has_person()[rows]
-    chosen = select_frames(usable, config.max_frames)
+def training_data(recording: str | Path, config: FitConfig, body_model: BodyModel, poses: PoseTrack | None,
+                  stage_report: Callable[[str], Callable[[int, int | None], None]],
+                  stopped: Callable[[], bool]) -> FitData | None:
+    """Fit (or reuse) the poses of every frame, then preprocess the training frames; None when cancelled."""
+    from core.pose_init import fit_recording_poses
+
+    track = poses or fit_recording_poses(recording, device=body_model.device, progress=stage_report("poses"),
+                                         should_stop=stopped)
+    if stopped():
+        return None
+    chosen = track.frame_indices[select_frames(track.valid, config.max_frames)]
+    frameset = frameset_for_recording(recording, frames=chosen, progress=stage_report("preprocess"),
+                                      should_stop=stopped)
+    if stopped():
+        return None
+    return fit_data(frameset, track, body_model)
+
+
+def fit_data(frameset: FrameSet, track: PoseTrack, body_model: BodyModel) -> FitData:
+    """The frames of ``frameset`` that show a person, with their poses from ``track``."""
+    keep = np.flatnonzero(frameset.has_person())
+    row_of_frame = {int(index): row for row, index in enumerate(track.frame_indices)}
+    rows = np.array([row_of_frame[int(index)] for index in frameset.frame_indices[keep]], np.int64)
     device = body_model.device
     phenotype = torch.as_tensor(track.phenotype, dtype=torch.float32, device=device)
-    return FitData(frameset=frameset, frames=rows[chosen],
-                   poses=torch.as_tensor(track.poses[chosen], dtype=torch.float32, device=device),
-                   trans=torch.as_tensor(track.trans[chosen], dtype=torch.float32, device=device),
+    return FitData(frameset=frameset.subset(keep), frames=np.arange(len(keep)),
+                   poses=torch.as_tensor(track.poses[rows], dtype=torch.float32, device=device),
+                   trans=torch.as_tensor(track.trans[rows], dtype=torch.float32, device=device),
                    body=canonical_body(body_model, phenotype))

@@ -322,10 +322,11 @@ class _Tracker:
         if not rows:
             return flagged
         fitter = self.fitter
-        with torch.no_grad():
-            output = fitter.body(torch.as_tensor(poses[rows], device=fitter.device),
-                                 torch.as_tensor(trans[rows], device=fitter.device), fitter.phenotype)
-        joints = output.joints.cpu().numpy()
+        with torch.no_grad():  # the joints alone: posing every frame's mesh at once took GBs on long captures
+            _, joints = fitter.body.skinning_transforms(torch.as_tensor(poses[rows], device=fitter.device),
+                                                        torch.as_tensor(trans[rows], device=fitter.device),
+                                                        fitter.body.bind_shape(fitter.phenotype).joints)
+        joints = joints.cpu().numpy()
         for row, row_joints in zip(rows, joints):
             pinhole = self.pinholes[row]
             width, height = self.sizes[row]

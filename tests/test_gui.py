@@ -29,6 +29,91 @@ def _variance(image: np.ndarray | None) -> float:
     return float(image.astype(np.float32).var())
 
 
+# ---------------------------------------------------------------------- viewport pipe, worker priority (no Qt)
+def test_render_pipe_assembles_messages_that_arrive_in_pieces():
+    import socket
+
+    from app.views.render_pipe import HEADER, OBJECT, PICTURE, NonBlockingEnd, send_object
+
+    ours, theirs = socket.socketpair()
+    picture = bytearray(12)
+    end = NonBlockingEnd(ours, picture)
+    assert end.receive() == []  # nothing there yet: returns at once
+    theirs.sendall(HEADER.pack(PICTURE, 12) + bytes(range(5)))
+    assert end.receive() == []  # a picture is incomplete until all 12 bytes are in
+    theirs.sendall(bytes(range(5, 12)))
+    send_object(theirs, ("ready", True, ""))
+    assert end.receive() == [(PICTURE, None), (OBJECT, ("ready", True, ""))]
+    assert picture == bytearray(range(12))
+    theirs.close()
+    with pytest.raises(EOFError):
+        end.receive()
+    end.close()
+
+
+def test_render_pipe_queues_what_the_socket_cannot_take_yet():
+    import select
+    import socket
+    import threading
+
+    from app.views.render_pipe import NonBlockingEnd, recv_object
+
+    ours, theirs = socket.socketpair()
+    end = NonBlockingEnd(ours, bytearray(3))
+    batch = [("cloud", np.arange(3_000_000, dtype=np.float32))]  # 12 MB: more than a socket holds
+    end.send_object(batch)  # returns without the peer reading
+    assert end.has_pending_output
+    received = []
+    reader = threading.Thread(target=lambda: received.append(recv_object(theirs)))
+    reader.start()
+    while end.has_pending_output:
+        select.select([], [end], [], 1.0)
+        end.flush()
+    reader.join()
+    np.testing.assert_array_equal(received[0][0][1], batch[0][1])
+    end.close()
+    theirs.close()
+
+
+def test_a_worker_thread_runs_nicer_than_the_gui_thread():
+    import threading
+
+    from app.background import BACKGROUND_NICE, lower_thread_priority
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("per-thread nice values are Linux's")
+    seen = []
+
+    def worker() -> None:
+        tid = threading.get_native_id()
+        before = os.getpriority(os.PRIO_PROCESS, tid)
+        lower_thread_priority()
+        seen.append((before, os.getpriority(os.PRIO_PROCESS, tid)))
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    thread.join()
+    before, after = seen[0]
+    assert after == min(19, before + BACKGROUND_NICE)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before  # this thread is untouched
+
+
+def test_heavy_imports_leave_the_garbage_collector_as_they_found_it():
+    import gc
+
+    from app.background import import_heavy
+
+    import_heavy(["core.motion"])
+    assert "core.motion" in sys.modules and "torch" in sys.modules
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        import_heavy(["colorsys"])  # not imported yet: a real import with the collector off
+        assert "colorsys" in sys.modules and not gc.isenabled()
+    finally:
+        gc.enable()
+
+
 # ---------------------------------------------------------------------- models (no Qt)
 def test_recent_files_move_to_front_without_duplicates(tmp_path):
     a, b = str((tmp_path / "a.mkv").resolve()), str((tmp_path / "b.mkv").resolve())

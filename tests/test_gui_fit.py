@@ -55,11 +55,11 @@ def fit_window(window, qtbot, studio_settings, fit_recording_path, tmp_path):
 # ---------------------------------------------------------------------- models (no Qt)
 def test_monitor_fills_stage_bars_and_continues_loss_steps_after_pretraining():
     monitor = FitMonitor(pretrain_iterations=2)
-    monitor.add(_progress("preprocess", 1, 4, elapsed_s=1.0))
-    assert monitor.stages["preprocess"].eta_s == pytest.approx(3.0)  # 1 s a frame, 3 frames left
-    monitor.add(_progress("poses", 2, 4, elapsed_s=5.0))
-    assert monitor.stages["preprocess"].fraction == 1.0          # a later stage began
-    assert monitor.stages["poses"].eta_s == pytest.approx(4.0)   # (5 - 1) s / 2 × 2
+    monitor.add(_progress("poses", 1, 4, elapsed_s=1.0))
+    assert monitor.stages["poses"].eta_s == pytest.approx(3.0)  # 1 s a frame, 3 frames left
+    monitor.add(_progress("preprocess", 2, 4, elapsed_s=5.0))
+    assert monitor.stages["poses"].fraction == 1.0          # a later stage began
+    assert monitor.stages["preprocess"].eta_s == pytest.approx(4.0)   # (5 - 1) s / 2 × 2
     monitor.add(_progress("pretrain", 2, 2, elapsed_s=0.2, eta_s=9.0, off=0.5))
     monitor.add(_progress("fit", 1, 3, elapsed_s=0.4, eta_s=6.0, sdf=0.1, off=0.4))
     assert monitor.losses == {"off": [(2, 0.5), (3, 0.4)], "sdf": [(3, 0.1)]}

@@ -4,14 +4,16 @@ Why a process: Open3D's legacy ``Visualizer`` holds Python's GIL while it render
 30 ms a frame at 640×480 on Mesa's software rasteriser, measured by a probe thread that
 could not run meanwhile), so rendering in a thread of the GUI's process would still stall
 the GUI for every frame. In its own process it costs the GUI only the pipe: pickled
-geometry in, raw RGB bytes out.
+geometry in, raw RGB bytes out; and it runs at a lower priority than the GUI, like the
+app's worker threads (:mod:`app.background`).
 
 Started as ``python -m app.views.render_server FD WIDTH HEIGHT`` with ``FD`` one end of a
-socket pair (:func:`app.views.viewport._start_render_server`). Protocol over it, as a
-``multiprocessing`` Connection: The child first sends
-``("ready", ok, reason)``. It then answers every batch of commands (one message: a list,
-so that neither side ever writes while the other is blocked writing too) with one picture: ``("frame",)`` followed by ``width × height × 3`` uint8 RGB bytes
-(``send_bytes``, so the receiver can read them into a preallocated buffer). Commands are
+socket pair (:func:`app.views.viewport._start_render_server`); messages over it are framed
+by :mod:`app.views.render_pipe`. The child first sends the object ``("ready", ok, reason)``.
+It then answers every batch of commands (one object: a list, so that at most one render
+is in flight) with one picture, ``width × height × 3`` uint8 RGB bytes, sent only once it
+is rendered (so the GUI, which reads without blocking anyway, is never woken for a picture
+that is not there yet). Commands are
 tuples ``(name, *arguments)``:
 
 * ``("cloud", points (N, 3) float32 m, colors (N, 3) uint8, normals (N, 3) float32 | None)``
@@ -30,10 +32,13 @@ the default view looks from the camera's own position.
 from __future__ import annotations
 
 import logging
+import socket
 import sys
-from multiprocessing.connection import Connection
 
 import numpy as np
+
+from app.background import lower_thread_priority
+from app.views.render_pipe import recv_object, send_object, send_picture
 
 log = logging.getLogger(__name__)
 
@@ -202,30 +207,34 @@ def _towards(points: np.ndarray, eye: np.ndarray, distance_m: float) -> np.ndarr
     return eye + rays * np.maximum(0.5, 1.0 - distance_m / np.maximum(lengths, 1e-9))
 
 
-def serve(conn: Connection, width: int, height: int) -> None:
-    """The child process's main loop: open the renderer, then answer command batches."""
+def serve(sock: socket.socket, width: int, height: int) -> None:
+    """The child process's main loop: open the renderer, then answer command batches with pictures."""
     import open3d as o3d
 
     visualizer = o3d.visualization.Visualizer()
     if not visualizer.create_window(window_name="PINA Studio viewport", width=width, height=height, visible=False):
-        conn.send(("ready", False, UNAVAILABLE))
+        send_object(sock, ("ready", False, UNAVAILABLE))
         return
-    conn.send(("ready", True, ""))
+    send_object(sock, ("ready", True, ""))
     scene = Scene(visualizer)
     try:
         while True:
             try:
-                batch = conn.recv()
-            except EOFError:  # the window's process is gone
+                batch = recv_object(sock)
+            except (EOFError, OSError):  # the window's process is gone
                 return
             if not all(scene.apply(command) for command in batch):
                 return
-            conn.send(("frame",))
-            conn.send_bytes(scene.picture())
+            picture = scene.picture()
+            try:
+                send_picture(sock, picture)
+            except OSError:
+                return
     finally:
         visualizer.destroy_window()
 
 
 if __name__ == "__main__":
     fd, width, height = (int(value) for value in sys.argv[1:4])
-    serve(Connection(fd), width, height)
+    lower_thread_priority()  # before Open3D starts Mesa's render threads, which inherit it: the GUI goes first
+    serve(socket.socket(fileno=fd), width, height)

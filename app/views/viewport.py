@@ -4,7 +4,8 @@ The pictures come from Open3D's legacy ``Visualizer`` rendering offscreen (Mesa'
 where no display exists, GLX under X11) in a child process, :mod:`app.views.render_server`:
 Open3D holds the GIL while it renders (~30 ms a frame), which in-process stalled the GUI
 for every frame. The widget sends geometry and camera commands down a socket and paints
-the pictures that come back, read into one preallocated buffer that a QImage wraps.
+the pictures that come back (:mod:`app.views.render_pipe`: it never waits on the socket,
+reading and writing only as far as the socket lets it now, as its notifiers say).
 
 Frames are dropped, never queued: while a picture is being rendered, new commands wait
 in an outbox where a newer cloud, mesh or skeleton replaces an older one; the outbox goes
@@ -19,17 +20,18 @@ default view looks at from the camera's own position.
 from __future__ import annotations
 
 import logging
+import select
 import socket
 import subprocess
 import sys
 import time
-from multiprocessing.connection import Connection
 
 import numpy as np
 from PySide6.QtCore import QPointF, QRect, QSocketNotifier, Qt, Signal
 from PySide6.QtGui import QColor, QImage, QMouseEvent, QPainter, QWheelEvent
 from PySide6.QtWidgets import QSizePolicy, QWidget
 
+from app.views.render_pipe import OBJECT, PICTURE, NonBlockingEnd
 from app.views.render_server import BACKGROUND, DEFAULT_ZOOM
 
 log = logging.getLogger(__name__)
@@ -61,18 +63,24 @@ class Open3DViewport(QWidget):
         self.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
         self._render_size = render_size
         width, height = render_size
-        self._buffer = bytearray(width * height * 3)
+        self._buffer = bytearray(width * height * 3)  # the picture on screen
+        self._arriving = bytearray(len(self._buffer))  # the next one, while it is read
         self._pixels = np.frombuffer(self._buffer, np.uint8).reshape(height, width, 3)
         self._image = QImage(self._buffer, width, height, 3 * width, QImage.Format.Format_RGB888)
         self._has_picture = False
         self._outbox: list[tuple] = []
         self._cloud_tags: list[int | None] = [None, None]  # tag of the cloud in the outbox, in flight
         self._waiting = True  # for the child's "ready", then for each picture
+        self._has_ready = False  # the child said whether it can draw
         self._drag_from: QPointF | None = None
         self.unavailable_reason = ""
-        self._conn, self._process = _start_render_server(width, height)
-        self._notifier = QSocketNotifier(self._conn.fileno(), QSocketNotifier.Type.Read, self)
-        self._notifier.activated.connect(self._on_message)
+        sock, self._process = _start_render_server(width, height)
+        self._pipe = NonBlockingEnd(sock, self._arriving)
+        self._notifier = QSocketNotifier(sock.fileno(), QSocketNotifier.Type.Read, self)
+        self._notifier.activated.connect(self._on_readable)
+        self._write_notifier = QSocketNotifier(sock.fileno(), QSocketNotifier.Type.Write, self)
+        self._write_notifier.setEnabled(False)  # only while a batch waits for room in the socket
+        self._write_notifier.activated.connect(self._on_writable)
 
     # ------------------------------------------------------------------ state
     @property
@@ -160,24 +168,39 @@ class Open3DViewport(QWidget):
             return
         batch, self._outbox = self._outbox, []
         self._cloud_tags = [None, self._cloud_tags[0]]
+        self._waiting = True
         try:
-            self._conn.send(batch)
+            self._pipe.send_object(batch)
         except OSError:
             self._renderer_died()
             return
-        self._waiting = True
+        self._write_notifier.setEnabled(self._pipe.has_pending_output)
 
-    def _on_message(self) -> None:
+    def _on_writable(self) -> None:
+        """Room in the socket again: write more of the waiting batch."""
         try:
-            message = self._conn.recv()
-            if message[0] == "frame":
-                self._conn.recv_bytes_into(self._buffer)
+            self._pipe.flush()
+        except OSError:
+            self._renderer_died()
+            return
+        self._write_notifier.setEnabled(self._pipe.has_pending_output)
+
+    def _on_readable(self) -> None:
+        """Read what the child has sent so far; act on each message it completed."""
+        try:
+            messages = self._pipe.receive()
         except (EOFError, OSError):
             self._renderer_died()
             return
-        if message[0] == "ready":
-            self._on_ready(*message[1:])
-            return
+        for kind, message in messages:
+            if kind == OBJECT and message[0] == "ready":
+                self._on_ready(*message[1:])
+            elif kind == PICTURE:
+                self._on_picture()
+
+    def _on_picture(self) -> None:
+        """A whole new picture has arrived: show it, send what waited meanwhile."""
+        self._buffer[:] = self._arriving
         self._has_picture = True
         self._waiting = False
         cloud_tag = self._cloud_tags[1]
@@ -188,6 +211,7 @@ class Open3DViewport(QWidget):
             self.cloud_rendered.emit(cloud_tag)
 
     def _on_ready(self, ok: bool, reason: str) -> None:
+        self._has_ready = True
         self._waiting = False
         if ok:
             self._flush()
@@ -197,12 +221,17 @@ class Open3DViewport(QWidget):
         self.ready.emit(ok)
 
     def _renderer_died(self) -> None:
+        if not self.available:
+            return  # it had said why it stopped (no OpenGL) or was closed
         log.error("The viewport's render process ended (exit code %s).", self._process.poll())
         self._stop(RENDERER_DIED)
+        if self._waiting and not self._has_ready:
+            self.ready.emit(False)  # it died before saying whether it can draw
 
     def _stop(self, reason: str) -> None:
         self.unavailable_reason = reason
         self._notifier.setEnabled(False)
+        self._write_notifier.setEnabled(False)
         self._outbox = []
         self._has_picture = False
         self.update()
@@ -211,23 +240,28 @@ class Open3DViewport(QWidget):
         """End the render process (the window calls this when it closes)."""
         if self._process.poll() is None:
             try:
-                self._conn.send([("close",)])  # small: it fits the socket even while the child writes
+                self._pipe.send_object([("close",)])  # after any batch still half-written
                 self._drain_until_exit(timeout_s=5.0)
             except (OSError, subprocess.TimeoutExpired):
                 self._process.kill()
                 self._process.wait()
         if self.available:
             self._stop("The 3D viewport was closed.")
-        self._conn.close()
+        self._pipe.close()
 
     def _drain_until_exit(self, timeout_s: float) -> None:
-        """Read and drop what the child still sends (a picture it is writing would block it)
-        until it has ended; TimeoutExpired after ``timeout_s``."""
+        """Write what is still queued (the close command last) and read and drop what the
+        child still sends (a picture it is writing would block it) until it has ended;
+        TimeoutExpired after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         try:
             while self._process.poll() is None and time.monotonic() < deadline:
-                if self._conn.poll(0.05):
-                    self._conn.recv_bytes()
+                writing = [self._pipe] if self._pipe.has_pending_output else []
+                readable, writable, _ = select.select([self._pipe], writing, [], 0.05)
+                if writable:
+                    self._pipe.flush()
+                if readable:
+                    self._pipe.receive()
         except EOFError:  # it closed its end: it is exiting
             pass
         self._process.wait(max(0.0, deadline - time.monotonic()))
@@ -280,15 +314,15 @@ class Open3DViewport(QWidget):
         self.zoom(event.angleDelta().y() / 120.0)
 
 
-def _start_render_server(width: int, height: int) -> tuple[Connection, subprocess.Popen]:
+def _start_render_server(width: int, height: int) -> tuple[socket.socket, subprocess.Popen]:
     """Start ``python -m app.views.render_server`` with one end of a socket pair; returns
-    the other end as a ``multiprocessing`` Connection, and the process. (A fresh
-    interpreter, not ``multiprocessing``'s spawn, which would re-run the caller's main script.)"""
+    the other end, and the process. (A fresh interpreter, not ``multiprocessing``'s spawn,
+    which would re-run the caller's main script.)"""
     ours, theirs = socket.socketpair()
     with theirs:
         process = subprocess.Popen([sys.executable, "-m", "app.views.render_server", str(theirs.fileno()),
                                     str(width), str(height)], pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
-    return Connection(ours.detach()), process
+    return ours, process
 
 
 def _byte_colors(colors: np.ndarray | None, count: int) -> np.ndarray:
