@@ -80,11 +80,13 @@ def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[fl
     return (1000 * np.linalg.norm(start - true, axis=-1).mean(), 1000 * np.linalg.norm(optimised - true, axis=-1).mean())
 
 
-def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool) -> str:
+def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool,
+        device: str) -> str:
     config = replace(PRESETS[preset], optimise_pose=optimise_pose)
     started = time.perf_counter()
     poses = ground_truth_poses(recording) if true_poses else None
-    fit_recording(recording, out, preset=preset, config=config, resume=False, mesh_resolution=resolution, poses=poses)
+    fit_recording(recording, out, preset=preset, config=config, device=device, resume=False,
+                  mesh_resolution=resolution, poses=poses)
     wall = time.perf_counter() - started
     body = BodyModel.load()
     avatar = Avatar.load(out, body)
@@ -105,6 +107,7 @@ def main() -> None:
     parser.add_argument("--true-poses", action="store_true",
                         help="start from the ground-truth poses instead of the pose initialisation (diagnostic)")
     parser.add_argument("--work", type=Path, default=cache_dir() / "bench")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda: where poses and the fit run (metrics: CPU)")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
@@ -114,7 +117,7 @@ def main() -> None:
             for optimise_pose in (True, False) if args.ablation else (True,):
                 label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
                 out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}"
-                result = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses)
+                result = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses, args.device)
                 print(f"{label}  {result}", flush=True)
 
 
