@@ -18,6 +18,11 @@ EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 
+class UsageError(Exception):
+    """An option the command cannot use as given (a frame out of range, an --out folder in
+    use); the message says what to pass instead."""
+
+
 def _user_errors() -> tuple[type[Exception], ...]:
     """Exception types whose message is meant for the user (printed without traceback)."""
     from core.avatar import AvatarError
@@ -25,7 +30,7 @@ def _user_errors() -> tuple[type[Exception], ...]:
     from core.gltf import ExportError
     from core.motion import MotionError
 
-    return (CaptureError, AvatarError, FitError, ExportError, MotionError)
+    return (UsageError, CaptureError, AvatarError, FitError, ExportError, MotionError)
 
 
 # ----------------------------------------------------------------------- commands
@@ -94,7 +99,7 @@ def cmd_points(args: argparse.Namespace) -> int:
     with MkvReader(args.file) as reader:
         count = reader.frame_count
         if not 0 <= args.frame < count:
-            raise CaptureError(f"{reader.path} has {count} frames; --frame must be between 0 and {count - 1}.")
+            raise UsageError(f"{reader.path} has {count} frames; --frame must be between 0 and {count - 1}.")
         cloud = person_cloud(reader.frame(args.frame), reader.calibration)
     if len(cloud) == 0:
         raise CaptureError(f"No person was found in frame {args.frame} of {args.file}; "
@@ -206,7 +211,7 @@ def cmd_mesh(args: argparse.Namespace) -> int:
         mesh = avatar.canonical_mesh(args.resolution)
     else:
         if not 0 <= args.frame < len(avatar.frame_indices):
-            raise CaptureError(f"{args.avatar} was fitted on {len(avatar.frame_indices)} frames; "
+            raise UsageError(f"{args.avatar} was fitted on {len(avatar.frame_indices)} frames; "
                                f"--frame must be between 0 and {len(avatar.frame_indices) - 1}.")
         mesh = avatar.posed_mesh(*avatar.frame_pose(args.frame), args.resolution)
     mesh.export(args.out)
@@ -293,7 +298,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
-        raise CaptureError(f"{out} already exists and is not empty; choose another --out or remove it.")
+        raise UsageError(f"{out} already exists and is not empty; choose another --out or remove it.")
     motion = load_motion(args.motion)
     if args.fps:
         motion = motion.resample(args.fps)
