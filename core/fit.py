@@ -81,7 +81,7 @@ class FitConfig:
     optimise_pose: bool = True
     frames_per_step: int = 4
     points_per_frame: int = 1024     # observed points per frame per step
-    off_points_per_frame: int = 128
+    off_points_per_frame: int = 128  # 92 % find a root (see _around): what 256 uniform ones did, 15 % faster
     off_pool_per_frame: int = 2048   # precomputed off-surface samples per frame
     off_margin_m: float = 0.05       # "far from the surface": |SDF_body| and the gap to the observed one above this
     eikonal_points: int = 1024
