@@ -69,15 +69,6 @@ class FrameSet:
         rows = slice(self.offsets[k], self.offsets[k + 1])
         return self.points[rows], self.normals[rows], self.colors[rows]
 
-    def subset(self, frames: np.ndarray) -> FrameSet:
-        """A FrameSet of just ``frames`` (indices into this one, in that order), its arrays copied."""
-        frames = np.asarray(frames, np.int64)
-        starts, stops = self.offsets[frames], self.offsets[frames + 1]
-        rows = np.concatenate([np.arange(start, stop) for start, stop in zip(starts, stops)] + [np.zeros(0, np.int64)])
-        offsets = np.concatenate([[0], np.cumsum(stops - starts)]).astype(np.int64)
-        return FrameSet(self.points[rows], self.normals[rows], self.colors[rows], offsets,
-                        self.frame_indices[frames], self.timestamps_us[frames])
-
     def save(self, path: str | Path, key: dict[str, str] | None = None) -> None:
         """Write atomically as ``.npz`` (temporary name, then rename); ``key`` is stored
         alongside so :func:`load_cached_frameset` can tell whether it is still valid."""

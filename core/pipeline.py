@@ -105,7 +105,7 @@ def fit_data(frameset: FrameSet, track: PoseTrack, body_model: BodyModel) -> Fit
     rows = np.array([row_of_frame[int(index)] for index in frameset.frame_indices[keep]], np.int64)
     device = body_model.device
     phenotype = torch.as_tensor(track.phenotype, dtype=torch.float32, device=device)
-    return FitData(frameset=frameset.subset(keep), frames=np.arange(len(keep)),
+    return FitData(frameset=frameset, frames=keep,
                    poses=torch.as_tensor(track.poses[rows], dtype=torch.float32, device=device),
                    trans=torch.as_tensor(track.trans[rows], dtype=torch.float32, device=device),
                    body=canonical_body(body_model, phenotype))

@@ -1,5 +1,5 @@
 """The pipeline's frame selection for long captures: every frame gets a pose, the training
-frames alone are preprocessed, and the fit keeps only their points."""
+frames alone are preprocessed, and the fit trains on those that show a person."""
 
 import types
 import numpy as np
@@ -39,25 +39,14 @@ def pose_track(frame_indices: list[int], status: list[int] | None = None) -> Pos
                      np.zeros(count, np.float32), np.asarray(frame_indices, np.int64))
 
 
-def test_subset_holds_the_chosen_frames_in_order_as_copies():
-    frameset = synthetic_frameset([300, 0, 250, 400])
-    subset = frameset.subset(np.array([3, 1, 0]))
-    assert list(subset.frame_indices) == [3, 1, 0] and list(subset.counts()) == [400, 0, 300]
-    assert (subset.frame(0)[0][:, 0] == 3).all() and (subset.frame(2)[2] == 0).all()
-    assert list(subset.timestamps_us) == list(frameset.timestamps_us[[3, 1, 0]])
-    subset.points[:] = -1
-    assert (frameset.points[:, 0] >= 0).all(), "the subset does not share the capture's arrays"
-    assert len(frameset.subset(np.zeros(0, np.int64)).points) == 0
-
-
 def test_fit_data_keeps_the_frames_with_a_person_and_their_tracked_poses(monkeypatch):
     monkeypatch.setattr(core.pipeline, "canonical_body", lambda body_model, phenotype: phenotype)
     frameset = synthetic_frameset([300, 0, 300])
     frameset.frame_indices[:] = [2, 4, 6]  # the training frames 2, 4 and 6 of a recording; 4 shows nobody
     data = fit_data(frameset, pose_track(list(range(8))), types.SimpleNamespace(device=torch.device("cpu")))
-    assert list(data.frameset.frame_indices) == [2, 6] and list(data.frames) == [0, 1]
+    assert list(data.frameset.frame_indices[data.frames]) == [2, 6] and list(data.frames) == [0, 2]
     assert data.poses[:, 0, 0].tolist() == [2.0, 6.0]
-    assert (data.frameset.frame(1)[0][:, 0] == 2).all(), "frame 6's own points (x = its FrameSet row)"
+    assert (data.frameset.frame(int(data.frames[1]))[0][:, 0] == 2).all(), "frame 6's own points (x = its FrameSet row)"
 
 
 def test_a_three_minute_capture_is_tracked_on_every_frame_and_only_training_frames_preprocessed(monkeypatch):
@@ -80,7 +69,8 @@ def test_a_three_minute_capture_is_tracked_on_every_frame_and_only_training_fram
     chosen = np.asarray(preprocessed[0])
     assert len(preprocessed) == 1 and len(chosen) == 100 and chosen[0] == 1 and chosen[-1] == 5399
     assert np.diff(chosen).max() <= 55, "evenly spread over the whole capture (54.5 frames apart)"
-    assert list(data.frameset.frame_indices) == list(chosen) and data.poses[:, 0, 0].tolist() == list(chosen)
+    assert list(data.frameset.frame_indices[data.frames]) == list(chosen)
+    assert data.poses[:, 0, 0].tolist() == list(chosen)
 
 
 def test_frameset_of_chosen_frames_reads_only_those_and_caches_per_selection(tmp_path, monkeypatch):
