@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
+from app.user_errors import user_errors
 from capture.frames import CaptureError
 
 EXIT_USER_ERROR = 2
@@ -21,16 +22,6 @@ EXIT_INTERRUPTED = 130
 class UsageError(Exception):
     """An option the command cannot use as given (a frame out of range, an --out folder in
     use); the message says what to pass instead."""
-
-
-def _user_errors() -> tuple[type[Exception], ...]:
-    """Exception types whose message is meant for the user (printed without traceback)."""
-    from core.avatar import AvatarError
-    from core.fit import FitError
-    from core.gltf import ExportError
-    from core.motion import MotionError
-
-    return (UsageError, CaptureError, AvatarError, FitError, ExportError, MotionError)
 
 
 # ----------------------------------------------------------------------- commands
@@ -478,7 +469,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     run: Callable[[argparse.Namespace], int] = args.run
     try:
         return run(args)
-    except _user_errors() as error:
+    except user_errors(UsageError) as error:
         print(f"pina-studio: error: {error}", file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import queue
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -32,6 +31,7 @@ from PySide6.QtCore import QObject, Qt, QThread, Signal
 
 from app.background import import_heavy, lower_thread_priority
 from app.models import RecordingInfo, SkeletonTrack
+from app.user_errors import user_errors
 from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
 from capture.mkv_reader import MkvReader
@@ -55,23 +55,10 @@ def running_tasks() -> list[Task]:
     return list(_TASKS)
 
 
-def _user_errors() -> tuple[type[Exception], ...]:
-    """Errors whose text is already the user's sentence (capture, fit, avatar, motion file,
-    export); no traceback is logged for them. Those ``core`` modules load torch, so they are
-    imported only where already loaded: an error of theirs cannot exist before."""
-    errors: list[type[Exception]] = [CaptureError]
-    for module_name, name in (("core.fit", "FitError"), ("core.avatar", "AvatarError"), ("core.motion", "MotionError"),
-                              ("core.gltf", "ExportError")):
-        module = sys.modules.get(module_name)
-        if module is not None:
-            errors.append(getattr(module, name))
-    return tuple(errors)
-
-
 def user_message(error: BaseException) -> str:
     """The sentence the window shows for ``error``: a user error's own text (see
-    :func:`_user_errors`), else its type and text."""
-    if isinstance(error, _user_errors()):
+    :func:`app.user_errors.user_errors`), else its type and text."""
+    if isinstance(error, user_errors()):
         return str(error)
     return f"Unexpected {type(error).__name__}: {error}. Details are in the log."
 
@@ -154,7 +141,7 @@ class Task(QObject):
             import_heavy(self.heavy_imports)
             result = self.work()
         except Exception as error:  # every failure becomes a message, never a dead window
-            if isinstance(error, _user_errors()):  # the user's problem, said in a sentence: no traceback
+            if isinstance(error, user_errors()):  # the user's problem, said in a sentence: no traceback
                 log.warning("%s: %s", type(self).__name__, error)
             else:
                 log.exception("%s failed", type(self).__name__)
