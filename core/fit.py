@@ -84,6 +84,9 @@ class FitConfig:
     off_points_per_frame: int = 128  # 92 % find a root (see _around): what 256 uniform ones did, 15 % faster
     off_pool_per_frame: int = 2048   # precomputed off-surface samples per frame
     off_margin_m: float = 0.05       # "far from the surface": |SDF_body| and the gap to the observed one above this
+    grazing_cos_min: float = 0.15    # observed points weigh 1/max(|cos|, this) (see surface_area_weights); fast fits,
+                                     # IoU / Chamfer, by pixel → 0.3 → 0.15: skirt 0.828-0.837 / 1.04-1.09 cm →
+                                     # 0.846 / 0.98 → 0.843 / 1.00, trousers 0.722 / 1.28 → 0.737 / 1.21 → 0.749 / 1.17
     eikonal_points: int = 1024
     body_points: int = 1024          # canonical body samples for the skinning regulariser
     pretrain_points: int = 4096
@@ -170,6 +173,7 @@ class _Sampler:
         fs = data.frameset
         self.points = torch.from_numpy(fs.points).to(device)
         self.normals = torch.from_numpy(fs.normals).to(device)
+        self.point_weights = surface_area_weights(self.points, self.normals, config.grazing_cos_min)
         self.start = torch.from_numpy(fs.offsets[data.frames]).to(device)
         self.count = torch.from_numpy(fs.offsets[data.frames + 1] - fs.offsets[data.frames]).to(device)
         self.off_points, self.off_sdf = _off_surface_pools(data, body_model, config, self.generator)
@@ -200,6 +204,7 @@ class _Sampler:
         body = self._randint(len(self.canonical["surface"]), (c.body_points,))
         return {
             "frames": frames, "points": self.points[rows], "normals": self.normals[rows],
+            "point_weights": self.point_weights[rows],
             "off_points": torch.gather(self.off_points[frames], 1, off_rows[..., None].expand(-1, -1, 3)),
             "off_sdf": torch.gather(self.off_sdf[frames], 1, off_rows),
             "eik_points": self.canonical["uniform"][eik],
@@ -245,6 +250,21 @@ def _off_surface_pools(data: FitData, body_model, config: FitConfig,
             keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
             points[k], sdf[k] = candidates[keep], torch.from_numpy(target[keep.numpy()]).float()
     return points, sdf
+
+
+def surface_area_weights(points: torch.Tensor, normals: torch.Tensor, cos_min: float) -> torch.Tensor:
+    """(P,) weight of each observed point (P, 3) with normal (P, 3), camera frame: the
+    surface area its pixel covers, ``1 / max(|cos θ|, cos_min)`` with θ between the normal
+    and the camera ray, so that the on-surface term weighs the surface, not the pixels.
+
+    Pixels sample a surface seen at a grazing angle sparsely, and the silhouette's rim is
+    what tells the person's width: from one view, a surface shrunk by δ and brought δ
+    closer to the camera fits the surface facing it just as well. Weighted by pixel, the
+    fit took that way out (the skirt's side turned away from the camera 2-6 mm inside the
+    truth); ``cos_min`` caps the weight of the noisiest, most grazing points.
+    """
+    cos = (normals * torch.nn.functional.normalize(points, dim=-1)).sum(-1).abs()
+    return 1.0 / cos.clamp_min(cos_min)
 
 
 OFF_SPREAD_M = 0.12  # off-surface candidates: body vertices moved by a normal offset of this standard deviation

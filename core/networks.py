@@ -119,7 +119,13 @@ class SDFConfig:
     skip_layer: int | None = 3  # hidden layer that re-receives the input (None: no skip)
     num_freqs: int = 6  # positional-encoding frequencies of x_c
     pose_dim: int = POSE_CONDITION_DIM  # size P of the conditioning vector (see pose_condition)
-    pose_embed_dim: int = 8  # pose conditioning → this many dims by a linear projection (0: none)
+    # pose conditioning → this many dims by a linear projection; 0: the P values enter the first and skip
+    # layers directly. 0 measured better than the 8 used before, everywhere (fast fits of the 300-frame
+    # captures, IoU / Chamfer: skirt 0.823 / 1.14 cm → 0.837 / 1.04, trousers 0.685 / 1.46 → 0.722 / 1.28;
+    # standard skirt 0.832 / 1.06 → 0.838 / 1.02; held-out motions, exact 0.720 → 0.734), although DESIGN.md
+    # expects a projection to generalise better; 2 lies in between. With 8 the fast skirt fit's side turned
+    # away from the camera lay 1.4-6.3 mm inside the truth (median per frame), with 0 0.8-3.6 mm.
+    pose_embed_dim: int = 0
     feature_dim: int = 0  # extra per-point output feature (e.g. for a later colour field)
     softplus_beta: float = 100.0  # Softplus(β): smooth ReLU, keeps second derivatives (Eikonal)
     init_radius: float = 0.5  # initial sphere radius, in units of CanonicalBox.scale
@@ -171,7 +177,8 @@ class SDFNetwork(_BoxNetwork):
         self.pose_projection = (
             nn.Linear(config.pose_dim, config.pose_embed_dim) if config.pose_embed_dim else None
         )
-        self.input_dim = self.encoding.output_dim(3) + (config.pose_embed_dim or config.pose_dim)
+        self.pose_input_dim = config.pose_embed_dim or config.pose_dim  # the pose part of each layer input
+        self.input_dim = self.encoding.output_dim(3) + self.pose_input_dim
         self.layers = nn.ModuleList(self._build_layers())
         self.activation = nn.Softplus(beta=config.softplus_beta)
         self._geometric_init()

@@ -9,7 +9,8 @@ The model exposes its named loss terms (:meth:`PinaModel.loss_dict`) and its par
 groups; the fit loop (:mod:`core.fit`) only weighs, sums and steps. Loss terms (paper,
 eq. 9–12, per frame i):
 
-* ``sdf``      ``|SDF(x_d)|`` on observed points (on-surface),
+* ``sdf``      ``|SDF(x_d)|`` on observed points (on-surface), each weighted by the surface
+  area its pixel covers (see :func:`core.fit.surface_area_weights`),
 * ``normal``   ``‖n_obs − n_d‖`` with ``n_d = Σ w_j R_j ∇f_sdf(x_c)`` normalised,
 * ``off``      ``|SDF(x_d) − SDF_body(x_d)|`` on points far from the fitted body,
 * ``eikonal``  ``(‖∇f_sdf(x_c)‖ − 1)²`` in canonical space,
@@ -136,7 +137,7 @@ class PinaModel(nn.Module):
         """Stage 2 terms for a batch of B frames (see the module doc).
 
         batch: ``frames`` (B,) long training-frame indices; ``points``/``normals`` (B, N, 3)
-        observed points and normals (camera frame); ``off_points`` (B, M, 3) and
+        observed points and normals (camera frame), ``point_weights`` (B, N) their weights; ``off_points`` (B, M, 3) and
         ``off_sdf`` (B, M) off-surface samples with their body SDF; ``eik_points`` (K, 3)
         canonical samples; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
         surface samples with the body model's weights.
@@ -148,7 +149,7 @@ class PinaModel(nn.Module):
         on = posed_sdf(self.sdf, self.deformer, batch["points"], tfs, condition, with_gradient=True)
         off = posed_sdf(self.sdf, self.deformer, batch["off_points"], tfs, condition)
         losses = {
-            "sdf": _masked_mean(on.sdf.abs(), on.valid),
+            "sdf": _weighted_mean(on.sdf.abs(), batch["point_weights"], on.valid),
             "normal": self._normal_loss(on, batch["normals"], tfs),
             "off": _masked_mean((off.sdf - batch["off_sdf"]).abs(), off.valid),
         }
@@ -181,6 +182,13 @@ class PinaModel(nn.Module):
         if optimise_pose:
             groups.append({"params": [self.pose_delta, self.trans_delta], "lr": pose_lr, "name": "pose"})
         return groups
+
+
+def _weighted_mean(values: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Σ w·v / Σ w where ``mask``; zero (with a graph) where nothing is valid."""
+    if mask.any():
+        return (values[mask] * weights[mask]).sum() / weights[mask].sum()
+    return values.sum() * 0
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

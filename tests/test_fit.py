@@ -10,7 +10,8 @@ import torch
 from capture.synthetic import SyntheticSource, write_synthetic_capture
 from core.avatar import AVATAR_FILE, Avatar, AvatarError
 from core.body import BodyModel
-from core.fit import CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, diffused_weights, fit
+from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, diffused_weights, fit,
+                      surface_area_weights)
 from core.frameset import build_frameset
 from core.pina import PinaModel, canonical_body
 from core.pipeline import CANONICAL_MESH, fit_recording
@@ -178,6 +179,16 @@ def test_stage_two_learning_rates_decay_to_the_configured_fraction(data, body_mo
     for group in groups:  # the last of the 5 steps ran at 0.1 ** (4 / 5) of the initial rate
         assert group["lr"] == pytest.approx(group["base_lr"] * 0.1 ** 0.8)
     assert groups[0]["base_lr"] == config.lr
+
+
+def test_surface_area_weights_grow_with_the_grazing_angle_up_to_the_cap():
+    # points 2 m in front of the camera (camera frame, z forward) on surfaces tilted 0°, 60°, 80° and 90°
+    angles = torch.tensor([0.0, 60.0, 80.0, 90.0]).deg2rad()
+    points = torch.tensor([[0.0, 0.0, 2.0]]).expand(4, 3)
+    normals = torch.stack([torch.sin(angles), torch.zeros(4), -torch.cos(angles)], dim=-1)
+    weights = surface_area_weights(points, normals, cos_min=0.3)
+    assert torch.allclose(weights, torch.tensor([1.0, 2.0, 1 / 0.3, 1 / 0.3]), atol=1e-5)
+    assert torch.allclose(surface_area_weights(points, -normals, cos_min=0.3), weights)  # either orientation
 
 
 def test_diffused_skinning_weights_follow_the_body_near_it_and_blend_between_limbs():

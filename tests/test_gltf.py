@@ -55,8 +55,8 @@ def avatar_dir(tmp_path_factory) -> Path:
     model = build_model(data, PRESETS["tiny"], body_model)
     with torch.no_grad():  # the initial SDF ignores its pose inputs (the last columns of the first layer)
         first = model.sdf.layers[0].weight
-        first[:, -model.sdf.config.pose_embed_dim:] = 0.05 * torch.randn(
-            first.shape[0], model.sdf.config.pose_embed_dim, generator=torch.Generator().manual_seed(0))
+        first[:, -model.sdf.pose_input_dim:] = 0.05 * torch.randn(
+            first.shape[0], model.sdf.pose_input_dim, generator=torch.Generator().manual_seed(0))
     folder = tmp_path_factory.mktemp("avatar")
     Avatar.save(model, data, PRESETS["tiny"], folder)
     return folder

@@ -62,15 +62,17 @@ def test_gradient_has_unit_norm_at_init_and_keeps_a_graph(box: CanonicalBox) -> 
 
 
 def test_gradient_works_under_no_grad(box: CanonicalBox) -> None:
+    torch.manual_seed(0)  # a 32-wide network's initial sphere is rough: its gradient norm depends on the draw
     network = SDFNetwork(SDFConfig(width=32, depth=3, skip_layer=1), box.low, box.high)
     with torch.no_grad():
         result = network.gradient(shell_points(box, 0.5, 10), torch.zeros(1, 69), create_graph=False)
     assert not result.sdf.requires_grad and result.gradient.norm(dim=-1).min() > 0.3
 
 
-def test_pose_conditioning_starts_neutral_and_learns(box: CanonicalBox) -> None:
+@pytest.mark.parametrize("pose_embed_dim", [0, 8])  # the pose straight into the layers, or through a projection
+def test_pose_conditioning_starts_neutral_and_learns(box: CanonicalBox, pose_embed_dim: int) -> None:
     torch.manual_seed(0)
-    network = SDFNetwork(SDFConfig(width=64, depth=4, skip_layer=2), box.low, box.high)
+    network = SDFNetwork(SDFConfig(width=64, depth=4, skip_layer=2, pose_embed_dim=pose_embed_dim), box.low, box.high)
     points = shell_points(box, 0.5, 200)
     pose_a = pose_condition(torch.randn(1, 24, 3) * 0.5)
     pose_b = pose_condition(torch.randn(1, 24, 3) * 0.5)
