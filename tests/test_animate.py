@@ -27,7 +27,7 @@ from core.fit import PRESETS, cpu_compute
 from core.guide import PosedGuide
 from core.metrics import evaluate
 from core.motion import Motion
-from core.networks import pose_condition
+from core.networks import SkinningNetwork, pose_condition
 from core.pina import PinaModel, canonical_body
 from core.rig import pose_transforms, rig_avatar, skin
 from core.skeleton import JOINT_INDEX
@@ -68,6 +68,8 @@ def model(body_model):
     body = canonical_body(body_model, body_model.default_phenotype())
     poses, trans = torch.zeros(3, 24, 3), torch.zeros(3, 3)
     model = PinaModel(CONFIG.model, body, poses, trans, body_model.skinning_transforms)
+    torch.manual_seed(0)  # the skinning network's start, whatever the SDF network's construction drew
+    model.skinning = SkinningNetwork(CONFIG.model.skinning, model.box_min, model.box_max)
     vertices = body.vertices.float()
     tree = scipy.spatial.cKDTree(vertices.numpy())
     optimizer = torch.optim.Adam(model.skinning.parameters(), lr=3e-3)

@@ -53,9 +53,11 @@ def avatar_dir(tmp_path_factory) -> Path:
                    canonical_body(body_model, body_model.default_phenotype()))
     torch.manual_seed(0)
     model = build_model(data, PRESETS["tiny"], body_model)
-    with torch.no_grad():  # the initial SDF ignores its pose inputs (the last columns of the first layer)
+    # the initial SDF ignores its pose inputs (the last columns of the first layer): give them weights, small
+    # enough over the 69 pose values that a few Newton steps still reach each frame's surface
+    with torch.no_grad():
         first = model.sdf.layers[0].weight
-        first[:, -model.sdf.pose_input_dim:] = 0.05 * torch.randn(
+        first[:, -model.sdf.pose_input_dim:] = 0.02 * torch.randn(
             first.shape[0], model.sdf.pose_input_dim, generator=torch.Generator().manual_seed(0))
     folder = tmp_path_factory.mktemp("avatar")
     Avatar.save(model, data, PRESETS["tiny"], folder)
