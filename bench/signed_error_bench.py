@@ -1,0 +1,86 @@
+"""Where a fitted avatar's surface lies against the truth, by side: prints figures.
+
+For a synthetic capture's avatar (``bench/fit_bench.py`` writes them), on evenly spaced
+training frames: the signed distance (metres → mm, outside +) of samples of the predicted
+posed mesh to the ground-truth mesh, split by whether the sample's face looks towards the
+camera in that frame, and the predicted / true volume; then the body's joints' offset along
+the camera ray (estimated − true, mm, negative = towards the camera) for the tracker's poses
+and the optimised ones. A side turned away from the camera lying inside the truth while the
+body sits too close is one view's shrink-and-approach ambiguity (see ``core.fit.surface_area_weights``).
+
+    .venv/bin/python bench/signed_error_bench.py ~/.cache/pina-studio/bench/avatar_skirt_standard_1 \\
+        ~/.cache/pina-studio/bench/skirt_300.mkv
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import open3d as o3d
+import torch
+import trimesh
+
+from capture.synthetic import load_ground_truth
+from core.avatar import Avatar
+from core.body import BodyModel
+from core.evaluation import evaluation_frames
+
+SAMPLES = 100_000
+
+
+def signed_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """(P,) signed distance (metres, outside +) of ``points`` (P, 3) to a closed ``mesh``."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32)), nsamples=3).numpy()
+
+
+def side_errors(prediction: trimesh.Trimesh, truth: trimesh.Trimesh) -> tuple[float, float]:
+    """Median signed distance (mm) to the truth of the prediction's surface facing the camera
+    (at the origin of the camera frame) and of the surface facing away."""
+    points, faces = trimesh.sample.sample_surface(prediction, SAMPLES, seed=0)
+    towards = np.einsum("ij,ij->i", prediction.face_normals[faces], -points) > 0
+    distance = 1000 * signed_distance(truth, points)
+    return float(np.median(distance[towards])), float(np.median(distance[~towards]))
+
+
+def along_ray_offsets(body: BodyModel, avatar: Avatar, ground_truth) -> None:
+    """Print the joints' mean offset along the camera ray for the tracker's and the optimised poses."""
+    frames = np.asarray(avatar.frame_indices)
+    model = avatar.model
+    with torch.no_grad():
+        true = body(torch.as_tensor(ground_truth.pose[frames]).float(), torch.as_tensor(ground_truth.trans[frames]).float(),
+                    torch.as_tensor(ground_truth.phenotype).float()).joints.numpy()
+        ray = true / np.linalg.norm(true, axis=-1, keepdims=True)
+        for name, (pose, trans) in {"tracker": (model.base_poses, model.base_trans), "optimised": model.poses()}.items():
+            joints = body(pose, trans, avatar.model_phenotype()).joints.numpy()
+            offset = 1000 * ((joints - true) * ray).sum(-1)
+            print(f"joints along the camera ray, {name:9s}: mean {offset.mean():+.1f} mm (pelvis {offset[:, 0].mean():+.1f} mm)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("avatar")
+    parser.add_argument("recording", help="the synthetic capture the avatar was fitted to (ground truth beside it)")
+    parser.add_argument("--frames", type=int, default=5)
+    parser.add_argument("--resolution", type=int, default=128)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    body = BodyModel.load()
+    avatar = Avatar.load(args.avatar, body)
+    ground_truth = load_ground_truth(args.recording)
+    for k in evaluation_frames(avatar, args.frames):
+        pose, trans = avatar.frame_pose(k)
+        prediction = avatar.posed_mesh(pose, trans, args.resolution)
+        frame = int(avatar.frame_indices[k])
+        truth = trimesh.Trimesh(np.asarray(ground_truth.vertices[frame]), ground_truth.faces, process=False)
+        towards, away = side_errors(prediction, truth)
+        print(f"frame {frame:4d}: volume {prediction.volume / truth.volume:.3f} of the truth's; median signed error "
+              f"facing the camera {towards:+.1f} mm, facing away {away:+.1f} mm")
+    along_ray_offsets(body, avatar, ground_truth)
+
+
+if __name__ == "__main__":
+    main()
