@@ -260,7 +260,7 @@ def surface_area_weights(points: torch.Tensor, normals: torch.Tensor, cos_min: f
     Pixels sample a surface seen at a grazing angle sparsely, and the silhouette's rim is
     what tells the person's width: from one view, a surface shrunk by δ and brought δ
     closer to the camera fits the surface facing it just as well. Weighted by pixel, the
-    fit took that way out (the skirt's side turned away from the camera 2-6 mm inside the
+    fit took that way out (the skirt's side turned away from the camera 4-10 mm inside the
     truth); ``cos_min`` caps the weight of the noisiest, most grazing points.
     """
     cos = (normals * torch.nn.functional.normalize(points, dim=-1)).sum(-1).abs()

@@ -137,7 +137,8 @@ class PinaModel(nn.Module):
         """Stage 2 terms for a batch of B frames (see the module doc).
 
         batch: ``frames`` (B,) long training-frame indices; ``points``/``normals`` (B, N, 3)
-        observed points and normals (camera frame), ``point_weights`` (B, N) their weights; ``off_points`` (B, M, 3) and
+        observed points and normals (camera frame), ``point_weights`` (B, N) their weights
+        (:func:`core.fit.surface_area_weights`); ``off_points`` (B, M, 3) and
         ``off_sdf`` (B, M) off-surface samples with their body SDF; ``eik_points`` (K, 3)
         canonical samples; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
         surface samples with the body model's weights.
@@ -149,7 +150,7 @@ class PinaModel(nn.Module):
         on = posed_sdf(self.sdf, self.deformer, batch["points"], tfs, condition, with_gradient=True)
         off = posed_sdf(self.sdf, self.deformer, batch["off_points"], tfs, condition)
         losses = {
-            "sdf": _weighted_mean(on.sdf.abs(), batch["point_weights"], on.valid),
+            "sdf": _masked_mean(on.sdf.abs(), on.valid, batch["point_weights"]),
             "normal": self._normal_loss(on, batch["normals"], tfs),
             "off": _masked_mean((off.sdf - batch["off_sdf"]).abs(), off.valid),
         }
@@ -184,18 +185,14 @@ class PinaModel(nn.Module):
         return groups
 
 
-def _weighted_mean(values: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Σ w·v / Σ w where ``mask``; zero (with a graph) where nothing is valid."""
-    if mask.any():
-        return (values[mask] * weights[mask]).sum() / weights[mask].sum()
-    return values.sum() * 0
-
-
-def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values`` where ``mask``; zero (with a graph) where nothing is valid."""
-    if mask.any():
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean of ``values`` where ``mask``, weighted by ``weights`` (Σ w·v / Σ w) when given;
+    zero (with a graph) where nothing is valid."""
+    if not mask.any():
+        return values.sum() * 0
+    if weights is None:
         return values[mask].mean()
-    return values.sum() * 0
+    return (values[mask] * weights[mask]).sum() / weights[mask].sum()
 
 
 def canonical_body(body_model, phenotype: torch.Tensor) -> CanonicalBody:
