@@ -132,7 +132,7 @@ class Avatar:
         condition = pose_condition(pose[None])
 
         def sdf(points: torch.Tensor) -> torch.Tensor:
-            return self.model.sdf(points, condition.expand(len(points), -1))
+            return self.model.sdf(points, condition)
 
         bounds = (self.model.box_min.cpu().numpy(), self.model.box_max.cpu().numpy())
         with torch.no_grad(), cpu_compute(self.device, self.config.threads):

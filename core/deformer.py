@@ -417,11 +417,11 @@ def posed_sdf(
     batch_size, num_points, num_init, _ = correspondences.xc.shape
     flat_xc = correspondences.xc.reshape(-1, 3)
     index = correspondences.valid.reshape(-1).nonzero()[:, 0]
-    frame_cond = pose_cond.expand(batch_size, -1)[index // (num_points * num_init)]
+    frame_cond, frame_of_root = pose_cond.expand(batch_size, -1), index // (num_points * num_init)
     if with_gradient:
-        values, gradients = sdf_net.gradient(flat_xc[index], frame_cond)
+        values, gradients = sdf_net.gradient(flat_xc[index], frame_cond, pose_index=frame_of_root)
     else:
-        values = sdf_net(flat_xc[index], frame_cond)
+        values = sdf_net(flat_xc[index], frame_cond, frame_of_root)
     candidates = torch.full((flat_xc.shape[0],), torch.inf, dtype=values.dtype, device=values.device)
     candidates = candidates.index_put((index,), values).reshape(batch_size, num_points, num_init)
     best, argmin = candidates.min(dim=-1)

@@ -191,7 +191,7 @@ def _project_to_surface(avatar, vertices: np.ndarray, pose: torch.Tensor) -> np.
 
 def _newton_chunk(sdf_network, points: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
     for _ in range(NEWTON_STEPS):
-        sdf, gradient = sdf_network.gradient(points, condition.expand(len(points), -1), create_graph=False)
+        sdf, gradient = sdf_network.gradient(points, condition, create_graph=False)
         step = sdf[:, None] * gradient / (gradient ** 2).sum(-1, keepdim=True).clamp_min(1e-8)
         length = step.norm(dim=-1, keepdim=True)
         points = points - step * (MAX_NEWTON_STEP_M / length.clamp_min(MAX_NEWTON_STEP_M))

@@ -173,6 +173,8 @@ class SDFNetwork(_BoxNetwork):
     def __init__(self, config: SDFConfig, low: Tensor, high: Tensor) -> None:
         """``low``, ``high`` (3,) metres: the canonical box's corners (see :class:`CanonicalBox`)."""
         super().__init__(low, high, config.num_freqs)
+        if config.skip_layer is not None and not 0 < config.skip_layer < config.depth:
+            raise ValueError(f"skip_layer must be a hidden layer after the first (1 to {config.depth - 1}) or None")
         self.config = config
         self.pose_projection = (
             nn.Linear(config.pose_dim, config.pose_embed_dim) if config.pose_embed_dim else None
@@ -233,28 +235,37 @@ class SDFNetwork(_BoxNetwork):
             last.weight[0] *= gain
             last.bias[0] = last.bias[0] * gain + offset
 
-    def _network_input(self, x_c: Tensor, pose_cond: Tensor) -> Tensor:
+    def evaluate(self, x_c: Tensor, pose_cond: Tensor, pose_index: Tensor | None = None) -> SDFOutput:
+        """SDF (metres) and feature of (..., 3) canonical points for pose conditioning
+        ``pose_cond`` (..., P) broadcastable against them, or, with ``pose_index`` (...,) long,
+        the rows (F, P) that it picks for each point.
+
+        The first and skip layers act on the concatenation [γ(x), pose]; they are computed as
+        ``W_x γ(x) + (W_p pose + b)``, the pose product once per pose row rather than once per
+        point (a frame's points share its pose): the same layer, without 69 input columns per
+        point (a fifth of the network's multiply-adds at 128 wide).
+        """
         encoded = self.encoding(self.normalise(x_c))
         pose = pose_cond if self.pose_projection is None else self.pose_projection(pose_cond)
-        pose = pose.expand(*encoded.shape[:-1], pose.shape[-1])
-        return torch.cat([encoded, pose], dim=-1)
-
-    def evaluate(self, x_c: Tensor, pose_cond: Tensor) -> SDFOutput:
-        """SDF (metres) and feature of (..., 3) canonical points; pose_cond (..., P) broadcastable."""
-        network_input = self._network_input(x_c, pose_cond)
-        hidden = network_input
+        hidden = encoded
         for index, layer in enumerate(self.layers[:-1]):
-            if index == self.config.skip_layer:
-                hidden = torch.cat([hidden, network_input], dim=-1) / math.sqrt(2.0)
-            hidden = self.activation(layer(hidden))
+            if index == 0:
+                hidden = _linear_of_concatenation(layer, encoded, pose, pose_index)
+            elif index == self.config.skip_layer:
+                hidden = _linear_of_concatenation(layer, torch.cat([hidden, encoded], dim=-1), pose, pose_index,
+                                                  scale=1.0 / math.sqrt(2.0))
+            else:
+                hidden = layer(hidden)
+            hidden = self.activation(hidden)
         output = self.layers[-1](hidden)
         return SDFOutput(sdf=output[..., 0] * self.scale, feature=output[..., 1:])
 
-    def forward(self, x_c: Tensor, pose_cond: Tensor) -> Tensor:
-        """(..., 3) canonical points (metres), pose_cond (..., P) broadcastable → (...,) SDF metres."""
-        return self.evaluate(x_c, pose_cond).sdf
+    def forward(self, x_c: Tensor, pose_cond: Tensor, pose_index: Tensor | None = None) -> Tensor:
+        """(..., 3) canonical points (metres), pose conditioning as in :meth:`evaluate` → (...,) SDF metres."""
+        return self.evaluate(x_c, pose_cond, pose_index).sdf
 
-    def gradient(self, x_c: Tensor, pose_cond: Tensor, create_graph: bool = True) -> SDFGradient:
+    def gradient(self, x_c: Tensor, pose_cond: Tensor, create_graph: bool = True,
+                 pose_index: Tensor | None = None) -> SDFGradient:
         """SDF and ∇_x SDF at (..., 3) canonical points: canonical normals and the Eikonal term.
 
         ``create_graph=True`` keeps the gradient differentiable (for training losses on it);
@@ -264,13 +275,26 @@ class SDFNetwork(_BoxNetwork):
         """
         with torch.enable_grad():
             points = x_c if x_c.requires_grad else x_c.detach().requires_grad_(True)
-            sdf = self.forward(points, pose_cond)
+            sdf = self.forward(points, pose_cond, pose_index)
             (grad,) = torch.autograd.grad(
                 sdf, points, torch.ones_like(sdf), create_graph=create_graph
             )
         if not create_graph:
             sdf = sdf.detach()
         return SDFGradient(sdf=sdf, gradient=grad)
+
+
+def _linear_of_concatenation(layer: nn.Linear, inputs: Tensor, pose: Tensor, pose_index: Tensor | None,
+                             scale: float = 1.0) -> Tensor:
+    """``layer(cat([inputs, pose]) · scale)`` for (..., D) ``inputs`` and (..., P) ``pose``
+    broadcastable against them (or (F, P) rows picked by ``pose_index``), the pose's product
+    taken before it is broadcast or picked."""
+    width = inputs.shape[-1]
+    weight = layer.weight if scale == 1.0 else layer.weight * scale
+    posed = nn.functional.linear(pose, weight[:, width:], layer.bias)
+    if pose_index is not None:
+        posed = posed[pose_index]
+    return nn.functional.linear(inputs, weight[:, :width]) + posed
 
 
 @dataclasses.dataclass(frozen=True)

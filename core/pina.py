@@ -106,7 +106,7 @@ class PinaModel(nn.Module):
     def canonical_sdf(self, xc: torch.Tensor, pose: torch.Tensor | None = None) -> torch.Tensor:
         """f_sdf at canonical points (N, 3) for one pose (24, 3) (rest conditioning if None)."""
         pose = torch.zeros(1, 24, 3, device=xc.device, dtype=xc.dtype) if pose is None else pose.reshape(1, 24, 3)
-        return self.sdf(xc, pose_condition(pose).expand(len(xc), -1))
+        return self.sdf(xc, pose_condition(pose))
 
     def posed_sdf(self, xd: torch.Tensor, pose: torch.Tensor, trans: torch.Tensor):
         """SDF at posed points xd (B, N, 3) for poses (B, 24, 3), (B, 3): min over the
@@ -157,7 +157,7 @@ class PinaModel(nn.Module):
         eik_points = torch.cat([batch["eik_points"], on.xc[on.valid].detach()[: len(batch["eik_points"])]])
         eik_points.requires_grad_(True)
         pose_index = torch.arange(len(eik_points), device=eik_points.device) % len(pose)  # each frame's pose in turn
-        _, gradient = self.sdf.gradient(eik_points, condition[pose_index])
+        _, gradient = self.sdf.gradient(eik_points, condition, pose_index=pose_index)
         losses["eikonal"] = ((gradient.norm(dim=-1) - 1) ** 2).mean()
         weights = self.skinning(batch["body_points"])
         losses["skinning"] = ((weights - batch["body_weights"]) ** 2).sum(-1).mean()

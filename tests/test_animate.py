@@ -47,10 +47,13 @@ class BodyShapeSDF(nn.Module):
         super().__init__()
         self.body, self.bulge = BodySDF(vertices, faces), bulge
 
-    def forward(self, points: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+    def forward(self, points: torch.Tensor, condition: torch.Tensor, pose_index: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """As :meth:`core.networks.SDFNetwork.forward`: ``pose_index`` picks each point's row of ``condition``."""
         distance = self.body.signed_distance(points)
         if not self.bulge:
             return distance
+        condition = condition if pose_index is None else condition[pose_index]
         height = BULGE_HEIGHT_M * (math.pi * condition.norm(dim=-1)).clamp(max=1.0)
         centre = torch.as_tensor(BULGE_CENTRE, dtype=points.dtype)
         return distance - height * torch.exp(-((points - centre) ** 2).sum(-1) / (2 * 0.05**2))

@@ -93,6 +93,39 @@ def test_sdf_broadcasts_frames_and_returns_features(box: CanonicalBox) -> None:
     assert output.sdf.shape == (2, 15) and output.feature.shape == (2, 15, 4)
 
 
+@pytest.mark.parametrize("pose_embed_dim", [0, 8])
+def test_pose_rows_picked_per_point_match_the_layers_on_the_concatenated_input(box: CanonicalBox,
+                                                                                pose_embed_dim: int) -> None:
+    """The first and skip layers take the pose's product once per row; the result is the MLP on
+    [γ(x), pose] (the skip input /√2), whether the rows broadcast or ``pose_index`` picks them."""
+    torch.manual_seed(0)
+    network = SDFNetwork(SDFConfig(pose_embed_dim=pose_embed_dim), box.low, box.high)
+    with torch.no_grad():
+        for layer in network.layers:  # weights on every input, not the init's zeros on the pose
+            layer.weight.normal_(0.0, 0.1)
+    points, rows = shell_points(box, 0.5, 300), pose_condition(torch.randn(4, 24, 3) * 0.5)
+    pick = torch.randint(0, 4, (300,))
+
+    def on_concatenation(pose_cond: torch.Tensor) -> torch.Tensor:
+        pose = pose_cond if network.pose_projection is None else network.pose_projection(pose_cond)
+        encoded = network.encoding(network.normalise(points))
+        full = torch.cat([encoded, pose.expand(len(points), -1)], dim=-1)
+        hidden = full
+        for index, layer in enumerate(network.layers[:-1]):
+            if index == network.config.skip_layer:
+                hidden = torch.cat([hidden, full], dim=-1) / 2**0.5
+            hidden = network.activation(layer(hidden))
+        return network.layers[-1](hidden)[:, 0] * network.scale
+
+    with torch.no_grad():
+        expected = on_concatenation(rows[pick])
+        assert torch.allclose(network(points, rows, pick), expected, atol=1e-6)
+        assert torch.allclose(network(points, rows[pick]), expected, atol=1e-6)
+        assert torch.allclose(network(points, rows[:1]), on_concatenation(rows[:1]), atol=1e-6)
+    with pytest.raises(ValueError, match="skip_layer"):
+        SDFNetwork(SDFConfig(skip_layer=0), box.low, box.high)
+
+
 def test_pose_condition_drops_the_global_orientation() -> None:
     pose = torch.zeros(3, 24, 3)
     pose[:, 0] = 1.0
