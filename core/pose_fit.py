@@ -82,6 +82,19 @@ _PRIOR_WEIGHTS = {
     "left_ankle": 2.0, "right_ankle": 2.0,
 }
 _DEFAULT_PRIOR_WEIGHT = 0.05
+# Per-axis overrides of the prior weight (axis-angle x, y, z in the joint's frame; None: the
+# joint's weight). Knees are hinges that flex about x (the body's left-right axis) and barely
+# turn about y or z; a thigh (along -y) barely twists about its own axis. Under a skirt, where
+# the thighs are hidden, an unconstrained knee swung 0.3-0.6 rad about y and z and the hip
+# twisted up to 0.9 rad: knee joints 35-103 mm off.
+_AXIS_PRIOR_WEIGHTS = {
+    "left_knee": (None, 8.0, 8.0), "right_knee": (None, 8.0, 8.0),
+    "left_hip": (None, 2.0, None), "right_hip": (None, 2.0, None),
+}
+# Knees do not bend backwards: flexion (x) stays above this (radians; trousers' knees were
+# tracked at -0.1 rad when they bent 0.2-0.5 rad forward).
+_KNEE_MIN_FLEXION = -0.05
+_KNEE_ROWS = [JOINT_INDEX["left_knee"] - 1, JOINT_INDEX["right_knee"] - 1]  # rows of joints 1..23
 _ANGLE_BOUNDS = {
     "spine1": 0.6, "spine2": 0.5, "spine3": 0.5, "neck": 0.6, "head": 0.7,
     "left_collar": 0.3, "right_collar": 0.3, "left_wrist": 1.0, "right_wrist": 1.0,
@@ -531,10 +544,12 @@ class PoseFitter:
         return torch.where(outside_sign * along > 0.0, outside, inside)
 
     def _prior(self, local_pose: torch.Tensor) -> torch.Tensor:
-        """Weighted L2 towards zero plus a stiff hinge beyond each joint's angle bound."""
+        """Weighted L2 towards zero (per axis-angle component) plus a stiff hinge beyond each
+        joint's angle bound and below the knees' least flexion."""
         angles = local_pose.norm(dim=-1)
         beyond = torch.relu(angles - self.angle_bounds)
-        return (self.prior_weights * (local_pose**2).sum(-1)).sum() + 100.0 * (beyond**2).sum()
+        backwards = torch.relu(_KNEE_MIN_FLEXION - local_pose[..., _KNEE_ROWS, 0])
+        return (self.prior_weights * local_pose**2).sum() + 100.0 * ((beyond**2).sum() + (backwards**2).sum())
 
     def _smoothness(self, local_pose: torch.Tensor, root: torch.Tensor, trans: torch.Tensor,
                     previous: tuple[torch.Tensor, ...] | None) -> torch.Tensor:
@@ -1086,13 +1101,13 @@ class GaussNewtonTracker:
 
     def _pose_terms(self, normal: _Normal, posed: _PosedFrame, state: FrameState, previous: FrameState,
                     predicted: FrameState, stiffness: np.ndarray) -> None:
-        """Adds the prior (towards zero, angle bounds) and smoothness (to the previous local pose,
+        """Adds the prior (towards zero, angle bounds, the knees' least flexion) and smoothness (to the previous local pose,
         to the predicted root and trans) terms."""
         options = self.options
         local_rows = np.zeros((NUM_JOINTS - 1, 3, _PARAMS))
         for joint in range(1, NUM_JOINTS):
             local_rows[joint - 1, :, 3 * joint: 3 * joint + 3] = posed.local_jacobian[joint - 1]
-        prior = options.prior_weight * np.repeat(self.prior_weights, 3)
+        prior = options.prior_weight * self.prior_weights.reshape(-1)
         normal.add(local_rows.reshape(-1, _PARAMS), state.local.reshape(-1), prior)
         smooth = options.smooth_weight / options.smooth_scale_rad**2 * np.repeat(stiffness, 3)
         normal.add(local_rows.reshape(-1, _PARAMS), (state.local - previous.local).reshape(-1), smooth)
@@ -1102,6 +1117,11 @@ class GaussNewtonTracker:
             direction = state.local[beyond] / angles[beyond, None]
             rows = np.einsum("jc,jcp->jp", direction, local_rows[beyond])
             normal.add(rows, angles[beyond] - self.angle_bounds[beyond], 100.0 * options.prior_weight)
+        flexion = state.local[_KNEE_ROWS, 0]
+        backwards = flexion < _KNEE_MIN_FLEXION
+        if backwards.any():
+            rows = local_rows[_KNEE_ROWS, 0][backwards]
+            normal.add(rows, flexion[backwards] - _KNEE_MIN_FLEXION, 100.0 * options.prior_weight)
         root_rows = np.zeros((3, _PARAMS))
         root_rows[:, :3] = np.eye(3)
         turn = Rotation.from_matrix(state.root @ predicted.root.T).as_rotvec()
@@ -1385,8 +1405,13 @@ def _area_weighted_subset(body: BodyModel, count: int, seed: int) -> torch.Tenso
 
 
 def _prior_tables(device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """(23,) prior weights and (23,) angle bounds of joints 1..23."""
+    """(23, 3) prior weights per axis-angle component and (23,) angle bounds of joints 1..23."""
     names = skeleton.JOINT_NAMES[1:]
-    weights = torch.tensor([_PRIOR_WEIGHTS.get(n, _DEFAULT_PRIOR_WEIGHT) for n in names], dtype=dtype, device=device)
+    weights = torch.tensor([[_PRIOR_WEIGHTS.get(n, _DEFAULT_PRIOR_WEIGHT)] * 3 for n in names], dtype=dtype,
+                           device=device)
+    for row, name in enumerate(names):
+        for axis, weight in enumerate(_AXIS_PRIOR_WEIGHTS.get(name, (None,) * 3)):
+            if weight is not None:
+                weights[row, axis] = weight
     bounds = torch.tensor([_ANGLE_BOUNDS.get(n, _DEFAULT_ANGLE_BOUND) for n in names], dtype=dtype, device=device)
     return weights, bounds

@@ -89,6 +89,22 @@ def test_gauss_newton_jacobians_match_finite_differences(body):
         assert np.abs(change).max() > 0.01  # the step moves the body
 
 
+def test_the_pose_prior_lets_knees_flex_forward_only_and_thighs_barely_twist(body):
+    """Knees are hinges about x that do not bend backwards; a thigh barely turns about its own
+    (y) axis. The prior energy of 0.4 rad each way says so."""
+    fitter = PoseFitter(body)
+
+    def prior(joint: str, rotation: tuple[float, float, float]) -> float:
+        local = torch.zeros(1, 23, 3, dtype=body.dtype)
+        local[0, JOINT_INDEX[joint] - 1] = torch.tensor(rotation, dtype=body.dtype)
+        return float(fitter._prior(local))
+
+    flexed = prior("left_knee", (0.4, 0.0, 0.0))
+    assert prior("left_knee", (0.0, 0.0, 0.4)) > 50 * flexed and prior("left_knee", (0.0, 0.4, 0.0)) > 50 * flexed
+    assert prior("right_knee", (-0.4, 0.0, 0.0)) > 50 * flexed
+    assert prior("left_hip", (0.0, 0.4, 0.0)) > 20 * prior("left_hip", (0.4, 0.0, 0.0))
+
+
 def test_clouds_without_a_person_give_a_clear_error(body):
     with pytest.raises(PoseInitError, match="No frame of the frames shows a person"):
         fit_pose_track([PointCloud.empty(), PointCloud.empty()], body=body)
