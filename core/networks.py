@@ -294,6 +294,8 @@ def _linear_of_concatenation(layer: nn.Linear, inputs: Tensor, pose: Tensor, pos
     posed = nn.functional.linear(pose, weight[:, width:], layer.bias)
     if pose_index is not None:
         posed = posed[pose_index]
+    elif posed.numel() == posed.shape[-1]:  # one pose for every point: its product is the layer's bias
+        return nn.functional.linear(inputs, weight[:, :width], posed.reshape(-1))
     return nn.functional.linear(inputs, weight[:, :width]) + posed
 
 
