@@ -42,7 +42,8 @@ same hidden points, in an older, symmetric form):
 * free space: body points in front of the observed surface, or projecting beside the
   person's silhouette onto pixels where the camera saw the scene behind them, are pushed back;
 * pose prior: weighted L2 towards zero for joints the depth barely sees (spine, neck,
-  collars, wrists, hands, feet) and a hinge beyond per-joint angle bounds;
+  collars, wrists, hands, feet) and, per axis, for the knees' turns other than flexion and the
+  thighs' twist; a hinge beyond per-joint angle bounds and against knees bending backwards;
 * temporal smoothness to the previous frame, per joint stiffer where the camera does not see
   the joint's body part now (a hidden limb holds its pose instead of drifting); an arm hidden
   while the other is seen is smoothed towards the mirror image of the other arm instead (seen
@@ -1101,8 +1102,8 @@ class GaussNewtonTracker:
 
     def _pose_terms(self, normal: _Normal, posed: _PosedFrame, state: FrameState, previous: FrameState,
                     predicted: FrameState, stiffness: np.ndarray) -> None:
-        """Adds the prior (towards zero, angle bounds, the knees' least flexion) and smoothness (to the previous local pose,
-        to the predicted root and trans) terms."""
+        """Adds the prior (towards zero, angle bounds, the knees' least flexion) and smoothness (to
+        the previous local pose, to the predicted root and trans) terms."""
         options = self.options
         local_rows = np.zeros((NUM_JOINTS - 1, 3, _PARAMS))
         for joint in range(1, NUM_JOINTS):
