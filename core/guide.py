@@ -4,7 +4,8 @@ PINA's posed SDF (paper sec. 3.3) is ``SDF(x_d) = min f_sdf(x_c, p)`` over every
 root ``x_c`` of ``Σ_j w_j(x_c) B_j x_c = x_d``. A search from SNARF's nine starting bones
 costs tens of skinning evaluations per root, most of them for starts that find nothing.
 Meshing only asks near the surface, and there the rig (the canonical mesh,
-:class:`core.rig.Rig`) skinned into the pose knows almost every answer:
+:class:`core.rig.Rig`), moved onto the pose's surface by one Newton step of the conditioned
+SDF and skinned into the pose, knows almost every answer:
 
 - a query ``x_d`` near guide vertex ``v`` (canonical ``v_c``, posed ``v_d``, exact Jacobian
   ``J_v`` of the skinning map there) has its root at ``v_c + J_v⁻¹ (x_d − v_d)`` up to
@@ -51,16 +52,18 @@ OVERLAP_CELL_M = 0.02  # posed cells in which the samples' canonical origins are
 FOLD_SPREAD_M = 0.02  # predicted roots in one posed cell spreading this far come from parts folded together
 DISTINCT_START_M = 0.005  # starts closer than this (canonical) would find the same root
 SAMPLE_NEIGHBOURS = 8  # nearest posed samples that start the search in an overlap
+PROJECTION_LIMIT_M = 0.05  # the rig's vertices move at most this far onto a pose's surface
 
 
 @dataclasses.dataclass(frozen=True)
 class GuideField:
     """What a rig's guide needs in canonical space, once per rig: the rig's vertices (V, 3)
-    and faces (F, 3), and sample points (S, 3) filling the body plus a margin of
-    ``SAMPLE_MARGIN_CELLS`` spacings; at both, the skinning network's weights (V or S, J)
-    and their Jacobians ∂w/∂x (V or S, J, 3) per metre."""
+    and faces (F, 3), its unit vertex normals (V, 3), and sample points (S, 3) filling the body
+    plus a margin of ``SAMPLE_MARGIN_CELLS`` spacings; at both, the skinning network's weights
+    (V or S, J) and their Jacobians ∂w/∂x (V or S, J, 3) per metre."""
 
     vertices: Tensor
+    normals: Tensor
     weights: Tensor
     weight_jacobians: Tensor
     faces: Tensor
@@ -76,7 +79,8 @@ class GuideField:
         samples = torch.as_tensor(_filling_samples(rig, spacing), dtype=torch.float32, device=device)
         weights, weight_jacobians = _weights_and_jacobians(skinning, vertices)
         sample_weights, sample_weight_jacobians = _weights_and_jacobians(skinning, samples)
-        return GuideField(vertices=vertices, weights=weights, weight_jacobians=weight_jacobians,
+        normals = torch.as_tensor(rig.normals, dtype=torch.float32, device=device)
+        return GuideField(vertices=vertices, normals=normals, weights=weights, weight_jacobians=weight_jacobians,
                           faces=torch.as_tensor(rig.faces, device=device), samples=samples,
                           sample_weights=sample_weights, sample_weight_jacobians=sample_weight_jacobians)
 
@@ -100,8 +104,8 @@ class PosedGuide:
         self.field, self.transforms, self.deformer = field, transforms, deformer
         self.sdf_net, self.condition = sdf_net, condition
         with torch.no_grad():
-            self.posed, jacobians = skin_with_jacobian(field.vertices, field.weights, field.weight_jacobians,
-                                                       transforms)
+            self.vertices, weights = self._projected_vertices()
+            self.posed, jacobians = skin_with_jacobian(self.vertices, weights, field.weight_jacobians, transforms)
             self.inverse = torch.linalg.inv(jacobians)
             blended = (field.sample_weights @ transforms[0, :, :3, :].flatten(-2)).unflatten(-1, (3, 4))
             self.posed_samples = (blended[..., :3] @ field.samples[..., None])[..., 0] + blended[..., 3]
@@ -114,6 +118,21 @@ class PosedGuide:
             self._searched_inverse = torch.linalg.inv(jacobians)
         self._tree = scipy.spatial.cKDTree(self.posed.cpu().numpy())
         self._sample_tree = scipy.spatial.cKDTree(self.posed_samples[self._searched].cpu().numpy())
+
+    def _projected_vertices(self) -> tuple[Tensor, Tensor]:
+        """The rig's canonical vertices (V, 3) moved onto this pose's surface and their skinning
+        weights (V, J), both to first order.
+
+        The rig is the surface at the training poses' mean conditioning; in another pose the
+        conditioned SDF ``f`` moves it by millimetres to centimetres (held-out motions: a
+        quartile of ±6 mm, a twentieth beyond 25 mm), and a guide a voxel off misses the cells
+        the surface crosses. One Newton step along the rig's normal (``|∇f| ≈ 1``),
+        ``v − f(v) n``, at most ``PROJECTION_LIMIT_M``; the weights follow by their Jacobian."""
+        field = self.field
+        offset = self.sdf_net(field.vertices, self.condition).clamp(-PROJECTION_LIMIT_M, PROJECTION_LIMIT_M)
+        step = -offset[:, None] * field.normals
+        weights = field.weights + (field.weight_jacobians @ step[..., None])[..., 0]
+        return field.vertices + step, weights
 
     def surface_points(self, voxel: np.ndarray) -> np.ndarray:
         """(M, 3) posed points on the guide's triangles, at most one ``voxel`` (3,) metres apart
@@ -159,7 +178,7 @@ class PosedGuide:
         _, nearest = self._tree.query(points.cpu().numpy())
         nearest = torch.from_numpy(nearest).to(points.device)
         inverse = self.inverse[nearest]
-        start = self.field.vertices[nearest] + (inverse @ (points - self.posed[nearest])[..., None])[..., 0]
+        start = self.vertices[nearest] + (inverse @ (points - self.posed[nearest])[..., None])[..., 0]
         return self.deformer.roots_near(points, start, inverse, self.transforms, ROOT_TOLERANCE_M, ROOT_STEPS,
                                         ROOT_DIVERGENCE_M)
 

@@ -168,6 +168,28 @@ def test_the_guided_posed_sdf_is_the_nine_bone_search_near_the_surface(model, bo
     assert ((guided - searched.sdf[0]).abs()[found] < 1e-3).float().mean() > 0.99
 
 
+def test_the_guide_moves_the_rig_onto_the_poses_surface(model, body_model):
+    """The rig is meshed at the mean training pose (no bulge); in the bent-knee pose the
+    conditioned surface bulges 3.2 cm out of it, and the guide's vertices follow it there
+    (one Newton step along the rig's normals), so the cells meshing evaluates first are the
+    ones the surface crosses."""
+    avatar = make_avatar(model, body_model, bulge=True)
+    rig = rig_avatar(avatar, RESOLUTION)
+    pose = torch.as_tensor(knee_motion(1).poses[:1], dtype=torch.float32)
+    with torch.no_grad(), cpu_compute(torch.device("cpu"), 1):
+        tfs = avatar.model.transforms(pose, torch.zeros(1, 3))
+        avatar.model.deformer.prepare(avatar.model.skinning, tfs)
+        condition = pose_condition(pose)
+        field = avatar.guide_field(rig)
+        guide = PosedGuide(field, tfs, avatar.model.deformer, avatar.model.sdf, condition)
+        before = avatar.model.sdf(field.vertices, condition).abs()
+        after = avatar.model.sdf(guide.vertices, condition).abs()
+    bulging = before > 0.01
+    assert bulging.sum() > 10 and float(before[bulging].max()) > 0.025
+    assert float(after[bulging].median()) < 0.003 and float(after[bulging].max()) < 0.5 * float(before[bulging].max())
+    assert float(after.mean()) < float(before.mean())
+
+
 def winding_numbers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Generalised winding numbers of a closed, possibly self-intersecting mesh at (N, 3)
     points: about 0 outside, 1 inside one layer, 2 where two parts of it overlap, half
