@@ -102,19 +102,6 @@ class PinaModel(nn.Module):
         posed, _ = self._skinning_transforms(pose, trans, self.bind_joints[None])
         return posed @ self.canonical_inverse[None]
 
-    # ------------------------------------------------------------------ queries
-    def canonical_sdf(self, xc: torch.Tensor, pose: torch.Tensor | None = None) -> torch.Tensor:
-        """f_sdf at canonical points (N, 3) for one pose (24, 3) (rest conditioning if None)."""
-        pose = torch.zeros(1, 24, 3, device=xc.device, dtype=xc.dtype) if pose is None else pose.reshape(1, 24, 3)
-        return self.sdf(xc, pose_condition(pose))
-
-    def posed_sdf(self, xd: torch.Tensor, pose: torch.Tensor, trans: torch.Tensor):
-        """SDF at posed points xd (B, N, 3) for poses (B, 24, 3), (B, 3): min over the
-        canonical correspondences (see :func:`core.deformer.posed_sdf`)."""
-        tfs = self.transforms(pose, trans)
-        self.deformer.prepare(self.skinning, tfs)
-        return posed_sdf(self.sdf, self.deformer, xd, tfs, pose_condition(pose).detach())
-
     # ------------------------------------------------------------------ losses
     def pretrain_loss_dict(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Stage 1, canonical space: match the fitted body's SDF and skinning weights.
