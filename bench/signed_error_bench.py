@@ -17,24 +17,16 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-import open3d as o3d
 import torch
 import trimesh
 
 from capture.synthetic import load_ground_truth
 from core.avatar import Avatar
 from core.body import BodyModel
+from core.body_sdf import BodySDF
 from core.evaluation import evaluation_frames
 
 SAMPLES = 100_000
-
-
-def signed_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    """(P,) signed distance (metres, outside +) of ``points`` (P, 3) to a closed ``mesh``."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32)), nsamples=3).numpy()
 
 
 def side_errors(prediction: trimesh.Trimesh, truth: trimesh.Trimesh) -> tuple[float, float]:
@@ -42,7 +34,7 @@ def side_errors(prediction: trimesh.Trimesh, truth: trimesh.Trimesh) -> tuple[fl
     (at the origin of the camera frame) and of the surface facing away."""
     points, faces = trimesh.sample.sample_surface(prediction, SAMPLES, seed=0)
     towards = np.einsum("ij,ij->i", prediction.face_normals[faces], -points) > 0
-    distance = 1000 * signed_distance(truth, points)
+    distance = 1000 * BodySDF(truth.vertices, truth.faces).signed_distance(torch.from_numpy(points), rays=3).numpy()
     return float(np.median(distance[towards])), float(np.median(distance[~towards]))
 
 

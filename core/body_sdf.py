@@ -38,13 +38,14 @@ class BodySDF:
             o3d.core.Tensor(_numpy(vertices, np.float32)), o3d.core.Tensor(_numpy(faces, np.uint32))
         )
 
-    def signed_distance(self, points: torch.Tensor) -> torch.Tensor:
-        """(N,) signed distances (metres, negative inside) of (N, 3) points, on their device.
+    def signed_distance(self, points: torch.Tensor, rays: int = 1) -> torch.Tensor:
+        """(N,) signed distances (metres, negative inside) of (N, 3) points, on their device; the
+        sign by the parity of ``rays`` rays (odd; 3: the majority, robust to a ray grazing an edge).
 
         Not differentiable: the gradient direction is ``points - closest(points).points``.
         """
         query = o3d.core.Tensor(_numpy(points, np.float32))
-        distance = self._scene.compute_signed_distance(query).numpy()
+        distance = self._scene.compute_signed_distance(query, nsamples=rays).numpy()
         return torch.from_numpy(distance).to(points.device, points.dtype)
 
     def closest(self, points: torch.Tensor) -> ClosestPoints:
