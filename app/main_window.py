@@ -551,9 +551,12 @@ class MainWindow(QMainWindow):
         self._start_pose_task(PoseTask(path, fit=False, device=self.settings.device))
 
     def start_pose_fit(self) -> None:
-        """Fit poses to every frame of the open recording (as a Fit does first)."""
+        """Fit poses to every frame of the open recording (as a Fit does first). A lookup of its
+        saved poses that has answered but whose thread is still ending does not swallow the click:
+        the fit starts once it has stopped (:meth:`_start_pose_task`)."""
         info = self._recording_info
-        if info is None or self._pose_task is not None or info.path != self._recording:
+        fitting = self._pose_task is not None and self._pose_task.fits
+        if info is None or fitting or info.path != self._recording:
             return
         task = PoseTask(info.path, fit=True, device=self.settings.device)
         task.progress.connect(self._on_pose_progress)

@@ -531,12 +531,12 @@ class PoseTask(Task):
 
     def __init__(self, recording: Path, *, fit: bool, device: str = "cpu") -> None:
         super().__init__()
-        self.recording, self._fit, self._device = Path(recording), fit, device
+        self.recording, self.fits, self._device = Path(recording), fit, device
 
     def work(self) -> SkeletonTrack | None:
         from core.pose_init import fit_recording_poses, load_cached
 
-        if self._fit:
+        if self.fits:
             track = fit_recording_poses(self.recording, device=self._device,
                                         progress=lambda done, total: self.progress.emit((done, total)),
                                         should_stop=lambda: self.cancelled, reuse=True)
