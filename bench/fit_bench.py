@@ -60,7 +60,8 @@ def ground_truth_poses(recording: Path) -> PoseTrack:
     count = len(truth.pose)
     return PoseTrack(poses=truth.pose.astype(np.float32), trans=truth.trans.astype(np.float32),
                      phenotype=truth.phenotype.astype(np.float32), status=np.zeros(count, np.uint8),
-                     residual_mm=np.zeros(count, np.float32), frame_indices=np.arange(count))
+                     residual_mm=np.zeros(count, np.float32), frame_indices=np.arange(count),
+                     thickness=np.zeros((count, 24), np.float32))
 
 
 def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[float, float]:

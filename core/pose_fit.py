@@ -24,8 +24,17 @@ Two optimisers share the terms below:
   last good pose, its constant-velocity prediction, the first frame's A-pose arm, the mirror of
   the other arm), the lowest misfit kept (:meth:`PoseFitter._recover_arms`).
 
+The tracker fits a *clothed* body: each joint's body part carries a clothing thickness (metres,
+−0.5 to 4 cm, one unknown per joint, blended over the surface by the skinning weights), and the
+surface the terms below compare with the camera's lies that far out along the body's normals. The
+thickness changes slowly from frame to frame (a garment keeps it), so it gathers the views of the
+whole turn; it is observable because the garment widens the silhouette as well as moving the
+surface towards the camera. Fitted as skin instead, a garment pulled the body onto its own
+surface: on the 300-frame captures the torso under a 3.5 cm quilted top sat 21 mm too close to
+the camera (the arms 28 mm), the legs in loose trousers 26 mm.
+
 Terms (Gauss–Newton; the Adam energy :meth:`PoseFitter.energy` has the data terms, with the
-same hidden points, in an older, symmetric form):
+same hidden points, in an older, symmetric form, on the bare body):
 
 * visibility, decided projectively (:class:`_RayLookup`): a body point is hidden where the
   observed surface at its own pixel lies more than ``occlusion_gap_m`` in front of it (a leg
@@ -150,6 +159,12 @@ class PoseFitOptions:
         body_to_points_weight, free_space_weight, silhouette_weight, prior_weight, smooth_weight,
             keypoint_weight: term weights.
         smooth_scale_rad, smooth_scale_m: expected frame-to-frame change (30 fps).
+        thickness_scale_m: expected frame-to-frame change of the clothing thickness (metres);
+            the first frame's, from nothing, by ``first_thickness_scale_m``.
+        thickness_bounds_m: the clothing thickness's range (metres): a little below zero takes
+            up limbs that the camera sees thinner than the body model's (edge pixels lost,
+            a slimmer person), the top keeps a skirt, which is no offset of the legs, from
+            inflating the thighs into it (skirt 14.0 → 12.7 mm mean joint error at 4 cm, from 6).
         local_velocity: share of each arm joint's last frame-to-frame change that the smoothness
             expects again (1: constant velocity; 0: the pose held), times the share of its body
             part the camera sees (a hidden arm holds still): 60–130 of the 300-frame routine,
@@ -211,6 +226,9 @@ class PoseFitOptions:
     smooth_scale_rad: float = 0.05
     smooth_scale_m: float = 0.02
     keypoint_weight: float = 0.2
+    thickness_scale_m: float = 0.01
+    first_thickness_scale_m: float = 0.05
+    thickness_bounds_m: tuple[float, float] = (-0.005, 0.04)
     min_points: int = 300
     silhouette_margin_px: int = 4
     bad_start_residual_mm: float = 40.0
@@ -340,11 +358,13 @@ def _fit_pinhole(points: np.ndarray, pixels: np.ndarray) -> np.ndarray:
 class FitResult:
     """Fitted frames: pose (B, 24, 3) and trans (B, 3) in the depth-camera frame, and each
     frame's residual (B,) in mm: mean distance of its observed points to the body surface
-    (each capped at 100 mm, so that a few stray points cannot dominate)."""
+    (each capped at 100 mm, so that a few stray points cannot dominate); from the Gauss–Newton
+    tracker also each frame's clothing thickness (B, 24) per joint's body part (metres)."""
 
     pose: torch.Tensor
     trans: torch.Tensor
     residual_mm: torch.Tensor
+    thickness: torch.Tensor | None = None
 
 
 @dataclasses.dataclass
@@ -666,9 +686,11 @@ class PoseFitter:
         anchor_state = FrameState.of(anchor, 0)
         begin = anchor_state if start is None else FrameState.of(start, 0)
         state, residual_mm = self._tracker.fit_frame(observation, anchor_state, None, start=begin,
-                                                     iterations=self.options.first_gauss_newton_iterations)
+                                                     iterations=self.options.first_gauss_newton_iterations,
+                                                     thickness_scale_m=self.options.first_thickness_scale_m)
         as_tensor = lambda values: torch.as_tensor(np.asarray(values), dtype=self.body.dtype, device=self.device)  # noqa: E731
-        return FitResult(as_tensor(state.pose()[None]), as_tensor(state.trans[None]), as_tensor([residual_mm]))
+        return FitResult(as_tensor(state.pose()[None]), as_tensor(state.trans[None]), as_tensor([residual_mm]),
+                         as_tensor(state.thickness[None]))
 
     def stature_phenotype(self, stature_m: float) -> torch.Tensor:
         """The average phenotype with its ``height`` parameter set so that the bind body (standing)
@@ -718,7 +740,7 @@ class PoseFitter:
         earlier = previous if len(previous.pose) > 1 else before_previous
         if earlier is not None:
             history.insert(0, FrameState.of(earlier, -2 if earlier is previous else -1))
-        poses, translations, residuals = [], [], []
+        poses, translations, residuals, thicknesses = [], [], [], []
         for observation in observations:
             state, residual_mm = self._tracker.fit_frame(observation, history[-1], history[-2] if len(history) > 1 else None)
             if self._residual_jumped(residual_mm):
@@ -731,8 +753,9 @@ class PoseFitter:
             poses.append(state.pose())
             translations.append(state.trans)
             residuals.append(residual_mm)
+            thicknesses.append(state.thickness)
         as_tensor = lambda values: torch.as_tensor(np.stack(values), dtype=self.body.dtype, device=self.device)  # noqa: E731
-        return FitResult(as_tensor(poses), as_tensor(translations), as_tensor(residuals))
+        return FitResult(as_tensor(poses), as_tensor(translations), as_tensor(residuals), as_tensor(thicknesses))
 
     def _residual_jumped(self, residual_mm: float) -> bool:
         """Whether a tracked frame's residual (mm) lies far above the recent frames' median."""
@@ -827,17 +850,23 @@ def _with_arm(local: np.ndarray, source: np.ndarray, side: str) -> np.ndarray:
 @dataclasses.dataclass
 class FrameState:
     """One frame's pose as the Gauss–Newton tracker holds it (numpy, float64, depth-camera frame):
-    root (3, 3) pelvis orientation, local (23, 3) axis-angle of joints 1..23, trans (3,) metres."""
+    root (3, 3) pelvis orientation, local (23, 3) axis-angle of joints 1..23, trans (3,) metres;
+    thickness (24,) metres: the clothing over each joint's body part (the surface the camera sees
+    lies this far out along the body's normals, blended by the skinning weights)."""
 
     root: np.ndarray
     local: np.ndarray
     trans: np.ndarray
+    thickness: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
 
     @classmethod
     def of(cls, result: FitResult, row: int) -> "FrameState":
         pose = result.pose[row].detach().cpu().double().numpy()
-        return cls(Rotation.from_rotvec(pose[0]).as_matrix(), pose[1:].copy(),
-                   result.trans[row].detach().cpu().double().numpy().copy())
+        state = cls(Rotation.from_rotvec(pose[0]).as_matrix(), pose[1:].copy(),
+                    result.trans[row].detach().cpu().double().numpy().copy())
+        if result.thickness is not None:
+            state.thickness = result.thickness[row].detach().cpu().double().numpy().copy()
+        return state
 
     def pose(self) -> np.ndarray:
         """(24, 3) axis-angle, joint 0 the root orientation in the depth-camera frame."""
@@ -846,12 +875,12 @@ class FrameState:
 
 @dataclasses.dataclass
 class _PosedFrame:
-    """The body points of one state with their Jacobians (numpy, depth-camera frame).
+    """The clothed body points of one state with their Jacobians (numpy, depth-camera frame).
 
-    points, normals (M, 3); joints (24, 3); jacobian (M, 3, 75): d point / d (24 world-frame
-    rotation increments about each joint, each turning the joint's subtree about the joint, then
-    the pelvis translation); local_jacobian (23, 3, 3): d local axis-angle / d world increment
-    of joints 1..23 (first order)."""
+    points, normals (M, 3); joints (24, 3); jacobian (M, 3, 99): d point / d (24 world-frame
+    rotation increments about each joint, each turning the joint's subtree about the joint, the
+    pelvis translation, the 24 clothing thicknesses); local_jacobian (23, 3, 3): d local
+    axis-angle / d world increment of joints 1..23 (first order)."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -861,20 +890,22 @@ class _PosedFrame:
 
 
 class _Normal:
-    """Accumulates weighted linearised residuals into Gauss–Newton normal equations (75 unknowns)."""
+    """Accumulates weighted linearised residuals into Gauss–Newton normal equations (99 unknowns)."""
 
     def __init__(self) -> None:
         self.hessian = np.zeros((_PARAMS, _PARAMS))
         self.gradient = np.zeros(_PARAMS)
 
     def add(self, jacobian: np.ndarray, residual: np.ndarray, weight: np.ndarray | float) -> None:
-        """Rows jacobian (R, 75), residuals (R,), per-row weights (R,) or one weight."""
+        """Rows jacobian (R, 99), residuals (R,), per-row weights (R,) or one weight."""
         weighted = jacobian * np.broadcast_to(weight, residual.shape)[:, None]
         self.hessian += weighted.T @ jacobian
         self.gradient += weighted.T @ residual
 
 
-_PARAMS = 3 * NUM_JOINTS + 3
+_TRANS_COLUMNS = slice(3 * NUM_JOINTS, 3 * NUM_JOINTS + 3)  # unknowns: 24 rotation increments, trans,
+_THICKNESS_COLUMNS = slice(3 * NUM_JOINTS + 3, 4 * NUM_JOINTS + 3)  # then 24 clothing thicknesses
+_PARAMS = 4 * NUM_JOINTS + 3
 _ARM_CHAINS = {side: [JOINT_INDEX[f"{side}_{part}"] for part in ("shoulder", "elbow", "wrist", "hand")]
                for side in ("left", "right")}  # joints (0..23) of each arm, from the shoulder down
 _ARM_ROWS = np.isin(np.arange(1, NUM_JOINTS), sum(_ARM_CHAINS.values(), [])).astype(np.float64)  # (23,) 1 on arms
@@ -898,8 +929,10 @@ class GaussNewtonTracker:
     """Per-frame pose tracking by Gauss–Newton (iteratively reweighted least squares).
 
     Unknowns per frame: a world-frame rotation increment about each of the 24 joints (moving
-    that joint's subtree) and the pelvis translation, whose Jacobians follow in closed form from
-    linear blend skinning (no autograd): 75 × 75 normal equations, a few iterations per frame.
+    that joint's subtree), the pelvis translation and the clothing thickness of each joint's
+    part, whose Jacobians follow in closed form from linear blend skinning (no autograd):
+    99 × 99 normal equations, a few iterations per frame. The body points are those of the
+    clothed surface (the skinned body offset along its normals by the thickness).
     The phenotype is the fitter's (fixed after the first frame). Terms, each robust
     (Geman–McClure weights recomputed every iteration):
 
@@ -954,21 +987,34 @@ class GaussNewtonTracker:
         per_joint = np.einsum("jrc,mc->mjr", rotations, bind_points) + offsets
         contributions = self.weights[..., None] * per_joint
         points = contributions.sum(1)
-        normals = np.einsum("mj,jrc,mc->mr", self.weights, rotations, bind_normals)
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
+        normal_contributions = self.weights[..., None] * np.einsum("jrc,mc->mjr", rotations, bind_normals)
+        blended = normal_contributions.sum(1)
+        length = np.maximum(np.linalg.norm(blended, axis=1), 1e-9)
+        normals = blended / length[:, None]
         lever = np.einsum("kj,mjc->mkc", self.subtree, contributions) - self.subtree_weights[..., None] * joints
+        thickness = self.weights @ state.thickness
+        points = points + thickness[:, None] * normals  # the clothed surface, whose offset turns with the
+        # blended normal: a world increment ω about joint k turns the blended normal's subtree-k part U_k,
+        # d n = (I - n nᵀ)(ω × U_k) / |blended|, so d (t n) = -(t / |blended|) ([U_k]× - n (n × U_k)ᵀ) ω
+        subtree_normals = np.einsum("kj,mjc->mkc", self.subtree, normal_contributions)
+        share = (thickness / length)[:, None, None]
+        turns = -_skew(lever + share * subtree_normals)  # (M, 24, 3, 3): d point / d increment about each joint
+        turns += share[..., None] * normals[:, None, :, None] * np.cross(normals[:, None], subtree_normals)[:, :, None]
         jacobian = np.zeros((len(points), 3, _PARAMS))
-        jacobian[:, :, : 3 * NUM_JOINTS] = -_skew(lever).transpose(0, 2, 1, 3).reshape(len(points), 3, -1)
-        jacobian[:, :, 3 * NUM_JOINTS:] = np.eye(3)
+        jacobian[:, :, : 3 * NUM_JOINTS] = turns.transpose(0, 2, 1, 3).reshape(len(points), 3, -1)
+        jacobian[:, :, _TRANS_COLUMNS] = np.eye(3)
+        jacobian[:, :, _THICKNESS_COLUMNS] = normals[:, :, None] * self.weights[:, None, :]
         parents = list(skeleton.PARENTS[1:])
         local_jacobian = self.rest_world[parents] @ rotations[parents].transpose(0, 2, 1)
         return _PosedFrame(points, normals, joints, jacobian, local_jacobian)
 
     def fit_frame(self, observation: Observation, previous: FrameState, before: FrameState | None,
-                  start: FrameState | None = None, iterations: int | None = None) -> tuple[FrameState, float]:
+                  start: FrameState | None = None, iterations: int | None = None,
+                  thickness_scale_m: float | None = None) -> tuple[FrameState, float]:
         """One frame's state and residual (mm), smoothed towards ``previous`` (local pose; the arms
         moving on as in ``before`` → ``previous`` where seen, a hidden arm towards the mirror of a
-        seen one) and the constant-velocity prediction from ``before`` and ``previous`` (root,
+        seen one; clothing thickness, expected to change by ``thickness_scale_m``, default the
+        options') and the constant-velocity prediction from ``before`` and ``previous`` (root,
         trans), starting from ``start`` (default: the prediction)."""
         predicted = _predict(previous, before)
         floor = self.fitter.clip_floor(observation)
@@ -988,6 +1034,7 @@ class GaussNewtonTracker:
                     self.options.local_velocity * (_ARM_ROWS * fraction)[:, None] * (previous.local - before.local))
             anchor = dataclasses.replace(previous, local=mirrored_arms(moving, state.local, twinned))
             self._pose_terms(normal, posed, state, anchor, predicted, stiffness)
+            self._thickness_terms(normal, state, anchor, thickness_scale_m or self.options.thickness_scale_m)
             if observation.keypoints is not None:
                 self._keypoint_terms(normal, posed, observation.keypoints.detach().cpu().double().numpy())
             if floor is not None:
@@ -1128,8 +1175,22 @@ class GaussNewtonTracker:
         turn = Rotation.from_matrix(state.root @ predicted.root.T).as_rotvec()
         normal.add(root_rows, turn, options.smooth_weight / options.smooth_scale_rad**2)
         trans_rows = np.zeros((3, _PARAMS))
-        trans_rows[:, 3 * NUM_JOINTS:] = np.eye(3)
+        trans_rows[:, _TRANS_COLUMNS] = np.eye(3)
         normal.add(trans_rows, state.trans - predicted.trans, options.smooth_weight / options.smooth_scale_m**2)
+
+    def _thickness_terms(self, normal: _Normal, state: FrameState, previous: FrameState, scale_m: float) -> None:
+        """Adds the clothing thickness's smoothness (to the previous frame's, expected to change by
+        ``scale_m``: a garment keeps its thickness, so the estimate gathers the views of the whole
+        turn) and its bounds."""
+        options = self.options
+        rows = np.zeros((NUM_JOINTS, _PARAMS))
+        rows[:, _THICKNESS_COLUMNS] = np.eye(NUM_JOINTS)
+        normal.add(rows, state.thickness - previous.thickness, options.smooth_weight / scale_m**2)
+        low, high = options.thickness_bounds_m
+        beyond = np.minimum(state.thickness - low, 0.0) + np.maximum(state.thickness - high, 0.0)
+        if beyond.any():
+            outside = beyond != 0.0
+            normal.add(rows[outside], beyond[outside], 100.0 * options.smooth_weight / options.thickness_scale_m**2)
 
     def _floor_terms(self, normal: _Normal, posed: _PosedFrame, state: FrameState, floor: Plane) -> None:
         """Adds the gravity prior (the pelvis's up axis towards the floor's normal, robust) and the
@@ -1157,7 +1218,7 @@ class GaussNewtonTracker:
         options = self.options
         for joint in known:
             rows = np.zeros((3, _PARAMS))
-            rows[:, 3 * NUM_JOINTS:] = np.eye(3)
+            rows[:, _TRANS_COLUMNS] = np.eye(3)
             ancestor = skeleton.PARENTS[joint]
             while ancestor >= 0:
                 rows[:, 3 * ancestor: 3 * ancestor + 3] = -_skew(posed.joints[joint] - posed.joints[ancestor])
@@ -1301,7 +1362,7 @@ def _gm_cost(squared: torch.Tensor, scale: float) -> torch.Tensor:
 
 
 def _solve(normal: _Normal, damping: float) -> np.ndarray:
-    """Levenberg–Marquardt step (75,) of the accumulated normal equations."""
+    """Levenberg–Marquardt step (99,) of the accumulated normal equations."""
     hessian = normal.hessian + damping * np.diag(np.diag(normal.hessian)) + 1e-9 * np.eye(_PARAMS)
     return -np.linalg.solve(hessian, normal.gradient)
 
@@ -1312,15 +1373,16 @@ def apply_step(state: FrameState, step: np.ndarray, local_jacobian: np.ndarray) 
     root = Rotation.from_rotvec(increments[0]).as_matrix() @ state.root
     local_increments = np.einsum("jrc,jc->jr", local_jacobian, increments[1:])
     local = (Rotation.from_rotvec(local_increments) * Rotation.from_rotvec(state.local)).as_rotvec()
-    return FrameState(root, local, state.trans + step[3 * NUM_JOINTS:])
+    return FrameState(root, local, state.trans + step[_TRANS_COLUMNS], state.thickness + step[_THICKNESS_COLUMNS])
 
 
 def _predict(previous: FrameState, before: FrameState | None) -> FrameState:
-    """Constant-velocity prediction of root and trans; the local pose held."""
+    """Constant-velocity prediction of root and trans; the local pose and the clothing held."""
     if before is None:
         return dataclasses.replace(previous)
     turn = Rotation.from_matrix(previous.root @ before.root.T).as_matrix()
-    return FrameState(turn @ previous.root, previous.local.copy(), 2.0 * previous.trans - before.trans)
+    return FrameState(turn @ previous.root, previous.local.copy(), 2.0 * previous.trans - before.trans,
+                      previous.thickness.copy())
 
 
 def _skew(vectors: np.ndarray) -> np.ndarray:

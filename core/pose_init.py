@@ -43,8 +43,8 @@ from core.pointcloud import PointCloud, person_cloud_and_floor
 from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
 
-POSES_VERSION = 5  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
-# 5: per-axis joint prior (knee hinges, thigh twist)
+POSES_VERSION = 6  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
+# 5: per-axis joint prior (knee hinges, thigh twist); 6: clothing thickness per body part
 KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
 """Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
 
@@ -74,6 +74,8 @@ class PoseTrack:
         residual_mm: (N,) float32 mean distance of a frame's points to the fitted body (mm,
             each point capped at 100 mm); NaN where the frame was not fitted.
         frame_indices: (N,) int64 recording frame index of each entry.
+        thickness: (N, 24) float32 metres, the clothing over each joint's body part as the
+            tracker estimated it (see :mod:`core.pose_fit`); NaN where the frame was not fitted.
     """
 
     poses: np.ndarray
@@ -82,6 +84,7 @@ class PoseTrack:
     status: np.ndarray
     residual_mm: np.ndarray
     frame_indices: np.ndarray
+    thickness: np.ndarray
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -90,6 +93,13 @@ class PoseTrack:
     def valid(self) -> np.ndarray:
         """(N,) bool: frames whose pose is a fit of their own (not interpolated)."""
         return self.status == FrameStatus.FITTED
+
+    @property
+    def clothing_thickness_m(self) -> np.ndarray:
+        """(24,) float32 metres: the clothing over each joint's body part for the whole clip
+        (the median over the fitted frames; a garment keeps its thickness); zeros when none."""
+        values = self.thickness[self.valid]
+        return np.median(values, 0).astype(np.float32) if len(values) else np.zeros(NUM_JOINTS, np.float32)
 
     @property
     def mean_residual_mm(self) -> float:
@@ -103,7 +113,7 @@ class PoseTrack:
         stamp = _file_stamp(recording) if recording is not None else (-1, -1)
         np.savez_compressed(
             path, version=np.int64(POSES_VERSION), poses=self.poses, trans=self.trans, phenotype=self.phenotype,
-            status=self.status, residual_mm=self.residual_mm, frame_indices=self.frame_indices,
+            status=self.status, residual_mm=self.residual_mm, frame_indices=self.frame_indices, thickness=self.thickness,
             recording_size=np.int64(stamp[0]), recording_mtime_ns=np.int64(stamp[1]),
         )
 
@@ -120,7 +130,8 @@ class PoseTrack:
         except (OSError, ValueError, KeyError) as error:
             raise PoseInitError(f"{path} is not a readable poses file ({error}); delete it to refit.") from error
         count = len(track.poses)
-        if track.poses.shape != (count, NUM_JOINTS, 3) or track.trans.shape != (count, 3) or track.phenotype.shape != (6,):
+        if (track.poses.shape != (count, NUM_JOINTS, 3) or track.trans.shape != (count, 3)
+                or track.phenotype.shape != (6,) or track.thickness.shape != (count, NUM_JOINTS)):
             raise PoseInitError(f"{path} holds poses of the wrong shapes; delete it to refit.")
         return track
 
@@ -206,7 +217,7 @@ def fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]],
     depth image, for bare clouds (taken from the calibration otherwise), enables the
     out-of-view check. ``name`` is used in error messages. See :func:`fit_recording_poses`.
 
-    NumPy's BLAS runs single-threaded meanwhile: the tracker's products (75 unknowns, ~10³ rows)
+    NumPy's BLAS runs single-threaded meanwhile: the tracker's products (99 unknowns, ~10³ rows)
     gain nothing from threads, and idle-spinning BLAS threads on a busy 2-core CPU made each
     frame ~2.5× slower (0.55 → 0.21 s per frame, measured with other jobs running).
     """
@@ -263,7 +274,7 @@ class _Tracker:
         self.pending: list[tuple[int, Observation]] = []
         self.sizes: list[tuple[int, int] | None] = []
         self.pinholes: dict[int, np.ndarray] = {}
-        self.fits: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self.fits: dict[int, tuple[np.ndarray, np.ndarray, float, np.ndarray]] = {}
         self.last: FitResult | None = None
         self.before_last: FitResult | None = None
 
@@ -292,8 +303,9 @@ class _Tracker:
     def _store(self, positions: list[int], result: FitResult) -> None:
         self.before_last, self.last = self.last, result
         for row, position in enumerate(positions):
+            thickness = np.zeros(NUM_JOINTS) if result.thickness is None else result.thickness[row].cpu().numpy()
             self.fits[position] = (result.pose[row].cpu().numpy(), result.trans[row].cpu().numpy(),
-                                   float(result.residual_mm[row]))
+                                   float(result.residual_mm[row]), thickness)
 
     def result(self, indices: np.ndarray) -> PoseTrack:
         """The track: fitted frames, flagged frames interpolated from their valid neighbours."""
@@ -304,9 +316,10 @@ class _Tracker:
         poses = np.zeros((count, NUM_JOINTS, 3), np.float32)
         trans = np.zeros((count, 3), np.float32)
         residual = np.full(count, np.nan, np.float32)
+        thickness = np.full((count, NUM_JOINTS), np.nan, np.float32)
         status = np.full(count, FrameStatus.NO_PERSON, np.uint8)
-        for position, (pose, translation, error) in self.fits.items():
-            poses[position], trans[position], residual[position] = pose, translation, error
+        for position, (pose, translation, error, clothing) in self.fits.items():
+            poses[position], trans[position], residual[position], thickness[position] = pose, translation, error, clothing
             status[position] = FrameStatus.FITTED
         status[_bad_fits(residual, status)] = FrameStatus.BAD_FIT
         status[self._out_of_view(poses, trans, status)] = FrameStatus.OUT_OF_VIEW
@@ -314,7 +327,7 @@ class _Tracker:
             raise PoseInitError(f"No frame of {self.name} could be fitted with the body in view.")
         poses, trans = interpolate_invalid(poses, trans, status == FrameStatus.FITTED)
         phenotype = self.fitter.phenotype.cpu().numpy().astype(np.float32)
-        return PoseTrack(poses, trans, phenotype, status, residual, indices)
+        return PoseTrack(poses, trans, phenotype, status, residual, indices, thickness)
 
     def _out_of_view(self, poses: np.ndarray, trans: np.ndarray, status: np.ndarray) -> np.ndarray:
         """(N,) bool: fitted frames with more than a quarter of the body's joints outside the image."""

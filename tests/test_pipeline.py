@@ -36,7 +36,8 @@ def pose_track(frame_indices: list[int], status: list[int] | None = None) -> Pos
     poses[:, 0, 0] = frame_indices
     return PoseTrack(poses, np.zeros((count, 3), np.float32), np.full(6, 0.5, np.float32),
                      np.asarray(status or [FrameStatus.FITTED] * count, np.uint8),
-                     np.zeros(count, np.float32), np.asarray(frame_indices, np.int64))
+                     np.zeros(count, np.float32), np.asarray(frame_indices, np.int64),
+                     np.zeros((count, 24), np.float32))
 
 
 def test_fit_data_keeps_the_frames_with_a_person_and_their_tracked_poses(monkeypatch):

@@ -72,15 +72,17 @@ def test_fit_recovers_known_poses_and_interpolates_a_frame_without_person(body, 
 
 
 def test_gauss_newton_jacobians_match_finite_differences(body):
-    """The closed-form skinning Jacobians (world increments about each joint, pelvis translation)
-    predict how the body points move when a step is applied to the pose."""
+    """The closed-form skinning Jacobians (world increments about each joint, pelvis translation,
+    clothing thickness per joint) predict how the clothed body's points move when a step is
+    applied to the state."""
     tracker = GaussNewtonTracker(PoseFitter(body))
     rng = np.random.default_rng(1)
     state = FrameState(Rotation.from_rotvec([0.1, 2.0, 0.3]).as_matrix(), rng.normal(0.0, 0.3, (23, 3)),
-                        np.array([0.1, 0.2, 2.5]))
+                       np.array([0.1, 0.2, 2.5]), rng.uniform(-0.01, 0.05, 24))
     posed = tracker.posed(state)
     step = 1e-3
-    for column in (0, 5, 3 * 16 + 2, 3 * 20 + 1, 73):  # root, left hip, shoulder, wrist, trans y
+    spine2_thickness = 75 + JOINT_INDEX["spine2"]
+    for column in (0, 5, 3 * 16 + 2, 3 * 20 + 1, 73, spine2_thickness):  # root, left hip, shoulder, wrist, trans y
         increment = np.zeros(posed.jacobian.shape[-1])
         increment[column] = step
         moved = tracker.posed(apply_step(state, increment, posed.local_jacobian))
@@ -278,6 +280,40 @@ def test_legs_hidden_under_a_skirt_stay_under_it(body, pitched_clip, pitched_fit
     cloud = person_cloud(frames[0], calibration)
     shins = np.abs(cloud.points[:, None] - true_joints[0, legs[2:]]).max(-1).min(-1) < 0.08  # near an ankle
     assert shins.sum() > 500
+
+
+@pytest.fixture(scope="module")
+def padded_clip():
+    """6 frames of the capture routine of a subject in a quilted top (3.5 cm thick over the
+    torso and arms) and their true joints in the camera frame."""
+    subject = BodySubject(motion="routine", garments=SUBJECTS["top"], num_frames=6)
+    source = SyntheticSource(subject, render_color=False)
+    frames = [source.frame(index) for index in range(6)]
+    world_to_camera = source.ground_truth(0).world_to_camera
+    joints = np.stack([subject.body_pose(index).transformed(world_to_camera).joints for index in range(6)])
+    return frames, source.calibration, joints
+
+
+def test_a_thick_garment_does_not_pull_the_body_towards_the_camera(body, padded_clip):
+    """The camera sees the garment's surface, 3.5 cm outside the body: fitted as if it were the
+    skin, the torso came 3 cm too close to the camera (along each joint's ray); the tracker's
+    clothing thickness per body part takes it up instead."""
+    frames, calibration, true_joints = padded_clip
+    trunk = [JOINT_INDEX[name] for name in ("pelvis", "spine1", "spine2", "spine3")]
+
+    def fit(options: PoseFitOptions) -> tuple[float, PoseTrack]:
+        """The trunk joints' mean offset along their camera rays (mm; < 0: too close) and the track."""
+        track = fit_pose_track([(frame, calibration) for frame in frames], body=body, options=options)
+        with torch.no_grad():
+            joints = body(torch.as_tensor(track.poses), torch.as_tensor(track.trans),
+                          torch.as_tensor(track.phenotype)).joints.numpy()
+        rays = true_joints / np.linalg.norm(true_joints, axis=-1, keepdims=True)
+        return 1000.0 * float(((joints - true_joints) * rays).sum(-1)[:, trunk].mean()), track
+
+    offset, track = fit(PoseFitOptions())
+    assert abs(offset) < 12.0  # -6 mm
+    assert (np.abs(track.clothing_thickness_m[trunk] - 0.035) < 0.015).all()  # 2.5-3 cm after 6 frames
+    assert fit(PoseFitOptions(thickness_bounds_m=(0.0, 0.0)))[0] < -20.0  # -32 mm: fitted skin-tight
 
 
 def _blob(u0: int, v0: int, size: int, depth_m: float) -> PointCloud:
