@@ -39,6 +39,7 @@ from threadpoolctl import threadpool_limits
 from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
 from core.body import BodyModel
+from core.files import write_atomic
 from core.pointcloud import PointCloud, person_cloud_and_floor
 from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
@@ -108,14 +109,13 @@ class PoseTrack:
         return float(values.mean()) if len(values) else float("nan")
 
     def save(self, path: str | os.PathLike, recording: Path | None = None) -> None:
-        """Write an ``.npz``; with ``recording``, its size and mtime so that :func:`load_cached`
-        can tell whether the recording changed since."""
+        """Write an ``.npz`` (atomically: a crash leaves the previous file); with ``recording``,
+        its size and mtime so that :func:`load_cached` can tell whether the recording changed since."""
         stamp = _file_stamp(recording) if recording is not None else (-1, -1)
-        np.savez_compressed(
-            path, version=np.int64(POSES_VERSION), poses=self.poses, trans=self.trans, phenotype=self.phenotype,
-            status=self.status, residual_mm=self.residual_mm, frame_indices=self.frame_indices, thickness=self.thickness,
-            recording_size=np.int64(stamp[0]), recording_mtime_ns=np.int64(stamp[1]),
-        )
+        arrays = {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
+        write_atomic(path, lambda file: np.savez_compressed(
+            file, version=np.int64(POSES_VERSION), recording_size=np.int64(stamp[0]),
+            recording_mtime_ns=np.int64(stamp[1]), **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> PoseTrack:
