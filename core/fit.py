@@ -137,7 +137,9 @@ class FitData:
     """The training frames: their FrameSet rows, poses and the subject's canonical body.
 
     ``frames`` selects training frames of ``frameset`` (indices into it); ``poses``
-    (F, 24, 3) and ``trans`` (F, 3) are their initial poses (camera frame).
+    (F, 24, 3) and ``trans`` (F, 3) are their initial poses (camera frame); ``clothing``
+    (24,) metres the clothing thickness over each joint's body part that the pose tracker
+    estimated (:attr:`core.pose_init.PoseTrack.clothing_thickness_m`; None: none).
     """
 
     frameset: FrameSet
@@ -145,11 +147,13 @@ class FitData:
     poses: torch.Tensor
     trans: torch.Tensor
     body: CanonicalBody
+    clothing: torch.Tensor | None = None
 
     def fingerprint(self) -> str:
         """A short hash of the data, so a checkpoint is only resumed on the same data."""
         digest = hashlib.sha256()
-        for array in (self.frames, self.poses.cpu().numpy(), self.trans.cpu().numpy(),
+        clothing = np.zeros(0) if self.clothing is None else self.clothing.cpu().numpy()
+        for array in (self.frames, self.poses.cpu().numpy(), self.trans.cpu().numpy(), clothing,
                       self.frameset.offsets, self.frameset.points[:: max(1, len(self.frameset.points) // 1000)]):
             digest.update(np.ascontiguousarray(array).tobytes())
         return digest.hexdigest()[:16]
@@ -224,7 +228,12 @@ def _off_surface_pools(data: FitData, body_model, config: FitConfig,
     ground-truth SDF (metres, camera frame), computed once before the fit.
 
     The paper's off-surface term: points far (``off_margin_m``) from the fitted body, with
-    its signed distance ``SDF_body`` as the target. Clothes enclose the body, so outside the
+    its signed distance ``SDF_body`` as the target. Here the body is the *clothed* body the
+    pose tracker fitted: ``SDF_body`` minus the clothing thickness at the nearest body vertex
+    (``data.clothing``, blended by the skinning weights), so that points inside a thick garment
+    but outside the skin (a puffer top, loose trousers) are not taken for free space and the
+    targets inside the body are not too shallow by the garment's thickness, which pulled the
+    surface in. Clothes enclose the body, so outside the
     body that target is only an upper bound of the clothed distance, and it has the wrong
     sign where clothes fill space away from the body, e.g. in a skirt around the legs. Two
     refinements keep every target sound (on the skirt capture: no wrong signs instead of
@@ -240,12 +249,16 @@ def _off_surface_pools(data: FitData, body_model, config: FitConfig,
     pool = config.off_pool_per_frame
     points = torch.zeros(len(data.frames), pool, 3)
     sdf = torch.zeros(len(data.frames), pool)
+    clothing = None if data.clothing is None else (data.body.weights.cpu() @ data.clothing.cpu().float()).numpy()
     with torch.no_grad():
         for k, frame in enumerate(data.frames):
             posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0].cpu()
             candidates = _around(posed, pool * 4, generator)
-            target = _off_surface_targets(candidates.numpy(), BodySDF(posed, data.body.faces).signed_distance(candidates),
-                                          data.frameset.frame(int(frame))[0], config.off_margin_m)
+            body_sdf = BodySDF(posed, data.body.faces).signed_distance(candidates).numpy().astype(np.float64)
+            if clothing is not None:
+                body_sdf -= clothing[scipy.spatial.cKDTree(posed.numpy()).query(candidates.numpy())[1]]
+            target = _off_surface_targets(candidates.numpy(), body_sdf, data.frameset.frame(int(frame))[0],
+                                          config.off_margin_m)
             keep = torch.from_numpy(np.flatnonzero(np.isfinite(target)))
             keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
             points[k], sdf[k] = candidates[keep], torch.from_numpy(target[keep.numpy()]).float()
@@ -283,13 +296,13 @@ def _around(vertices: torch.Tensor, count: int, generator: torch.Generator) -> t
     return vertices[rows] + OFF_SPREAD_M * torch.randn(count, 3, generator=generator)
 
 
-def _off_surface_targets(candidates: np.ndarray, body_sdf: torch.Tensor, observed: np.ndarray,
+def _off_surface_targets(candidates: np.ndarray, body_sdf: np.ndarray, observed: np.ndarray,
                          margin: float) -> np.ndarray:
     """(P,) pseudo ground-truth SDF (metres) of one frame's candidate points (P, 3), NaN
     where a candidate is not used: near the body, or outside it but not seen free (see
     :func:`_off_surface_pools`). ``body_sdf`` (P,) the fitted body's SDF there, ``observed``
     (M, 3) the frame's observed points (camera frame)."""
-    target = body_sdf.numpy().astype(np.float64)
+    target = body_sdf.copy()
     free = (target > margin) & _seen_free(observed, candidates, margin)
     observed_distance = scipy.spatial.cKDTree(observed).query(candidates[free])[0]
     target[free] = np.minimum(target[free], observed_distance)
@@ -329,7 +342,9 @@ def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
                     generator: torch.Generator) -> dict[str, torch.Tensor]:
     """Canonical-space samples for pretraining and regularisers: near-surface and uniform
     points with the body's SDF and diffused skinning weights (:func:`diffused_weights`);
-    surface points with the body's own weights."""
+    surface points with the body's own weights. (Pretraining on the clothed body of the pose
+    tracker instead, as the off-surface targets are, was worse: fast top 0.879 -> 0.868 IoU,
+    trousers 0.841 -> 0.832.)"""
     vertices, faces, weights = body.vertices.cpu(), body.faces.cpu(), body.weights.cpu()
     surface_rows = torch.randint(len(vertices), (count,), generator=generator)
     surface = vertices[surface_rows]

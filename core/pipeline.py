@@ -108,4 +108,5 @@ def fit_data(frameset: FrameSet, track: PoseTrack, body_model: BodyModel) -> Fit
     return FitData(frameset=frameset, frames=keep,
                    poses=torch.as_tensor(track.poses[rows], dtype=torch.float32, device=device),
                    trans=torch.as_tensor(track.trans[rows], dtype=torch.float32, device=device),
-                   body=canonical_body(body_model, phenotype))
+                   body=canonical_body(body_model, phenotype),
+                   clothing=torch.as_tensor(track.clothing_thickness_m, dtype=torch.float32, device=device))

@@ -10,6 +10,7 @@ import torch
 from capture.synthetic import SyntheticSource, write_synthetic_capture
 from core.avatar import AVATAR_FILE, Avatar, AvatarError
 from core.body import BodyModel
+from core.body_sdf import BodySDF
 from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, diffused_weights, fit,
                       surface_area_weights)
 from core.frameset import build_frameset
@@ -169,6 +170,19 @@ def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_mod
         nearest = torch.cdist(points[k], observed).min(1).values
         outside = sdf[k] > 0
         assert (sdf[k][outside] <= nearest[outside] + 1e-5).all()
+
+
+def test_off_surface_targets_are_those_of_the_clothed_body_the_tracker_fitted(data, body_model):
+    """With a 3 cm garment over the whole body, no point within the margin of the garment's
+    outside counts as free space, and the targets inside are 3 cm deeper than the skin's."""
+    clothed = replace(data, clothing=torch.full((24,), 0.03))
+    points, sdf = _off_surface_pools(clothed, body_model, TINY, torch.Generator().manual_seed(0))
+    for k in range(4):
+        posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0]
+        skin = BodySDF(posed, data.body.faces).signed_distance(points[k])
+        outside = sdf[k] > 0
+        assert (skin[outside] > TINY.off_margin_m + 0.03 - 1e-4).all()
+        assert torch.allclose(sdf[k][~outside], skin[~outside] - 0.03, atol=1e-4)
 
 
 def test_stage_two_learning_rates_decay_to_the_configured_fraction(data, body_model, tmp_path):
