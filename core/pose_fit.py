@@ -993,9 +993,10 @@ class GaussNewtonTracker:
         normals = blended / length[:, None]
         lever = np.einsum("kj,mjc->mkc", self.subtree, contributions) - self.subtree_weights[..., None] * joints
         thickness = self.weights @ state.thickness
-        points = points + thickness[:, None] * normals  # the clothed surface, whose offset turns with the
-        # blended normal: a world increment ω about joint k turns the blended normal's subtree-k part U_k,
-        # d n = (I - n nᵀ)(ω × U_k) / |blended|, so d (t n) = -(t / |blended|) ([U_k]× - n (n × U_k)ᵀ) ω
+        points = points + thickness[:, None] * normals  # the clothed surface
+        # Its offset t n turns with the blended normal: an increment ω about joint k turns U_k, the part of
+        # the blended normal from joint k's subtree, so d n = (I - n nᵀ)(ω × U_k) / |blended| and
+        # d (t n) = -(t / |blended|) ([U_k]× - n (n × U_k)ᵀ) ω.
         subtree_normals = np.einsum("kj,mjc->mkc", self.subtree, normal_contributions)
         share = (thickness / length)[:, None, None]
         turns = -_skew(lever + share * subtree_normals)  # (M, 24, 3, 3): d point / d increment about each joint
