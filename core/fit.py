@@ -53,6 +53,10 @@ class LossWeights:
     Chamfer 1.6 → 1.2 cm; 3.0 gave the same as 1.0. Off-surface 30: its targets are sound
     (see :func:`_off_surface_pools`), so they may carve free space harder than at 10: IoU
     0.86 → 0.88, Chamfer 0.94 → 0.77 cm, NC 0.914 → 0.933 on that fit; 100 the same as 30.
+    Depth 3000 (m²; :meth:`core.pina.PinaModel.depth_drift`): a 5 mm drift of the joints along
+    the camera rays costs what 0.75 mm of mean |SDF| does. Fast fits on the same poses,
+    0 → 3000 → 10000: trousers IoU 0.841 → 0.859 → 0.861 (pose optimisation off: 0.862),
+    top 0.879 → 0.881 → 0.874.
     """
 
     sdf: float = 100.0
@@ -61,6 +65,7 @@ class LossWeights:
     eikonal: float = 1.0
     skinning: float = 10.0
     smooth: float = 10.0
+    depth: float = 3000.0
 
 
 @dataclass

@@ -15,7 +15,9 @@ eq. 9–12, per frame i):
 * ``off``      ``|SDF(x_d) − SDF_body(x_d)|`` on points far from the fitted body,
 * ``eikonal``  ``(‖∇f_sdf(x_c)‖ − 1)²`` in canonical space,
 * ``skinning`` ``‖f_w(v) − w_body(v)‖²`` at the body's canonical surface (early only),
-* ``smooth``   ``‖δ_i − δ_{i+1}‖²`` between consecutive frames' pose corrections.
+* ``smooth``   ``‖δ_i − δ_{i+1}‖²`` between consecutive frames' pose corrections,
+* ``depth``    ``((J_j(θ_i + δ_i) − J_j(θ_i)) · r̂_j)²``: the corrected joints' drift from the
+  tracked ones along their camera rays (not in the paper; see :meth:`PinaModel.depth_drift`).
 """
 
 from __future__ import annotations
@@ -149,6 +151,7 @@ class PinaModel(nn.Module):
         weights = self.skinning(batch["body_points"])
         losses["skinning"] = ((weights - batch["body_weights"]) ** 2).sum(-1).mean()
         losses["smooth"] = self.smoothness()
+        losses["depth"] = self.depth_drift(batch["frames"], pose, trans)
         return losses
 
     def _normal_loss(self, on, observed: torch.Tensor, tfs: torch.Tensor) -> torch.Tensor:
@@ -156,6 +159,18 @@ class PinaModel(nn.Module):
         from :func:`posed_sdf` ``with_gradient``) skinned into the posed frame."""
         nd = self.deformer.skin_normals(on.xc, on.gradient, tfs)
         return _masked_mean((nd - observed).norm(dim=-1), on.valid)
+
+    def depth_drift(self, frames: torch.Tensor, pose: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
+        """Mean squared offset (m²) of the corrected joints from the tracked ones along each
+        joint's camera ray. From one view a surface shrunk by δ and brought δ nearer the camera
+        fits the front it sees as well, and per-frame corrections let every frame take that way
+        out (the corrected joints came 4-6 mm nearer the camera than the tracker's, which a
+        clothed body now places without that bias)."""
+        _, joints = self._skinning_transforms(pose, trans, self.bind_joints[None])
+        with torch.no_grad():
+            _, tracked = self._skinning_transforms(self.base_poses[frames], self.base_trans[frames], self.bind_joints[None])
+        rays = torch.nn.functional.normalize(tracked, dim=-1)
+        return (((joints - tracked) * rays).sum(-1) ** 2).mean()
 
     def smoothness(self) -> torch.Tensor:
         """Temporal smoothness of the pose corrections between consecutive training frames."""

@@ -185,6 +185,21 @@ def test_off_surface_targets_are_those_of_the_clothed_body_the_tracker_fitted(da
         assert torch.allclose(sdf[k][~outside], skin[~outside] - 0.03, atol=1e-4)
 
 
+def test_depth_drift_counts_the_corrections_along_the_camera_rays_only(data, body_model):
+    """A pose correction that brings the body 1 cm nearer the camera costs ~1 cm²; one that moves
+    it 1 cm sideways next to nothing."""
+    model = PinaModel(TINY.model, data.body, data.poses, data.trans, body_model.skinning_transforms)
+    frames = torch.arange(4)
+    with torch.no_grad():
+        pose, trans = model.poses(frames)
+        ray = torch.nn.functional.normalize(trans, dim=-1)  # the pelvis's; the other joints' lie within ~20°
+        sideways = torch.nn.functional.normalize(torch.linalg.cross(ray, torch.tensor([[0.0, 1.0, 0.0]]).expand_as(ray)),
+                                                 dim=-1)
+        assert float(model.depth_drift(frames, pose, trans)) == 0.0
+        assert float(model.depth_drift(frames, pose, trans - 0.01 * ray)) == pytest.approx(1e-4, rel=0.1)  # 0.95e-4
+        assert float(model.depth_drift(frames, pose, trans + 0.01 * sideways)) < 0.05e-4
+
+
 def test_stage_two_learning_rates_decay_to_the_configured_fraction(data, body_model, tmp_path):
     config = replace(TINY, iterations=5, lr_decay=0.1)
     run(data, body_model, tmp_path, config)
