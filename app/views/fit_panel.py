@@ -121,12 +121,14 @@ class FitPanel(QWidget):
             bar.setFormat(stage.label(name))
         losses = monitor.losses if monitor is not None else {}
         for name, points in losses.items():
-            curve = self._curves.get(name)
-            if curve is None:
-                curve = self.loss_plot.plot(name=name, pen=pg.mkPen(pg.intColor(len(self._curves), hues=6), width=1.5))
-                self._curves[name] = curve
             steps, values = np.asarray(points, dtype=np.float64).reshape(-1, 2).T
             keep = values > 0.0  # a log axis has no zero
+            curve = self._curves.get(name)
+            if curve is None:
+                if not keep.any():  # zero so far (a pose term before the corrections move): no line, no legend entry
+                    continue
+                curve = self.loss_plot.plot(name=name, pen=pg.mkPen(pg.intColor(len(self._curves), hues=6), width=1.5))
+                self._curves[name] = curve
             curve.setData(steps[keep], values[keep])
         for name in [n for n in self._curves if n not in losses]:
             self.loss_plot.removeItem(self._curves.pop(name))
