@@ -19,6 +19,7 @@ from PySide6.QtWidgets import (QComboBox, QFileDialog, QFormLayout, QHBoxLayout,
 from app.models import FIT_STAGES, FitMonitor, StageProgress
 
 _BAR_STEPS = 1000  # progress bars count in thousandths of their stage
+_CURVE_HUES = 8  # distinct colours for the loss terms (seven in stage 2), before they repeat
 
 
 class FitPanel(QWidget):
@@ -127,7 +128,8 @@ class FitPanel(QWidget):
             if curve is None:
                 if not keep.any():  # zero so far (a pose term before the corrections move): no line, no legend entry
                     continue
-                curve = self.loss_plot.plot(name=name, pen=pg.mkPen(pg.intColor(len(self._curves), hues=6), width=1.5))
+                colour = pg.intColor(len(self._curves), hues=_CURVE_HUES)
+                curve = self.loss_plot.plot(name=name, pen=pg.mkPen(colour, width=1.5))
                 self._curves[name] = curve
             curve.setData(steps[keep], values[keep])
         for name in [n for n in self._curves if n not in losses]:
