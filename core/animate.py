@@ -37,7 +37,7 @@ from core.skeleton import JOINT_NAMES, axis_angle_to_matrix
 
 MODES = ("fast", "exact")
 FORMATS = ("ply", "obj")
-FAR_POSE_RAD = 1.2  # a joint this far (radians) from every training pose warns: the shape is extrapolated
+FAR_POSE_RAD = 1.2  # a joint this far (radians) from every training pose warns (see Avatar.pose_condition)
 
 
 @dataclasses.dataclass
@@ -121,7 +121,7 @@ def _warn_if_far(avatar: Avatar, motion: Motion) -> None:
     if distance[frame] > FAR_POSE_RAD:
         warnings.warn(f"motion {motion.name!r} frame {frame} bends the {JOINT_NAMES[joint[frame]]} "
                       f"{np.degrees(distance[frame]):.0f}° away from every pose the avatar was fitted on; "
-                      "its shape there is extrapolated.", stacklevel=3)
+                      "its clothing there keeps the shape of the nearest fitted poses.", stacklevel=3)
 
 
 def write_mesh_sequence(frames: Iterable[AnimationFrame], folder: str | Path, fmt: str = "ply",

@@ -125,11 +125,26 @@ class Avatar:
         pose, _ = self.model.poses()
         return pose.mean(0).detach()
 
+    def pose_condition(self, pose: torch.Tensor) -> torch.Tensor:
+        """(..., 24, 3) axis-angle pose → (..., 69) SDF conditioning (:func:`core.networks.pose_condition`)
+        with each entry clamped to the range it took over the training poses.
+
+        The network learnt its pose-dependent shape inside that range only; beyond it the
+        conditioning MLP extrapolates with nothing to hold it (a squat animated from a capture
+        of standing and marching blew the skirt up). Clamped, a far pose keeps the shape of
+        the nearest trained value of each entry, and the training poses are unchanged.
+        Held-out motions, exact 128³ (``bench/animate_bench.py``): skirt IoU 0.718 → 0.762
+        (squat 0.567 → 0.652), thick top 0.849 → 0.895 (squat 0.788 → 0.899).
+        """
+        trained = pose_condition(self.model.poses()[0].detach())
+        condition = pose_condition(pose.to(self.device))
+        return torch.minimum(torch.maximum(condition, trained.min(0).values), trained.max(0).values)
+
     # ------------------------------------------------------------------ meshes
     def canonical_mesh(self, resolution: int = 256, pose: torch.Tensor | None = None) -> trimesh.Trimesh:
         """The canonical (Da-pose) surface by MISE, conditioned on ``pose`` (mean if None)."""
         pose = self.mean_pose() if pose is None else pose.to(self.device)
-        condition = pose_condition(pose[None])
+        condition = self.pose_condition(pose[None])
 
         def sdf(points: torch.Tensor) -> torch.Tensor:
             return self.model.sdf(points, condition)
@@ -163,7 +178,7 @@ class Avatar:
         with torch.no_grad(), cpu_compute(self.device, self.config.threads):
             self.model.deformer.prepare(self.model.skinning, tfs)
             guide = PosedGuide(self.guide_field(rig), tfs, self.model.deformer, self.model.sdf,
-                               pose_condition(pose).detach())
+                               self.pose_condition(pose))
             return extract_mesh_near(guide.sdf, bounds, guide.surface_points(voxel), resolution=resolution,
                                      dilation=0, device=self.device)
 

@@ -50,7 +50,6 @@ from core import skeleton
 from core.files import write_atomic
 from core.fit import cpu_compute
 from core.motion import Motion
-from core.networks import pose_condition
 from core.rig import Rig, rig_avatar
 
 GLTF_INFLUENCES = 4  # JOINTS_0/WEIGHTS_0 hold four joints per vertex
@@ -182,7 +181,7 @@ def bake_morph_targets(avatar, rig: Rig, motion: Motion, max_targets: int = DEFA
 def _project_to_surface(avatar, vertices: np.ndarray, pose: torch.Tensor) -> np.ndarray:
     """(V, 3) canonical points moved by :data:`NEWTON_STEPS` Newton steps onto the zero level set
     of the SDF conditioned on ``pose`` (24, 3); each step at most :data:`MAX_NEWTON_STEP_M`."""
-    condition = pose_condition(pose[None])
+    condition = avatar.pose_condition(pose[None])
     points = torch.as_tensor(vertices, dtype=torch.float32, device=avatar.device)
     with cpu_compute(avatar.device, avatar.config.threads):
         chunks = [_newton_chunk(avatar.model.sdf, chunk, condition) for chunk in points.split(65536)]

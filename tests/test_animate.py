@@ -87,11 +87,22 @@ def model(body_model):
     return model
 
 
-def make_avatar(model, body_model, bulge: bool) -> Avatar:
+def make_avatar(model, body_model, bulge: bool, trained_knee_rad: float = 0.9) -> Avatar:
+    """The model with the body's SDF (``bulge``: plus the pose-driven bulge), its three
+    training poses at rest but for the left knee, at −, 0 and + ``trained_knee_rad`` (so
+    the mean training pose is the rest pose and knee poses within ± that are trained ones)."""
     shaped = PinaModel(CONFIG.model, model.body, model.base_poses, model.base_trans, body_model.skinning_transforms)
     shaped.load_state_dict(model.state_dict())
     shaped.sdf = BodyShapeSDF(model.body.vertices, model.body.faces, bulge)
+    with torch.no_grad():
+        shaped.base_poses[:, JOINT_INDEX["left_knee"], 0] = torch.tensor([-1.0, 0.0, 1.0]) * trained_knee_rad
     return Avatar(shaped, body_model, CONFIG, np.arange(3), {})
+
+
+def front_of_belly(vertices: np.ndarray) -> float:
+    """Largest z (metres, forwards) of the vertices within 4 cm of the bulge's centre in x, y."""
+    near = np.linalg.norm(vertices[:, [0, 1]] - BULGE_CENTRE[[0, 1]], axis=1) < 0.04
+    return float(vertices[near, 2].max())
 
 
 def knee_motion(frames: int = 3) -> Motion:
@@ -130,20 +141,33 @@ def test_exact_lands_where_fast_does_on_a_body_tight_avatar(model, body_model):
 
 def test_exact_follows_the_pose_dependent_shape_and_fast_does_not(model, body_model):
     avatar = make_avatar(model, body_model, bulge=True)
-    motion = knee_motion(1)  # 0.8 rad from the (rest) training poses: a 3.2 cm bulge
+    motion = knee_motion(1)  # 0.8 rad from the mean (rest) training pose: a 3.2 cm bulge
     rig = rig_avatar(avatar, RESOLUTION)  # conditioned on the mean training pose: no bulge
     fast = next(animate(avatar, motion, "fast", rig=rig))
     exact = next(animate(avatar, motion, "exact", RESOLUTION, rig=rig))
-
-    def front_of_belly(vertices: np.ndarray) -> float:
-        near = np.linalg.norm(vertices[:, [0, 1]] - BULGE_CENTRE[[0, 1]], axis=1) < 0.04
-        return float(vertices[near, 2].max())
-
     assert front_of_belly(exact.vertices) - front_of_belly(fast.vertices) > 0.02
     # away from the bulge both stay on the body
     far = np.linalg.norm(exact.vertices - BULGE_CENTRE, axis=1) > 0.2
     distance = BodySDF(fast.vertices, fast.faces).signed_distance(torch.from_numpy(exact.vertices[far])).abs()
     assert float(distance.mean()) < 0.005
+
+
+def test_a_pose_beyond_the_trained_range_keeps_the_shape_at_its_edge(model, body_model):
+    """Trained with the knee within ±0.3 rad, the 0.8 rad knee is conditioned as 0.3 rad: a
+    1.2 cm bulge (0.04 m per radian), not the 3.2 cm the SDF would extrapolate to; the
+    other 68 entries (all trained at 0) stay 0, and the training poses are unchanged."""
+    avatar = make_avatar(model, body_model, bulge=True, trained_knee_rad=0.3)
+    motion = knee_motion(1)
+    pose = torch.as_tensor(motion.poses, dtype=torch.float32)
+    expected = torch.zeros(1, 69)
+    expected[0, 3 * (JOINT_INDEX["left_knee"] - 1)] = 0.3 / math.pi
+    torch.testing.assert_close(avatar.pose_condition(pose), expected)
+    trained = avatar.model.poses()[0].detach()
+    torch.testing.assert_close(avatar.pose_condition(trained), pose_condition(trained))
+    rig = rig_avatar(avatar, RESOLUTION)
+    fast = next(animate(avatar, motion, "fast", rig=rig))
+    exact = next(animate(avatar, motion, "exact", RESOLUTION, rig=rig))
+    assert 0.006 < front_of_belly(exact.vertices) - front_of_belly(fast.vertices) < 0.018
 
 
 def test_the_guided_posed_sdf_is_the_nine_bone_search_near_the_surface(model, body_model):

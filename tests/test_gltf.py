@@ -32,7 +32,6 @@ from core.fit import PRESETS, FitData, build_model
 from core.gltf import (ExportCancelled, ExportError, bake_morph_targets, baked_frames, export_glb, export_mesh,
                        quantize_normalized_short, read_accessor, read_posed_vertices)
 from core.motion import Motion, load_motion
-from core.networks import pose_condition
 from core.pina import canonical_body
 from core.rig import pose_transforms, rig_avatar, skin
 
@@ -203,7 +202,7 @@ def test_baked_targets_follow_each_frames_pose_conditioned_surface(gltf, export,
     targets = bake_morph_targets(avatar, rig, motion, MAX_TARGETS)
     vertices = torch.as_tensor(rig.vertices)
     for frame, delta in targets.items():
-        condition = pose_condition(torch.as_tensor(motion.poses[frame], dtype=torch.float32)[None])
+        condition = avatar.pose_condition(torch.as_tensor(motion.poses[frame], dtype=torch.float32)[None])
         with torch.no_grad():
             before = avatar.model.sdf(vertices, condition.expand(len(vertices), -1)).abs().mean()
             after = avatar.model.sdf(vertices + torch.as_tensor(delta), condition.expand(len(vertices), -1)).abs()
