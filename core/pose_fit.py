@@ -189,7 +189,10 @@ class PoseFitOptions:
             ``lost_arm_gap_m`` from the body, above the pelvis, within the arm's reach and nearer
             its shoulder than the other's (an arm the camera sees where the fit has none) exceed
             their recent median by ``lost_arm_share`` of the observed points; it is then refitted
-            from several candidate arm poses.
+            from several candidate arm poses. At 1.5 % an arm lowering behind the turning body
+            while the fit held it raised (12–15 strays of ~1,000 points, frames on end) went
+            unnoticed: at 0.6 % the 300-frame bench captures' arm error 17.7 → 12.5 mm (trousers),
+            16.1 → 13.6 (top), 12.3 → 11.1 (skirt); a false alarm costs only the candidates' time.
         arm_recovery_iterations: Gauss–Newton iterations of the best candidate of a lost arm.
         seed: seed of the point subsampling.
     """
@@ -239,7 +242,7 @@ class PoseFitOptions:
     twin_arm_seen: float = 0.6
     local_velocity: float = 1.0
     lost_arm_gap_m: float = 0.04
-    lost_arm_share: float = 0.015
+    lost_arm_share: float = 0.006
     arm_recovery_iterations: int = 3
     seed: int = 0
 
