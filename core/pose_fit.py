@@ -192,7 +192,9 @@ class PoseFitOptions:
             from several candidate arm poses. At 1.5 % an arm lowering behind the turning body
             while the fit held it raised (12–15 strays of ~1,000 points, frames on end) went
             unnoticed: at 0.6 % the 300-frame bench captures' arm error 17.7 → 12.5 mm (trousers),
-            16.1 → 13.6 (top), 12.3 → 11.1 (skirt); a false alarm costs only the candidates' time.
+            16.1 → 13.6 (top), 12.3 → 11.1 (skirt); a false alarm costs only the candidates' time
+            (27 of the trousers capture's 299 tracked frames look for a lost arm instead of 4:
+            0.22 → 0.26 s per frame, 1 thread).
         arm_recovery_iterations: Gauss–Newton iterations of the best candidate of a lost arm.
         seed: seed of the point subsampling.
     """
