@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -464,17 +465,29 @@ def _positive_float(text: str) -> float:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: run one subcommand; user errors → one line on stderr, exit code 2."""
+    """Entry point: run one subcommand; user errors → one line on stderr, exit code 2;
+    warnings (a pose far from every fitted one, BVH joints skipped) → one line each."""
     args = build_parser().parse_args(argv)
     run: Callable[[argparse.Namespace], int] = args.run
-    try:
-        return run(args)
-    except user_errors(UsageError) as error:
-        print(f"pina-studio: error: {error}", file=sys.stderr)
-        return EXIT_USER_ERROR
-    except KeyboardInterrupt:
-        print("pina-studio: interrupted; files written so far are kept.", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    with warnings.catch_warnings():
+        warnings.showwarning = _print_warning
+        try:
+            return run(args)
+        except user_errors(UsageError) as error:
+            print(f"pina-studio: error: {error}", file=sys.stderr)
+            return EXIT_USER_ERROR
+        except KeyboardInterrupt:
+            print("pina-studio: interrupted; files written so far are kept.", file=sys.stderr)
+            return EXIT_INTERRUPTED
+
+
+def _print_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                   file: object = None, line: str | None = None) -> None:
+    """A warning as one line on stderr, without Python's file, line and source echo (above a
+    progress bar being drawn, not through it)."""
+    from tqdm import tqdm
+
+    tqdm.write(f"pina-studio: warning: {message}", file=sys.stderr)
 
 
 if __name__ == "__main__":

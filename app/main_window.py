@@ -7,7 +7,8 @@ source replaces the old one only after the old worker has stopped (a Kinect can 
 opened once). One fit runs at a time (:class:`~app.workers.FitTask`, on the open
 recording); its reports fold into a :class:`~app.models.FitMonitor` that the Fit panel
 draws, and its canonical mesh replaces the live cloud in the viewport when it finishes.
-Every worker error is shown in the red banner, the status bar and the log.
+Every worker error is shown in the red banner, the status bar and the log; a warning
+(e.g. a motion bending a joint far beyond every fitted pose) in the same places, amber.
 """
 
 from __future__ import annotations
@@ -72,12 +73,17 @@ def kinect_factory(fps: int) -> SourceFactory:
     return open_source
 
 
-class ErrorBanner(QFrame):
-    """A red strip above the views with the last error sentence and a dismiss button."""
+class MessageBanner(QFrame):
+    """A strip above the views with the last error (red) or warning (amber) sentence and a
+    dismiss button."""
+
+    STYLES = {False: "MessageBanner { background: #7a1f1f; } QLabel { color: white; }",
+              True: "MessageBanner { background: #8a6410; } QLabel { color: white; }"}
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
-        self.setStyleSheet("ErrorBanner { background: #7a1f1f; } QLabel { color: white; }")
+        self.warning = False
+        self.setStyleSheet(self.STYLES[False])
         self.text = QLabel()
         self.text.setWordWrap(True)
         self.text.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
@@ -88,7 +94,9 @@ class ErrorBanner(QFrame):
         layout.addWidget(dismiss)
         self.hide()
 
-    def show_message(self, message: str) -> None:
+    def show_message(self, message: str, *, warning: bool = False) -> None:
+        self.warning = warning
+        self.setStyleSheet(self.STYLES[warning])
         self.text.setText(message)
         self.show()
 
@@ -107,7 +115,8 @@ class MainWindow(QMainWindow):
     ``skeleton_loaded(object)`` with the open recording's :class:`~app.models.SkeletonTrack`
     (None: no poses fitted), ``animation_frame_shown(int)`` after an animation frame went to
     the viewport (its index), ``animation_stopped()`` when the animate worker ended,
-    ``export_finished(object)`` with the written path (None: cancelled), ``error_shown(str)``.
+    ``export_finished(object)`` with the written path (None: cancelled), ``error_shown(str)``,
+    ``warning_shown(str)``.
     """
 
     frame_shown = Signal(int)
@@ -123,6 +132,7 @@ class MainWindow(QMainWindow):
     animation_stopped = Signal()
     export_finished = Signal(object)
     error_shown = Signal(str)
+    warning_shown = Signal(str)
 
     def __init__(self, settings: StudioSettings | None = None) -> None:
         super().__init__()
@@ -182,7 +192,7 @@ class MainWindow(QMainWindow):
         self.depth_view = DepthView()
         self.viewport = Open3DViewport()
         self.replay_bar = ReplayBar(self.replay_state)
-        self.banner = ErrorBanner()
+        self.banner = MessageBanner()
         self.fps_label = QLabel()
         self.statusBar().addPermanentWidget(self.fps_label)
 
@@ -808,6 +818,7 @@ class MainWindow(QMainWindow):
         self._animate.started.connect(self._on_animation_started)
         self._animate.progressed.connect(self._on_animation_frames)
         self._animate.errored.connect(self._on_animation_error)
+        self._animate.warned.connect(self.show_warning)
         self._animate.stopped.connect(self._on_animation_stopped)
         panel.work.set_running(True)
         panel.work.show_progress(0.0, "Loading the avatar and the motion…")
@@ -917,6 +928,7 @@ class MainWindow(QMainWindow):
         self._export.progress.connect(self._on_export_progress)
         self._export.done.connect(self._on_export_done)
         self._export.errored.connect(self._on_export_error)
+        self._export.warned.connect(self.show_warning)
         self._export.stopped.connect(self._on_export_stopped)
         panel.work.set_running(True)
         panel.work.status.setText(f"Exporting to {path}…")
@@ -952,6 +964,13 @@ class MainWindow(QMainWindow):
         self.banner.show_message(message)
         self.statusBar().showMessage(message, 15_000)
         self.error_shown.emit(message)
+
+    def show_warning(self, message: str) -> None:
+        """Show a worker's warning (its work goes on): amber banner, status bar and log."""
+        log.warning("%s", message)
+        self.banner.show_message(message, warning=True)
+        self.statusBar().showMessage(message, 15_000)
+        self.warning_shown.emit(message)
 
     # ------------------------------------------------------------------ drag and drop
     def dragEnterEvent(self, event: QDragEnterEvent) -> None:

@@ -9,6 +9,10 @@ through a :class:`LatestSlot`: a slow display skips frames instead of queueing t
 Signals are connected to bound methods of widgets living in the GUI thread, so Qt
 delivers them there (queued connections); nothing in this module touches a widget.
 
+Warnings that ``core`` raises inside a task (a pose far from every fitted pose, BVH joints
+skipped, a motion file without a frame rate) reach the window as the task's ``warned``
+signal instead of the terminal nobody sees (:func:`relay_warnings`).
+
 Keeping the event loop responsive (issue 6's stall target, < 100 ms): every worker thread
 runs below the GUI thread's priority, and a task that needs torch imports it and the ``core``
 modules it uses in a way that lets the GUI thread run (:mod:`app.background`).
@@ -21,6 +25,7 @@ import logging
 import queue
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +51,40 @@ SourceFactory = Callable[[], FrameSource]
 synthetic body takes seconds)."""
 
 _TASKS: set[Task] = set()
+_RUNNING = threading.local()  # .task: the Task whose work() this thread runs
+
+
+def relay_warnings() -> None:
+    """Route the user warnings (``UserWarning`` and subclasses) that our own code raises inside a
+    task's ``work()`` to the task's ``warned`` signal (the message text; logged too), each time
+    it happens (Python shows a repeated warning once). Other warnings, and warnings raised outside
+    a task, keep Python's own display. Idempotent; :meth:`Task.start` calls it (a test harness
+    may have replaced the hook since)."""
+    if getattr(warnings.showwarning, "relays_tasks", False):
+        return
+    shown_before = warnings.showwarning
+    warnings.filterwarnings("always", category=UserWarning, module=r"app\.")
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: Any = None, line: str | None = None) -> None:
+        task = getattr(_RUNNING, "task", None)
+        if task is None or not issubclass(category, UserWarning) or not _is_ours(filename):
+            shown_before(message, category, filename, lineno, file, line)
+            return
+        log.warning("%s: %s", type(task).__name__, message)
+        task.warned.emit(str(message))
+
+    show.relays_tasks = True  # type: ignore[attr-defined]
+    warnings.showwarning = show
+
+
+def _is_ours(filename: str) -> bool:
+    """Whether a source file belongs to PINA Studio's packages (not to torch, numpy, ...)."""
+    path = Path(filename).resolve()
+    return any(path.is_relative_to(package) for package in _PACKAGES)
+
+
+_PACKAGES = [Path(__file__).resolve().parents[1] / name for name in ("app", "core", "capture")]
 
 
 def running_tasks() -> list[Task]:
@@ -102,8 +141,9 @@ class LatestSlot:
 class Task(QObject):
     """A cancellable job run in its own QThread; subclasses implement :meth:`work`.
 
-    Signals: ``errored(str)`` with :func:`user_message`; ``done(object)`` with ``work()``'s
-    result when it returned normally; ``stopped()`` last, in every case. The thread runs at
+    Signals: ``errored(str)`` with :func:`user_message`; ``warned(str)`` with each warning
+    ``work()`` raised (:func:`relay_warnings`); ``done(object)`` with ``work()``'s result when
+    it returned normally; ``stopped()`` last, in every case. The thread runs at
     a lower priority than the GUI's (:func:`~app.background.lower_thread_priority`); a
     subclass whose work imports torch names the modules it needs in ``heavy_imports``, which
     :func:`~app.background.import_heavy` imports first.
@@ -111,6 +151,7 @@ class Task(QObject):
 
     heavy_imports: tuple[str, ...] = ()
     errored = Signal(str)
+    warned = Signal(str)
     done = Signal(object)
     stopped = Signal()
 
@@ -132,11 +173,13 @@ class Task(QObject):
         # Direct: quit from the worker thread itself, so that stop() can wait without the GUI loop.
         self.stopped.connect(self._thread.quit, Qt.ConnectionType.DirectConnection)
         _TASKS.add(self)
+        relay_warnings()
         self._thread.start()
         return self
 
     def _run(self) -> None:
         lower_thread_priority()
+        _RUNNING.task = self
         try:
             import_heavy(self.heavy_imports)
             result = self.work()
@@ -149,6 +192,7 @@ class Task(QObject):
         else:
             self.done.emit(result)
         finally:
+            _RUNNING.task = None
             self.stopped.emit()
 
     def cancel(self) -> None:

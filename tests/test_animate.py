@@ -286,17 +286,20 @@ def avatar_dir(model, tmp_path_factory):
     return folder
 
 
-def test_cli_writes_the_frames_folder(avatar_dir, tmp_path, capsys):
+def test_cli_writes_the_frames_folder_and_says_a_far_pose_in_one_line(avatar_dir, tmp_path, capsys):
     motion = tmp_path / "knee.npz"
-    knee_motion(3).save_npz(motion)
+    far = knee_motion(3)
+    far.poses[1, JOINT_INDEX["right_elbow"], 1] = 2.5
+    far.save_npz(motion)
     out = tmp_path / "frames"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        code = main(["animate", str(avatar_dir), "--motion", str(motion), "--resolution", "32", "--out", str(out),
-                     "--quiet"])
+    code = main(["animate", str(avatar_dir), "--motion", str(motion), "--resolution", "32", "--out", str(out),
+                 "--quiet"])
     assert code == 0
     assert sorted(p.name for p in out.iterdir()) == ["frame_0000.ply", "frame_0001.ply", "frame_0002.ply"]
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    err = capsys.readouterr().err
+    assert "pina-studio: warning: motion 'knee' frame 1 bends the right_elbow" in err
+    assert "UserWarning" not in err and "animate.py" not in err  # a sentence, not Python's warning display
 
 
 def test_cli_bad_motion_and_damaged_avatar_exit_2(avatar_dir, tmp_path, capsys):

@@ -127,11 +127,16 @@ def _choose_avatar_and_motion(window, qtbot, avatar: Path, motion: str) -> None:
 def test_animate_plays_the_motion_on_the_avatar_and_scrubs(window, qtbot, fitted_recording):
     _choose_avatar_and_motion(window, qtbot, fitted_recording[1], "squat")
     shown: list[int] = []
+    warned: list[str] = []
     window.animation_frame_shown.connect(shown.append)
+    window.warning_shown.connect(warned.append)
     with qtbot.waitSignal(window.animation_stopped, timeout=TIMEOUT_MS):
         window.animate_panel.work.start_button.click()
     clip = window.animation
     assert clip.complete and clip.total == 180 and clip.fps == 30.0
+    # the squat bends the knees far beyond the tiny fit's poses: said in the amber banner, still animated
+    assert len(warned) == 1 and "knee" in warned[0] and "nearest fitted poses" in warned[0]
+    assert window.banner.isVisible() and window.banner.warning and window.banner.text.text() == warned[0]
     qtbot.waitUntil(lambda: len(shown) >= 10, timeout=TIMEOUT_MS)
     assert shown[:10] == list(range(shown[0], shown[0] + 10))         # played in order, at the motion's rate
     assert window.animate_panel.play_button.text() == "Pause"
