@@ -5,8 +5,10 @@ For each subject (skirt, thick top, trousers by default) a capture of the captur
 then for each preset the pipeline runs end to end (preprocessing, pose initialisation,
 fit, canonical mesh) and the paper's reconstruction protocol is applied: the posed mesh at
 each of 10 evenly spaced training frames' optimised pose against that frame's ground-truth
-mesh — IoU, Chamfer-L2 (cm), normal consistency — plus wall time, peak memory and the mean
-joint error of the training frames' poses before and after the fit's pose optimisation. With
+mesh — IoU, Chamfer-L2 (cm), normal consistency — plus wall time (split into pose tracking,
+which is cached beside the capture after its first run, the fit with its preprocessing, and
+the canonical mesh), peak memory and the mean joint error of the training frames' poses
+before and after the fit's pose optimisation. With
 ``--ablation`` the same preset runs again with pose optimisation off; ``--true-poses``
 starts from the ground-truth poses, to tell the fit's errors from the pose initialisation's.
 
@@ -32,7 +34,7 @@ from capture.synthetic import load_ground_truth, write_synthetic_capture
 from core.avatar import Avatar
 from core.body import BodyModel, cache_dir
 from core.evaluation import evaluate_avatar
-from core.fit import PRESETS
+from core.fit import PRESETS, FitProgress
 from core.pipeline import fit_recording
 from core.pose_init import PoseTrack
 
@@ -81,20 +83,47 @@ def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[fl
     return (1000 * np.linalg.norm(start - true, axis=-1).mean(), 1000 * np.linalg.norm(optimised - true, axis=-1).mean())
 
 
+class StageClock:
+    """Seconds spent in each of the pipeline's stages, from its progress reports."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._stage, self._since = "", time.perf_counter()
+
+    def __call__(self, progress: FitProgress) -> None:
+        if progress.stage != self._stage:
+            self.lap()
+            self._stage = progress.stage
+
+    def lap(self) -> None:
+        now = time.perf_counter()
+        if self._stage:
+            self.seconds[self._stage] = self.seconds.get(self._stage, 0.0) + now - self._since
+        self._since = now
+
+    def summary(self) -> str:
+        """Pose tracking, preprocessing + both fit stages, canonical meshing."""
+        fit_s = sum(self.seconds.get(stage, 0.0) for stage in ("preprocess", "pretrain", "fit"))
+        return (f"poses {self.seconds.get('poses', 0.0) / 60:4.1f} min, fit {fit_s / 60:4.1f} min, "
+                f"mesh {self.seconds.get('mesh', 0.0):3.0f} s")
+
+
 def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool,
-        device: str) -> str:
-    config = replace(PRESETS[preset], optimise_pose=optimise_pose)
+        device: str, overrides: dict[str, int]) -> str:
+    config = replace(PRESETS[preset], optimise_pose=optimise_pose, **overrides)
     started = time.perf_counter()
     poses = ground_truth_poses(recording) if true_poses else None
+    clock = StageClock()
     fit_recording(recording, out, preset=preset, config=config, device=device, resume=False,
-                  mesh_resolution=resolution, poses=poses)
+                  mesh_resolution=resolution, poses=poses, report=clock)
+    clock.lap()
     wall = time.perf_counter() - started
     body = BodyModel.load()
     avatar = Avatar.load(out, body)
     metrics = evaluate_avatar(avatar, load_ground_truth(recording), count=10, resolution=resolution).mean
     start_mm, optimised_mm = joint_error_mm(avatar, body, recording)
     return (f"IoU {metrics.iou:.3f}  Chamfer-L2 {metrics.chamfer_l2_cm:5.2f} cm  NC {metrics.normal_consistency:.3f}  "
-            f"fit {wall / 60:5.1f} min  peak RSS {peak_rss_gib():.1f} GiB  "
+            f"wall {wall / 60:5.1f} min ({clock.summary()})  peak RSS {peak_rss_gib():.1f} GiB  "
             f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm")
 
 
@@ -109,7 +138,11 @@ def main() -> None:
                         help="start from the ground-truth poses instead of the pose initialisation (diagnostic)")
     parser.add_argument("--work", type=Path, default=cache_dir() / "bench")
     parser.add_argument("--device", default="cpu", help="cpu or cuda: where poses and the fit run (metrics: CPU)")
+    parser.add_argument("--iterations", type=int, help="override the presets' stage-2 iterations (tuning)")
+    parser.add_argument("--pretrain-iterations", type=int, help="override the presets' stage-1 iterations (tuning)")
     args = parser.parse_args()
+    overrides = {key: value for key, value in (("iterations", args.iterations),
+                                               ("pretrain_iterations", args.pretrain_iterations)) if value}
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
     for subject in args.subjects:
@@ -118,7 +151,8 @@ def main() -> None:
             for optimise_pose in (True, False) if args.ablation else (True,):
                 label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
                 out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}"
-                result = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses, args.device)
+                result = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses, args.device,
+                             overrides)
                 print(f"{label}  {result}", flush=True)
 
 

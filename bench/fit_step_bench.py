@@ -11,8 +11,8 @@ ones stage 2 sees, then ``--steps`` stage-2 steps (skinning regulariser on, the 
 early phase) are timed with the preset's batch sizes.
 
 Per step it prints the CPU time (``time.process_time``, steadier than wall time on a shared
-machine; with one thread it equals the busy wall time) of the full :func:`core.fit._step`
-(forward, backward, Adam), then a component breakdown measured on a separate, identical
+machine; with one thread it equals the busy wall time) and the wall time (what more threads
+shorten, on a quiet machine) of the full :func:`core.fit._step` (forward, backward, Adam), then a component breakdown measured on a separate, identical
 pass of :meth:`core.pina.PinaModel.loss_dict`'s pieces on a copy of the model, and the share of observed and
 off-surface points that found a valid root. Figures are medians over the timed steps.
 """
@@ -66,8 +66,9 @@ def component_times(model: PinaModel, batch: dict[str, torch.Tensor]) -> dict[st
     times["transforms"], tfs = cpu_ms(lambda: model.transforms(pose, trans))
     times["prepare"], _ = cpu_ms(lambda: model.deformer.prepare(model.skinning, tfs))
     condition = pose_condition(pose).detach()
-    times["on_surface"], on = cpu_ms(
-        lambda: posed_sdf(model.sdf, model.deformer, batch["points"], tfs, condition, with_gradient=True))
+    times["on_surface"], on = cpu_ms(lambda: posed_sdf(
+        model.sdf, model.deformer, batch["points"], tfs, condition, with_gradient=True,
+        starts=model.surface_starts(batch["point_vertex"], batch["points"], tfs)))
     times["off_surface"], off = cpu_ms(
         lambda: posed_sdf(model.sdf, model.deformer, batch["off_points"], tfs, condition))
     times["normal"], normal = cpu_ms(lambda: model._normal_loss(on, batch["normals"], tfs))
@@ -97,19 +98,21 @@ def bench_preset(name: str, config: FitConfig, data: FitData, body_model: BodyMo
     optimizer = _make_optimizer(model, config, "fit", 1.0)
     state = _RunState(stage="fit")
     _step(model, optimizer, sampler, config, state)  # warm-up
-    step_ms, parts = [], []
+    step_ms, wall_ms, parts = [], [], []
     for _ in range(steps):
+        started = time.perf_counter()
         step_ms.append(cpu_ms(lambda: _step(model, optimizer, sampler, config, state))[0])
+        wall_ms.append(1e3 * (time.perf_counter() - started))
         # on a copy: a shared deformer would skip the next step's grid bake (same weights)
         parts.append(component_times(copy.deepcopy(model), sampler.batch()))
     median = {key: statistics.median(p[key] for p in parts) for key in parts[0]}
     shape = f"{config.frames_per_step}×{config.points_per_frame} on, {config.frames_per_step}×" \
             f"{config.off_points_per_frame} off, grid {config.model.deformer.grid_resolution}, " \
             f"{config.model.deformer.max_steps} Broyden steps"
-    step = statistics.median(step_ms)
-    print(f"{name:9s} step {step:7.1f} ms  ({shape})")
+    step, wall = statistics.median(step_ms), statistics.median(wall_ms)
+    print(f"{name:9s} step {step:7.1f} ms CPU, {wall:7.1f} ms wall  ({shape})")
     print("          " + "  ".join(f"{key} {value:.1f}" for key, value in median.items()))
-    print(f"          → {config.iterations} iterations ≈ {step * config.iterations / 1e3:.0f} s")
+    print(f"          → {config.iterations} iterations ≈ {wall * config.iterations / 1e3:.0f} s wall")
 
 
 def with_overrides(config: FitConfig, args: argparse.Namespace) -> FitConfig:

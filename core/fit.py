@@ -27,6 +27,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 import scipy.ndimage
+import scipy.sparse
 import scipy.spatial
 import torch
 
@@ -183,6 +184,7 @@ class _Sampler:
         self.points = torch.from_numpy(fs.points).to(device)
         self.normals = torch.from_numpy(fs.normals).to(device)
         self.point_weights = surface_area_weights(self.points, self.normals, config.grazing_cos_min)
+        self.point_vertex = _nearest_body_vertices(data, body_model).to(device)
         self.start = torch.from_numpy(fs.offsets[data.frames]).to(device)
         self.count = torch.from_numpy(fs.offsets[data.frames + 1] - fs.offsets[data.frames]).to(device)
         self.off_points, self.off_sdf = _off_surface_pools(data, body_model, config, self.generator)
@@ -213,7 +215,7 @@ class _Sampler:
         body = self._randint(len(self.canonical["surface"]), (c.body_points,))
         return {
             "frames": frames, "points": self.points[rows], "normals": self.normals[rows],
-            "point_weights": self.point_weights[rows],
+            "point_weights": self.point_weights[rows], "point_vertex": self.point_vertex[rows],
             "off_points": torch.gather(self.off_points[frames], 1, off_rows[..., None].expand(-1, -1, 3)),
             "off_sdf": torch.gather(self.off_sdf[frames], 1, off_rows),
             "eik_points": self.canonical["uniform"][eik],
@@ -225,6 +227,24 @@ class _Sampler:
 
     def set_state(self, state: torch.Tensor) -> None:
         self.generator.set_state(state)
+
+
+def _nearest_body_vertices(data: FitData, body_model) -> torch.Tensor:
+    """(P,) long: for each observed point of the training frames (rows of the FrameSet), the
+    nearest vertex of its frame's tracked body (camera frame); -1 in other frames' rows.
+
+    The correspondence search of an observed point starts from that vertex's canonical
+    position (see :meth:`core.pina.PinaModel.surface_starts`) instead of one start per initial
+    bone: the pose tracker put the body there, so the point's root lies nearby."""
+    fs = data.frameset
+    nearest = torch.full((len(fs.points),), -1, dtype=torch.long)
+    with torch.no_grad():
+        for k, frame in enumerate(data.frames):
+            posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0]
+            begin, end = int(fs.offsets[frame]), int(fs.offsets[frame + 1])
+            rows = scipy.spatial.cKDTree(posed.cpu().numpy()).query(fs.points[begin:end])[1]
+            nearest[begin:end] = torch.from_numpy(rows.astype(np.int64))
+    return nearest
 
 
 def _off_surface_pools(data: FitData, body_model, config: FitConfig,
@@ -378,16 +398,21 @@ def diffused_weights(points: torch.Tensor, vertices: torch.Tensor, vertex_weight
     estimated-pose ``fast`` fit of the skirt capture: the frame with the legs furthest apart
     1.8 → 1.3 cm mean error (its skirt band 3.0 → 2.1 cm), the 10-frame means unchanged.
     ``neighbours`` 256: 128 already truncates the blend between the legs (L1 0.14 off).
-    About 5 s for 65,536 points on one core.
+    The blend is a sparse (points × vertices) kernel matrix times the (vertices, 24) weights,
+    instead of gathering 256 rows of 24 weights per point: 65,536 points 7.1 → 3.5 s on one
+    core (most of the rest is the neighbour search).
     """
     tree = scipy.spatial.cKDTree(vertices.numpy())
+    table = vertex_weights.double().numpy()
     blended = []
     for start in range(0, len(points), chunk):
         distance, index = tree.query(points[start:start + chunk].numpy(), k=neighbours)
         width = np.maximum(base_width_m, growth * distance[:, :1])
-        kernel = torch.from_numpy(np.exp(-(distance - distance[:, :1]) / width)).float()
-        blended.append(torch.einsum("nk,nkj->nj", kernel, vertex_weights[torch.from_numpy(index)])
-                       / kernel.sum(1, keepdim=True))
+        kernel = np.exp(-(distance - distance[:, :1]) / width)
+        kernel /= kernel.sum(1, keepdims=True)
+        rows = scipy.sparse.csr_matrix((kernel.ravel(), index.ravel(), np.arange(0, kernel.size + 1, neighbours)),
+                                       shape=(len(kernel), len(table)))
+        blended.append(torch.from_numpy(rows @ table).to(vertex_weights.dtype))
     return torch.cat(blended)
 
 

@@ -63,6 +63,11 @@ class CanonicalBody:
         return self.vertices.min(0).values - margin, self.vertices.max(0).values + margin
 
 
+SURFACE_START_BONES = 2
+"""Joints (most weighted at the nearest body vertex) whose inverse transform starts the
+correspondence search of an observed point, beside the vertex's canonical position."""
+
+
 class PinaModel(nn.Module):
     """Shape network, skinning network, deformer and per-frame pose corrections.
 
@@ -127,7 +132,8 @@ class PinaModel(nn.Module):
 
         batch: ``frames`` (B,) long training-frame indices; ``points``/``normals`` (B, N, 3)
         observed points and normals (camera frame), ``point_weights`` (B, N) their weights
-        (:func:`core.fit.surface_area_weights`); ``off_points`` (B, M, 3) and
+        (:func:`core.fit.surface_area_weights`), ``point_vertex`` (B, N) long their nearest
+        vertex of the tracked body (:meth:`surface_starts`); ``off_points`` (B, M, 3) and
         ``off_sdf`` (B, M) off-surface samples with their body SDF; ``eik_points`` (K, 3)
         canonical samples; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
         surface samples with the body model's weights.
@@ -136,7 +142,8 @@ class PinaModel(nn.Module):
         tfs = self.transforms(pose, trans)
         self.deformer.prepare(self.skinning, tfs)
         condition = pose_condition(pose).detach()
-        on = posed_sdf(self.sdf, self.deformer, batch["points"], tfs, condition, with_gradient=True)
+        starts = self.surface_starts(batch["point_vertex"], batch["points"], tfs)
+        on = posed_sdf(self.sdf, self.deformer, batch["points"], tfs, condition, with_gradient=True, starts=starts)
         off = posed_sdf(self.sdf, self.deformer, batch["off_points"], tfs, condition)
         losses = {
             "sdf": _masked_mean(on.sdf.abs(), on.valid, batch["point_weights"]),
@@ -153,6 +160,22 @@ class PinaModel(nn.Module):
         losses["smooth"] = self.smoothness()
         losses["depth"] = self.depth_drift(batch["frames"], pose, trans)
         return losses
+
+    def surface_starts(self, vertex: torch.Tensor, xd: torch.Tensor, tfs: torch.Tensor) -> torch.Tensor:
+        """(B, N, 1 + S, 3) canonical starting points of the correspondence search for observed
+        points xd (B, N, 3, camera frame) whose nearest tracked-body vertex is ``vertex`` (B, N):
+        that vertex's canonical position and ``B_j⁻¹ x_d`` for its ``SURFACE_START_BONES`` most
+        weighted joints j, under (B, J, 4, 4) canonical → posed transforms ``tfs``.
+
+        Three starts that know where the point is on the body instead of one per initial bone
+        (nine): the search is a third of the work, and the roots the nine found elsewhere on
+        the body are not the observed point's (see :data:`SURFACE_START_BONES`)."""
+        bones = self.body.weights.topk(SURFACE_START_BONES, dim=-1).indices[vertex]  # (B, N, S)
+        inverse = torch.linalg.inv(tfs.detach())
+        frame = torch.arange(len(tfs), device=tfs.device)[:, None, None]
+        per_point = inverse[frame, bones]  # (B, N, S, 4, 4)
+        through_bones = (per_point[..., :3, :3] @ xd.detach()[:, :, None, :, None])[..., 0] + per_point[..., :3, 3]
+        return torch.cat([self.body.vertices[vertex][:, :, None], through_bones], dim=2)
 
     def _normal_loss(self, on, observed: torch.Tensor, tfs: torch.Tensor) -> torch.Tensor:
         """‖n_obs − n_d‖ with n_d the canonical SDF gradient at the roots (``on.gradient``,

@@ -172,6 +172,29 @@ def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_mod
         assert (sdf[k][outside] <= nearest[outside] + 1e-5).all()
 
 
+def test_observed_points_find_from_their_body_vertex_the_root_the_nine_bones_find(data, body_model, tmp_path):
+    from core.deformer import posed_sdf
+    from core.fit import _Sampler, build_model
+    from core.networks import pose_condition
+
+    config = replace(TINY, pretrain_iterations=30, iterations=1, points_per_frame=256)
+    run(data, body_model, tmp_path, config)
+    model = build_model(data, config, body_model)
+    model.load_state_dict(torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"])
+    batch = _Sampler(data, model, config, body_model, torch.device("cpu")).batch()
+    with torch.no_grad():
+        pose, trans = model.poses(batch["frames"])
+        tfs = model.transforms(pose, trans)
+        model.deformer.prepare(model.skinning, tfs)
+        nine = posed_sdf(model.sdf, model.deformer, batch["points"], tfs, pose_condition(pose))
+        starts = model.surface_starts(batch["point_vertex"], batch["points"], tfs)
+        three = posed_sdf(model.sdf, model.deformer, batch["points"], tfs, pose_condition(pose), starts=starts)
+    assert starts.shape == (*batch["points"].shape[:2], 3, 3)
+    assert nine.valid.float().mean() > 0.9 and torch.equal(three.valid, nine.valid)
+    assert torch.allclose(three.xc[nine.valid], nine.xc[nine.valid], atol=2e-3)
+    assert torch.allclose(three.sdf[nine.valid], nine.sdf[nine.valid], atol=1e-4)
+
+
 def test_off_surface_targets_are_those_of_the_clothed_body_the_tracker_fitted(data, body_model):
     """With a 3 cm garment over the whole body, no point within the margin of the garment's
     outside counts as free space, and the targets inside are 3 cm deeper than the skin's."""
