@@ -112,7 +112,11 @@ PRESETS: dict[str, FitConfig] = {
     "tiny": _preset(max_frames=4, pretrain_iterations=2, iterations=2, frames_per_step=2, points_per_frame=64,
                     off_points_per_frame=32, off_pool_per_frame=128, eikonal_points=64, body_points=64,
                     pretrain_points=256, checkpoint_every=1),
-    "fast": _preset(max_frames=40, pretrain_iterations=200, iterations=600, frames_per_step=2, points_per_frame=512),
+    # fast: 100 + 500 iterations instead of 200 + 600 (bench/fit_bench.py --presets fast, 300-frame captures, on a
+    # 2-core machine where the 800 took 3.6 min to fit + 18 s to mesh): fit 2.1-2.4 min, IoU / Chamfer / NC skirt
+    # 0.851 / 0.94 / 0.925 -> 0.850 / 0.96 / 0.923, trousers 0.870 / 0.57 / 0.955 -> 0.868 / 0.60 / 0.952, top
+    # 0.882 / 0.55 / 0.947 -> 0.871 / 0.60 / 0.946 (100 + 450: 0.847, 0.866, 0.879)
+    "fast": _preset(max_frames=40, pretrain_iterations=100, iterations=500, frames_per_step=2, points_per_frame=512),
     "standard": _preset(),
     "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048),
 }
