@@ -113,7 +113,7 @@ PRESETS: dict[str, FitConfig] = {
                     off_points_per_frame=32, off_pool_per_frame=128, eikonal_points=64, body_points=64,
                     pretrain_points=256, checkpoint_every=1),
     # fast: 100 + 500 iterations instead of 200 + 600 (bench/fit_bench.py --presets fast, 300-frame captures, on a
-    # 2-core machine where the 800 took 3.6 min to fit + 18 s to mesh): fit 2.1-2.4 min, IoU / Chamfer / NC skirt
+    # 2-core machine where the 800 took 3.6 min to fit + 18 s to mesh): fit 2.1-2.7 min, IoU / Chamfer / NC skirt
     # 0.851 / 0.94 / 0.925 -> 0.850 / 0.96 / 0.923, trousers 0.870 / 0.57 / 0.955 -> 0.868 / 0.60 / 0.952, top
     # 0.882 / 0.55 / 0.947 -> 0.871 / 0.60 / 0.946 (100 + 450: 0.847, 0.866, 0.879)
     "fast": _preset(max_frames=40, pretrain_iterations=100, iterations=500, frames_per_step=2, points_per_frame=512),
@@ -403,8 +403,8 @@ def diffused_weights(points: torch.Tensor, vertices: torch.Tensor, vertex_weight
     1.8 → 1.3 cm mean error (its skirt band 3.0 → 2.1 cm), the 10-frame means unchanged.
     ``neighbours`` 256: 128 already truncates the blend between the legs (L1 0.14 off).
     The blend is a sparse (points × vertices) kernel matrix times the (vertices, 24) weights,
-    instead of gathering 256 rows of 24 weights per point: 65,536 points 7.1 → 3.5 s on one
-    core (most of the rest is the neighbour search).
+    instead of gathering 256 rows of 24 weights per point: per 4,096-point chunk the gather took
+    0.22 s beside the neighbour search's 0.19 s, the sparse product takes 0.02 s (one core).
     """
     tree = scipy.spatial.cKDTree(vertices.numpy())
     table = vertex_weights.double().numpy()
