@@ -989,20 +989,20 @@ class GaussNewtonTracker:
         rotations = state.root @ transforms[:, :3, :3]
         offsets = transforms[:, :3, 3] @ state.root.T + state.trans
         joints = joints_canonical[0].cpu().double().numpy() @ state.root.T + state.trans
-        per_joint = np.einsum("jrc,mc->mjr", rotations, bind_points) + offsets
+        per_joint = _rotate_by_each(rotations, bind_points) + offsets
         contributions = self.weights[..., None] * per_joint
         points = contributions.sum(1)
-        normal_contributions = self.weights[..., None] * np.einsum("jrc,mc->mjr", rotations, bind_normals)
+        normal_contributions = self.weights[..., None] * _rotate_by_each(rotations, bind_normals)
         blended = normal_contributions.sum(1)
         length = np.maximum(np.linalg.norm(blended, axis=1), 1e-9)
         normals = blended / length[:, None]
-        lever = np.einsum("kj,mjc->mkc", self.subtree, contributions) - self.subtree_weights[..., None] * joints
+        lever = _sum_over_subtrees(self.subtree, contributions) - self.subtree_weights[..., None] * joints
         thickness = self.weights @ state.thickness
         points = points + thickness[:, None] * normals  # the clothed surface
         # Its offset t n turns with the blended normal: an increment ω about joint k turns U_k, the part of
         # the blended normal from joint k's subtree, so d n = (I - n nᵀ)(ω × U_k) / |blended| and
         # d (t n) = -(t / |blended|) ([U_k]× - n (n × U_k)ᵀ) ω.
-        subtree_normals = np.einsum("kj,mjc->mkc", self.subtree, normal_contributions)
+        subtree_normals = _sum_over_subtrees(self.subtree, normal_contributions)
         share = (thickness / length)[:, None, None]
         turns = -_skew(lever + share * subtree_normals)  # (M, 24, 3, 3): d point / d increment about each joint
         turns += share[..., None] * normals[:, None, :, None] * np.cross(normals[:, None], subtree_normals)[:, :, None]
@@ -1389,6 +1389,20 @@ def _predict(previous: FrameState, before: FrameState | None) -> FrameState:
     turn = Rotation.from_matrix(previous.root @ before.root.T).as_matrix()
     return FrameState(turn @ previous.root, previous.local.copy(), 2.0 * previous.trans - before.trans,
                       previous.thickness.copy())
+
+
+def _rotate_by_each(rotations: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """(M, J, 3): each of (M, 3) vectors rotated by each of (J, 3, 3) rotations, as one matrix
+    product (``np.einsum("jrc,mc->mjr")`` without BLAS was most of the tracker's time)."""
+    return (vectors @ rotations.reshape(-1, 3).T).reshape(len(vectors), len(rotations), 3)
+
+
+def _sum_over_subtrees(subtree: np.ndarray, per_joint: np.ndarray) -> np.ndarray:
+    """(M, K, 3): for each point, the sum of its (M, J, 3) per-joint rows over each joint k's
+    subtree (``subtree`` (K, J) 0/1), as one matrix product (``np.einsum("kj,mjc->mkc")``)."""
+    count, joints, _ = per_joint.shape
+    summed = subtree @ per_joint.transpose(1, 0, 2).reshape(joints, -1)
+    return summed.reshape(len(subtree), count, 3).transpose(1, 0, 2)
 
 
 def _skew(vectors: np.ndarray) -> np.ndarray:
