@@ -56,8 +56,10 @@ _RUNNING = threading.local()  # .task: the Task whose work() this thread runs
 
 def relay_warnings() -> None:
     """Route the user warnings (``UserWarning`` and subclasses) that our own code raises inside a
-    task's ``work()`` to the task's ``warned`` signal (the message text; logged too), each time
-    it happens (Python shows a repeated warning once). Other warnings, and warnings raised outside
+    task's ``work()`` to the task's ``warned`` signal (the message text; logged too). Those that
+    Python attributes to an ``app`` module (a ``core`` warning raised with ``stacklevel`` pointing
+    at the task's call, as the far-pose one is) are shown each time, not once per process; the
+    others keep Python's once-per-place rule. Warnings of other code, and warnings raised outside
     a task, keep Python's own display. Idempotent; :meth:`Task.start` calls it (a test harness
     may have replaced the hook since)."""
     if getattr(warnings.showwarning, "relays_tasks", False):

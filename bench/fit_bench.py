@@ -8,9 +8,9 @@ each of 10 evenly spaced training frames' optimised pose against that frame's gr
 mesh — IoU, Chamfer-L2 (cm), normal consistency — plus wall time (split into pose tracking,
 which is cached beside the capture after its first run, the fit with its preprocessing, and
 the canonical mesh), peak memory and the mean joint error of the training frames' poses
-before and after the fit's pose optimisation. With
-``--ablation`` the same preset runs again with pose optimisation off; ``--true-poses``
-starts from the ground-truth poses, to tell the fit's errors from the pose initialisation's.
+before and after the fit's pose optimisation. With ``--ablation`` the same preset runs again
+with pose optimisation off; ``--true-poses`` starts from the ground-truth poses, to tell the
+fit's errors from the pose initialisation's.
 
 Targets on the 2-core CPU (issue 4): standard IoU >= 0.90, Chamfer-L2 <= 1.0 cm,
 NC >= 0.93 in under 15 minutes; fast under 3 minutes with IoU >= 0.85; pose optimisation
