@@ -112,7 +112,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=128, help="MLP width (8×256 is the related code's size)")
     parser.add_argument("--depth", type=int, default=4, help="MLP hidden layers")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--chunk", type=int, default=262_144, help="SDF points per call")
+    parser.add_argument("--chunk", type=int, help="SDF points per call (default: core.meshing.default_chunk)")
     parser.add_argument("--measure-dense-mlp", action="store_true", help="measure the dense MLP grid at 256³")
     args = parser.parse_args()
     torch.manual_seed(0)

@@ -47,6 +47,15 @@ _UNEVALUATED, _PENDING, _EVALUATED = 0, 1, 2
 LEAK_VOTE_SHARE = 0.05  # a region outside the band whose minority sign has this share of its votes leaks
 LEAK_CLOSINGS = 2  # cells by which a leaking band is grown to close its gaps
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.int64)  # (8, 3)
+# SDF points per call. On a CPU, activations of a few MB stay in cache: a trained avatar's canonical
+# mesh at 256^3 took 11-12 s in chunks of 32,768 points, 18-19 s in chunks of 262,144 (same values;
+# 1.3M points evaluated, one core), its posed mesh at 256^3 4.3-4.5 s instead of 5.1. A GPU wants large calls.
+CPU_CHUNK, CUDA_CHUNK = 32_768, 262_144
+
+
+def default_chunk(device: torch.device | str) -> int:
+    """SDF points per call on ``device`` (see ``CPU_CHUNK``)."""
+    return CPU_CHUNK if torch.device(device).type == "cpu" else CUDA_CHUNK
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +77,7 @@ def extract_mesh(
     bounds: tuple[Sequence[float], Sequence[float]],
     resolution: int = 256,
     coarse_resolution: int | None = None,
-    chunk: int = 262_144,
+    chunk: int | None = None,
     device: torch.device | str = "cpu",
     keep_largest: bool = True,
     gradient: Gradient | None = None,
@@ -78,8 +87,8 @@ def extract_mesh(
 
     ``resolution`` cells per axis at the finest level, ``coarse_resolution`` at the first
     (default: :func:`default_coarse_resolution`); their ratio must be a power of two
-    (equal: a dense grid). ``chunk`` points per SDF call
-    (memory), evaluated under ``torch.no_grad`` on ``device``. ``keep_largest`` keeps the
+    (equal: a dense grid). ``chunk`` points per SDF call (default: :func:`default_chunk`),
+    evaluated under ``torch.no_grad`` on ``device``. ``keep_largest`` keeps the
     connected component of largest area. Vertex normals are the normalised ``gradient``
     when one is given (see :func:`autograd_gradient`), else trimesh's angle-weighted face
     normals. ``band`` = 1 is exact for a true distance function; raise it (1.5–2) for a
@@ -93,6 +102,7 @@ def extract_mesh(
     if coarse_resolution is None:
         coarse_resolution = default_coarse_resolution(resolution)
     levels = _checked_levels(resolution, coarse_resolution)
+    chunk = chunk or default_chunk(device)
     grid = _SparseGrid(sdf, low, (high - low) / resolution, resolution, chunk, torch.device(device))
     grid.evaluate_coarse(2**levels)
     active = grid.coarse_cells_to_refine(2**levels, band) if levels else np.zeros((0, 3), dtype=np.int64)
@@ -116,7 +126,7 @@ def extract_mesh_near(
     near_points: np.ndarray,
     resolution: int = 256,
     dilation: int = 1,
-    chunk: int = 262_144,
+    chunk: int | None = None,
     device: torch.device | str = "cpu",
     keep_largest: bool = True,
 ) -> trimesh.Trimesh:
@@ -134,7 +144,8 @@ def extract_mesh_near(
     counts the evaluations (``levels`` = 0).
     """
     low, high = _checked_bounds(bounds)
-    grid = _SparseGrid(sdf, low, (high - low) / resolution, resolution, chunk, torch.device(device))
+    grid = _SparseGrid(sdf, low, (high - low) / resolution, resolution, chunk or default_chunk(device),
+                       torch.device(device))
     band = _band_cells(near_points, low, grid.voxel, resolution, dilation)
     cells = np.argwhere(band)
     grid.state[grid._corner_points(cells, 1)] = _PENDING
