@@ -188,10 +188,11 @@ class _Sampler:
         self.points = torch.from_numpy(fs.points).to(device)
         self.normals = torch.from_numpy(fs.normals).to(device)
         self.point_weights = surface_area_weights(self.points, self.normals, config.grazing_cos_min)
-        self.point_vertex = _nearest_body_vertices(data, body_model).to(device)
+        bodies = posed_bodies(data, body_model)
+        self.point_vertex = _nearest_body_vertices(data, bodies).to(device)
         self.start = torch.from_numpy(fs.offsets[data.frames]).to(device)
         self.count = torch.from_numpy(fs.offsets[data.frames + 1] - fs.offsets[data.frames]).to(device)
-        self.off_points, self.off_sdf = _off_surface_pools(data, body_model, config, self.generator)
+        self.off_points, self.off_sdf = _off_surface_pools(data, bodies, config, self.generator)
         self.off_points, self.off_sdf = self.off_points.to(device), self.off_sdf.to(device)
         self.canonical = _canonical_pool(data.body, model, config.pretrain_points * 16, self.generator)
         self.canonical = {k: v.to(device) for k, v in self.canonical.items()}
@@ -233,28 +234,35 @@ class _Sampler:
         self.generator.set_state(state)
 
 
-def _nearest_body_vertices(data: FitData, body_model) -> torch.Tensor:
+def posed_bodies(data: FitData, body_model) -> torch.Tensor:
+    """(F, V, 3) CPU: the tracked body's vertices in each training frame (metres, camera frame)."""
+    with torch.no_grad():
+        return torch.stack([body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype)
+                            .vertices[0].cpu() for k in range(len(data.frames))])
+
+
+def _nearest_body_vertices(data: FitData, bodies: torch.Tensor) -> torch.Tensor:
     """(P,) long: for each observed point of the training frames (rows of the FrameSet), the
-    nearest vertex of its frame's tracked body (camera frame); -1 in other frames' rows.
+    nearest vertex of its frame's tracked body (``bodies``, :func:`posed_bodies`); -1 in other
+    frames' rows.
 
     The correspondence search of an observed point starts from that vertex's canonical
     position (see :meth:`core.pina.PinaModel.surface_starts`) instead of one start per initial
     bone: the pose tracker put the body there, so the point's root lies nearby."""
     fs = data.frameset
     nearest = torch.full((len(fs.points),), -1, dtype=torch.long)
-    with torch.no_grad():
-        for k, frame in enumerate(data.frames):
-            posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0]
-            begin, end = int(fs.offsets[frame]), int(fs.offsets[frame + 1])
-            rows = scipy.spatial.cKDTree(posed.cpu().numpy()).query(fs.points[begin:end])[1]
-            nearest[begin:end] = torch.from_numpy(rows.astype(np.int64))
+    for posed, frame in zip(bodies, data.frames):
+        begin, end = int(fs.offsets[frame]), int(fs.offsets[frame + 1])
+        rows = scipy.spatial.cKDTree(posed.numpy()).query(fs.points[begin:end])[1]
+        nearest[begin:end] = torch.from_numpy(rows.astype(np.int64))
     return nearest
 
 
-def _off_surface_pools(data: FitData, body_model, config: FitConfig,
+def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
                        generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """(F, P, 3) posed-space samples far from each frame's surface and (F, P) their pseudo
-    ground-truth SDF (metres, camera frame), computed once before the fit.
+    ground-truth SDF (metres, camera frame), computed once before the fit from the tracked
+    body of each training frame (``bodies``, :func:`posed_bodies`).
 
     The paper's off-surface term: points far (``off_margin_m``) from the fitted body, with
     its signed distance ``SDF_body`` as the target. Here the body is the *clothed* body the
@@ -279,18 +287,16 @@ def _off_surface_pools(data: FitData, body_model, config: FitConfig,
     points = torch.zeros(len(data.frames), pool, 3)
     sdf = torch.zeros(len(data.frames), pool)
     clothing = None if data.clothing is None else (data.body.weights.cpu() @ data.clothing.cpu().float()).numpy()
-    with torch.no_grad():
-        for k, frame in enumerate(data.frames):
-            posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0].cpu()
-            candidates = _around(posed, pool * 4, generator)
-            body_sdf = BodySDF(posed, data.body.faces).signed_distance(candidates).numpy().astype(np.float64)
-            if clothing is not None:
-                body_sdf -= clothing[scipy.spatial.cKDTree(posed.numpy()).query(candidates.numpy())[1]]
-            target = _off_surface_targets(candidates.numpy(), body_sdf, data.frameset.frame(int(frame))[0],
-                                          config.off_margin_m)
-            keep = torch.from_numpy(np.flatnonzero(np.isfinite(target)))
-            keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
-            points[k], sdf[k] = candidates[keep], torch.from_numpy(target[keep.numpy()]).float()
+    for k, (posed, frame) in enumerate(zip(bodies, data.frames)):
+        candidates = _around(posed, pool * 4, generator)
+        body_sdf = BodySDF(posed, data.body.faces).signed_distance(candidates).numpy().astype(np.float64)
+        if clothing is not None:
+            body_sdf -= clothing[scipy.spatial.cKDTree(posed.numpy()).query(candidates.numpy())[1]]
+        target = _off_surface_targets(candidates.numpy(), body_sdf, data.frameset.frame(int(frame))[0],
+                                      config.off_margin_m)
+        keep = torch.from_numpy(np.flatnonzero(np.isfinite(target)))
+        keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
+        points[k], sdf[k] = candidates[keep], torch.from_numpy(target[keep.numpy()]).float()
     return points, sdf
 
 

@@ -12,7 +12,7 @@ from core.avatar import AVATAR_FILE, Avatar, AvatarError
 from core.body import BodyModel
 from core.body_sdf import BodySDF
 from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, diffused_weights, fit,
-                      surface_area_weights)
+                      posed_bodies, surface_area_weights)
 from core.frameset import build_frameset
 from core.pina import PinaModel, canonical_body
 from core.pipeline import CANONICAL_MESH, fit_recording
@@ -162,7 +162,7 @@ def test_free_space_is_in_front_of_the_observed_surface_or_off_the_person():
 
 
 def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_model):
-    points, sdf = _off_surface_pools(data, body_model, TINY, torch.Generator().manual_seed(0))
+    points, sdf = _off_surface_pools(data, posed_bodies(data, body_model), TINY, torch.Generator().manual_seed(0))
     assert points.shape == (4, TINY.off_pool_per_frame, 3) and sdf.shape == points.shape[:2]
     assert (sdf[sdf <= 0] < -TINY.off_margin_m).all()  # inside the body: far inside it
     for k in range(4):
@@ -199,7 +199,7 @@ def test_off_surface_targets_are_those_of_the_clothed_body_the_tracker_fitted(da
     """With a 3 cm garment over the whole body, no point within the margin of the garment's
     outside counts as free space, and the targets inside are 3 cm deeper than the skin's."""
     clothed = replace(data, clothing=torch.full((24,), 0.03))
-    points, sdf = _off_surface_pools(clothed, body_model, TINY, torch.Generator().manual_seed(0))
+    points, sdf = _off_surface_pools(clothed, posed_bodies(clothed, body_model), TINY, torch.Generator().manual_seed(0))
     for k in range(4):
         posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0]
         skin = BodySDF(posed, data.body.faces).signed_distance(points[k])
