@@ -117,7 +117,12 @@ PRESETS: dict[str, FitConfig] = {
     # 0.851 / 0.94 / 0.925 -> 0.850 / 0.96 / 0.923, trousers 0.870 / 0.57 / 0.955 -> 0.868 / 0.60 / 0.952, top
     # 0.882 / 0.55 / 0.947 -> 0.871 / 0.60 / 0.946 (100 + 450: 0.847, 0.866, 0.879)
     "fast": _preset(max_frames=40, pretrain_iterations=100, iterations=500, frames_per_step=2, points_per_frame=512),
-    "standard": _preset(),
+    # standard: 1600 stage-2 iterations instead of 2000 (bench/fit_bench.py --presets standard, the same poses):
+    # IoU / Chamfer / NC skirt 0.861 / 0.87 / 0.934 -> 0.864 / 0.85 / 0.933, trousers 0.881 / 0.52 / 0.957 ->
+    # 0.883 / 0.52 / 0.958, top 0.866 / 0.62 / 0.950 -> 0.877 / 0.57 / 0.950; the fit is limited by the tracked
+    # poses of hidden limbs, not by iterations (true poses: fast trousers 0.922); 2000 took 17 min, 1600 14.8 min
+    # on a 2-core machine whose speed swings by 1.5x
+    "standard": _preset(iterations=1600),
     "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048),
 }
 
