@@ -12,9 +12,11 @@ early phase) are timed with the preset's batch sizes.
 
 Per step it prints the CPU time (``time.process_time``, steadier than wall time on a shared
 machine; with one thread it equals the busy wall time) and the wall time (what more threads
-shorten, on a quiet machine) of the full :func:`core.fit._step` (forward, backward, Adam), then a component breakdown measured on a separate, identical
-pass of :meth:`core.pina.PinaModel.loss_dict`'s pieces on a copy of the model, and the share of observed and
-off-surface points that found a valid root. Figures are medians over the timed steps.
+shorten, on a quiet machine) of the full :func:`core.fit._step` (forward, backward, Adam),
+then a component breakdown measured on a separate, identical pass of
+:meth:`core.pina.PinaModel.loss_dict`'s pieces on a copy of the model, and the share of
+observed and off-surface points that found a valid root. Figures are medians over the timed
+steps.
 """
 
 from __future__ import annotations

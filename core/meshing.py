@@ -144,8 +144,8 @@ def extract_mesh_near(
     counts the evaluations (``levels`` = 0).
     """
     low, high = _checked_bounds(bounds)
-    grid = _SparseGrid(sdf, low, (high - low) / resolution, resolution, chunk or default_chunk(device),
-                       torch.device(device))
+    chunk = chunk or default_chunk(device)
+    grid = _SparseGrid(sdf, low, (high - low) / resolution, resolution, chunk, torch.device(device))
     band = _band_cells(near_points, low, grid.voxel, resolution, dilation)
     cells = np.argwhere(band)
     grid.state[grid._corner_points(cells, 1)] = _PENDING

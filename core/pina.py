@@ -92,6 +92,7 @@ class PinaModel(nn.Module):
         self.register_buffer("canonical_inverse", torch.linalg.inv(body.canonical_tfs))
         self.register_buffer("base_poses", base_poses.clone())
         self.register_buffer("base_trans", base_trans.clone())
+        self._start_bones = body.weights.topk(SURFACE_START_BONES, dim=-1).indices  # (V, S), see surface_starts
         self.pose_delta = nn.Parameter(torch.zeros_like(base_poses))
         self.trans_delta = nn.Parameter(torch.zeros_like(base_trans))
 
@@ -171,7 +172,7 @@ class PinaModel(nn.Module):
         (nine): a third of the search, and they find the roots the nine find (tests/test_fit.py);
         stage-2 step of the fast preset (``bench/fit_step_bench.py --presets fast --threads 1
         --flush-denormal``) 236 → 222 ms, its on-surface search 72 → 54 ms."""
-        bones = self.body.weights.topk(SURFACE_START_BONES, dim=-1).indices[vertex]  # (B, N, S)
+        bones = self._start_bones[vertex]  # (B, N, S)
         inverse = torch.linalg.inv(tfs.detach())
         frame = torch.arange(len(tfs), device=tfs.device)[:, None, None]
         per_point = inverse[frame, bones]  # (B, N, S, 4, 4)
