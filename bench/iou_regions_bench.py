@@ -23,7 +23,6 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import trimesh
 from scipy.spatial.transform import Rotation
 
@@ -31,10 +30,10 @@ from capture.synthetic import load_ground_truth
 from core.avatar import Avatar
 from core.body import BodyModel, cache_dir
 from core.evaluation import evaluation_frames
+from core.metrics import occupancy
 from core.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS
 
 BOX_PADDING_M = 0.02  # the union box's margin around both meshes
-OCCUPANCY_RAYS = 3  # rays per point of Open3D's occupancy test (majority vote), as core.metrics
 
 
 def _part_of_bone() -> tuple[list[str], np.ndarray]:
@@ -66,14 +65,6 @@ def nearest_bone(points: np.ndarray, joints: np.ndarray) -> np.ndarray:
         closer = distance < best
         best[closer], bone[closer] = distance[closer], joint
     return bone
-
-
-def occupancy(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    """(P,) bool: the points (P, 3) inside the closed mesh."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-    return scene.compute_occupancy(o3d.core.Tensor(points.astype(np.float32)), nsamples=OCCUPANCY_RAYS).numpy() > 0.5
 
 
 def heading_deg(root_axis_angle: np.ndarray) -> float:

@@ -170,11 +170,22 @@ def _volumetric_iou(a: _PreparedMesh, b: _PreparedMesh, count: int, rng: np.rand
     low = np.minimum(a.vertices.min(axis=0), b.vertices.min(axis=0))
     high = np.maximum(a.vertices.max(axis=0), b.vertices.max(axis=0))
     padding = _BOX_PADDING * np.linalg.norm(high - low)
-    points = o3d.core.Tensor(rng.uniform(low - padding, high + padding, size=(count, 3)).astype(np.float32))
-    inside_a = a.scene.compute_occupancy(points, nsamples=_OCCUPANCY_RAYS).numpy() > 0.5
-    inside_b = b.scene.compute_occupancy(points, nsamples=_OCCUPANCY_RAYS).numpy() > 0.5
+    points = rng.uniform(low - padding, high + padding, size=(count, 3))
+    inside_a, inside_b = _inside(a, points), _inside(b, points)
     union = np.count_nonzero(inside_a | inside_b)
     return float(np.count_nonzero(inside_a & inside_b) / union) if union else float("nan")
+
+
+def occupancy(mesh: MeshLike, points: np.ndarray) -> np.ndarray:
+    """(P,) bool: which of ``points`` (P, 3), in the mesh's frame, lie inside the closed ``mesh``
+    (the test the volumetric IoU makes)."""
+    return _inside(_prepare(mesh, "given"), np.asarray(points))
+
+
+def _inside(mesh: _PreparedMesh, points: np.ndarray) -> np.ndarray:
+    """(P,) bool: points (P, 3) inside the mesh, by a majority of ``_OCCUPANCY_RAYS`` rays each."""
+    query = o3d.core.Tensor(points.astype(np.float32))
+    return mesh.scene.compute_occupancy(query, nsamples=_OCCUPANCY_RAYS).numpy() > 0.5
 
 
 @dataclasses.dataclass(frozen=True)
