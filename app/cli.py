@@ -107,7 +107,7 @@ def cmd_poses(args: argparse.Namespace) -> int:
 
     from core.pose_init import fit_recording_poses
 
-    with tqdm(unit="frame", desc="fitting poses", disable=args.quiet) as bar:
+    with tqdm(unit="frame", desc="fitting poses (2 passes)", disable=args.quiet) as bar:
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.n = done

@@ -202,6 +202,14 @@ class PoseFitOptions:
             (27 of the trousers capture's 299 tracked frames look for a lost arm instead of 4:
             0.22 → 0.26 s per frame, 1 thread).
         arm_recovery_iterations: Gauss–Newton iterations of the best candidate of a lost arm.
+        backward_pass: track the clip a second time, backwards from its last frame, and take each
+            frame's pose halfway between the two passes (:func:`core.pose_init.fit_pose_track`,
+            where the frames can be read again). Smoothed towards the frames before it, a tracked
+            limb lags its motion by 1-2 frames and falls short of its turning points; backwards
+            it lags the other way. 300-frame bench captures, mean joint error: trousers 10.7 →
+            9.3 mm, top 10.8 → 9.1, skirt 11.8 → 10.8; fast fits' IoU / Chamfer / NC trousers 0.877 /
+            0.55 / 0.954 → 0.886 / 0.51 / 0.955, top 0.874 / 0.57 / 0.947 → 0.889 / 0.49 / 0.950;
+            twice the tracking time.
         seed: seed of the point subsampling.
     """
 
@@ -252,6 +260,7 @@ class PoseFitOptions:
     lost_arm_gap_m: float = 0.04
     lost_arm_share: float = 0.006
     arm_recovery_iterations: int = 3
+    backward_pass: bool = True
     seed: int = 0
 
 
@@ -699,6 +708,10 @@ class PoseFitter:
         state, residual_mm = self._tracker.fit_frame(observation, anchor_state, None, start=begin,
                                                      iterations=self.options.first_gauss_newton_iterations,
                                                      thickness_scale_m=self.options.first_thickness_scale_m)
+        return self._result_of(state, residual_mm)
+
+    def _result_of(self, state: FrameState, residual_mm: float) -> FitResult:
+        """A one-frame :class:`FitResult` of a tracker state and its residual (mm)."""
         as_tensor = lambda values: torch.as_tensor(np.asarray(values), dtype=self.body.dtype, device=self.device)  # noqa: E731
         return FitResult(as_tensor(state.pose()[None]), as_tensor(state.trans[None]), as_tensor([residual_mm]),
                          as_tensor(state.thickness[None]))
@@ -767,6 +780,12 @@ class PoseFitter:
             thicknesses.append(state.thickness)
         as_tensor = lambda values: torch.as_tensor(np.stack(values), dtype=self.body.dtype, device=self.device)  # noqa: E731
         return FitResult(as_tensor(poses), as_tensor(translations), as_tensor(residuals), as_tensor(thicknesses))
+
+    def midway(self, observation: Observation, first: FitResult, second: FitResult) -> FitResult:
+        """One frame's two estimates (``first``, ``second``: one-row results of the forward and the
+        backward pass over the clip) combined halfway (:func:`midway`), with its residual (mm)."""
+        state = midway(FrameState.of(first, 0), FrameState.of(second, 0))
+        return self._result_of(state, self._tracker._residual_mm(self._tracker.posed(state), observation))
 
     def _residual_jumped(self, residual_mm: float) -> bool:
         """Whether a tracked frame's residual (mm) lies far above the recent frames' median."""
@@ -1386,6 +1405,18 @@ def apply_step(state: FrameState, step: np.ndarray, local_jacobian: np.ndarray) 
     local_increments = np.einsum("jrc,jc->jr", local_jacobian, increments[1:])
     local = (Rotation.from_rotvec(local_increments) * Rotation.from_rotvec(state.local)).as_rotvec()
     return FrameState(root, local, state.trans + step[_TRANS_COLUMNS], state.thickness + step[_THICKNESS_COLUMNS])
+
+
+def midway(first: FrameState, second: FrameState) -> FrameState:
+    """The state halfway between two estimates of one frame (the forward and the backward pass
+    of :func:`core.pose_init.fit_pose_track`): the root and each joint's local rotation turned
+    half way from ``first``'s to ``second``'s, translation and clothing thickness averaged."""
+    def half(a: Rotation, b: Rotation) -> Rotation:
+        return a * Rotation.from_rotvec(0.5 * (a.inv() * b).as_rotvec())
+
+    root = half(Rotation.from_matrix(first.root), Rotation.from_matrix(second.root)).as_matrix()
+    local = half(Rotation.from_rotvec(first.local), Rotation.from_rotvec(second.local)).as_rotvec()
+    return FrameState(root, local, 0.5 * (first.trans + second.trans), 0.5 * (first.thickness + second.thickness))
 
 
 def _predict(previous: FrameState, before: FrameState | None) -> FrameState:

@@ -11,7 +11,9 @@ show them facing the camera in roughly an A-pose (the capture routine); its root
 the points, the phenotype from the person's stature (the highest point above the floor),
 then root and pose are fitted (optionally the phenotype too, ``PoseFitOptions.shape_iterations``).
 Later frames are tracked one after the other (Gauss–Newton from a constant-velocity
-prediction), handed over in batches of ``batch_frames`` for progress reports. Frames
+prediction), handed over in batches of ``batch_frames`` for progress reports; then the clip is
+tracked again backwards from its last frame and each frame's pose taken halfway between the two
+passes, whose lags behind the motion cancel (``PoseFitOptions.backward_pass``). Frames
 that cannot be fitted — no person or too few points, a residual far above the clip's median,
 the body half out of view — are flagged and their poses interpolated from valid neighbours.
 
@@ -28,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -44,9 +46,10 @@ from core.pointcloud import PointCloud, person_cloud_and_floor
 from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
 
-POSES_VERSION = 8  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
+POSES_VERSION = 9  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
 # 5: per-axis joint prior (knee hinges, thigh twist); 6: clothing thickness per body part;
-# 7: lost arms found at 0.6 % stray points; 8: the clothing thickness expected to change 2 mm a frame, not 1 cm
+# 7: lost arms found at 0.6 % stray points; 8: the clothing thickness expected to change 2 mm a frame, not 1 cm;
+# 9: a backward pass, each pose halfway between the two
 KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
 """Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
 
@@ -190,13 +193,30 @@ def fit_recording_poses(path: str | os.PathLike, *, device: str | torch.device =
         selected = _checked_frames(frames, reader.frame_count, path)
         if reuse and (cached := load_cached(path, selected)) is not None:
             return cached
-        wanted = set(selected)
-        stream = ((frame, reader.calibration) for frame in reader if frame.index in wanted)
-        track = fit_pose_track(stream, count=len(selected), device=device, progress=progress,
-                               should_stop=should_stop, options=options, keypoints=keypoints, name=str(path))
-    if len(track) == len(selected):
+        track = fit_pose_track(_RecordingFrames(reader, selected), count=len(selected), device=device,
+                               progress=progress, should_stop=should_stop, options=options, keypoints=keypoints,
+                               name=str(path))
+    if len(track) == len(selected) and not (should_stop is not None and should_stop()):
         track.save(poses_path(path), recording=path)
     return track
+
+
+class _RecordingFrames(Sequence):
+    """The ``(frame, calibration)`` pairs of the selected frames of an open recording: read in one
+    sweep when iterated, by seeking when indexed (the backward pass of :func:`fit_pose_track`)."""
+
+    def __init__(self, reader, selected: range) -> None:
+        self.reader, self.selected = reader, selected
+
+    def __len__(self) -> int:
+        return len(self.selected)
+
+    def __getitem__(self, position: int) -> tuple[RGBDFrame, Calibration]:
+        return self.reader.frame(self.selected[position]), self.reader.calibration
+
+    def __iter__(self) -> Iterator[tuple[RGBDFrame, Calibration]]:
+        wanted = set(self.selected)
+        return ((frame, self.reader.calibration) for frame in self.reader if frame.index in wanted)
 
 
 def _checked_frames(frames: range | None, frame_count: int, path: Path) -> range:
@@ -217,6 +237,9 @@ def fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]],
     ``count`` (for progress) is the number of frames expected; ``image_size`` ``(w, h)`` of the
     depth image, for bare clouds (taken from the calibration otherwise), enables the
     out-of-view check. ``name`` is used in error messages. See :func:`fit_recording_poses`.
+    The backward pass (``options.backward_pass``) needs ``frames`` to be a Sequence (read again,
+    backwards, by index); other iterables are tracked forward only. ``progress(done, total)``
+    counts the frames of both passes.
 
     NumPy's BLAS runs single-threaded meanwhile: the tracker's products (99 unknowns, ~10³ rows)
     gain nothing from threads, and idle-spinning BLAS threads on a busy 2-core CPU made each
@@ -235,21 +258,42 @@ def _fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]]
     options = options or PoseFitOptions()
     fitter = PoseFitter(body or BodyModel.load(device), options)
     tracker = _Tracker(fitter, name)
+    backward = options.backward_pass and isinstance(frames, Sequence)
+    passes = 2 if backward else 1
     rng = np.random.default_rng(options.seed)
     indices: list[int] = []
+
+    def report(done: int) -> None:
+        if progress is not None:
+            progress(done, passes * (count or len(indices)))
+
+    def stopped() -> bool:
+        return should_stop is not None and should_stop()
+
     for position, item in enumerate(frames):
         observation, size, index = _observe(item, position, options, fitter.device, image_size, keypoints, rng)
         indices.append(index)
-        tracker.add(observation, size)
+        tracker.add(position, observation, size)
         if tracker.ready():
             tracker.flush()
-            if progress is not None:
-                progress(len(indices), count or len(indices))
-        if should_stop is not None and should_stop():
+            report(len(indices))
+        if stopped():
             break
     tracker.flush()
-    if progress is not None:
-        progress(len(indices), count or len(indices))
+    report(len(indices))
+    if backward and tracker.fits and not stopped():
+        start = tracker.turn_back()
+        for position in range(start - 1, -1, -1):
+            observation, size, _ = _observe(frames[position], position, options, fitter.device, image_size,
+                                            keypoints, rng)
+            tracker.add(position, observation, size)
+            if tracker.ready():
+                tracker.flush()
+                report(len(indices) + start - position)
+            if stopped():
+                break
+        tracker.flush()
+        report(passes * len(indices))
     return tracker.result(np.asarray(indices, np.int64))
 
 
@@ -268,20 +312,27 @@ def _observe(item: PointCloud | tuple[RGBDFrame, Calibration], position: int, op
 
 
 class _Tracker:
-    """Collects observations into batches, fits them in order and assembles the track."""
+    """Collects observations into batches, fits them in order and assembles the track.
+
+    Forward, from the first frame with a person on; then, after :meth:`turn_back`, backward from
+    the last fitted frame to the first, each frame's backward fit combined halfway with its
+    forward one (:meth:`PoseFitter.midway`). Tracking smooths towards the frames before, so a
+    moving limb's fit lags behind it; the backward pass lags the other way, and halfway the lags
+    cancel (see ``PoseFitOptions.backward_pass``)."""
 
     def __init__(self, fitter: PoseFitter, name: str) -> None:
         self.fitter, self.name = fitter, name
         self.pending: list[tuple[int, Observation]] = []
-        self.sizes: list[tuple[int, int] | None] = []
+        self.sizes: dict[int, tuple[int, int] | None] = {}
         self.pinholes: dict[int, np.ndarray] = {}
-        self.fits: dict[int, tuple[np.ndarray, np.ndarray, float, np.ndarray]] = {}
+        self.fits: dict[int, FitResult] = {}
         self.last: FitResult | None = None
         self.before_last: FitResult | None = None
+        self._forward: dict[int, FitResult] | None = None  # the forward pass's fits, once turned back
 
-    def add(self, observation: Observation | None, image_size: tuple[int, int] | None) -> None:
-        position = len(self.sizes)
-        self.sizes.append(image_size)
+    def add(self, position: int, observation: Observation | None, image_size: tuple[int, int] | None) -> None:
+        """Queue the observation of the frame at ``position`` in the clip (None: nothing to fit)."""
+        self.sizes[position] = image_size
         if observation is not None:
             self.pending.append((position, observation))
             self.pinholes[position] = observation.pinhole.cpu().numpy()
@@ -295,18 +346,27 @@ class _Tracker:
             if self.last is None:
                 position, observation = self.pending.pop(0)
                 result = self.fitter.fit_first(observation)
-                self._store([position], result)
+                self._store([(position, observation)], result)
                 continue
             batch, self.pending = self.pending[: self.fitter.options.batch_frames], self.pending[self.fitter.options.batch_frames:]
             result = self.fitter.track([o for _, o in batch], self.last, self.before_last)
-            self._store([p for p, _ in batch], result)
+            self._store(batch, result)
 
-    def _store(self, positions: list[int], result: FitResult) -> None:
+    def turn_back(self) -> int:
+        """Start the backward pass from the last frame fitted; returns its position."""
+        self.flush()
+        start = max(self.fits)
+        self._forward = dict(self.fits)
+        self.last, self.before_last = self.fits[start], None
+        return start
+
+    def _store(self, batch: list[tuple[int, Observation]], result: FitResult) -> None:
         self.before_last, self.last = self.last, result
-        for row, position in enumerate(positions):
-            thickness = np.zeros(NUM_JOINTS) if result.thickness is None else result.thickness[row].cpu().numpy()
-            self.fits[position] = (result.pose[row].cpu().numpy(), result.trans[row].cpu().numpy(),
-                                   float(result.residual_mm[row]), thickness)
+        for row, (position, observation) in enumerate(batch):
+            fit = _row(result, row)
+            if self._forward is not None and position in self._forward:
+                fit = self.fitter.midway(observation, self._forward[position], fit)
+            self.fits[position] = fit
 
     def result(self, indices: np.ndarray) -> PoseTrack:
         """The track: fitted frames, flagged frames interpolated from their valid neighbours."""
@@ -319,8 +379,10 @@ class _Tracker:
         residual = np.full(count, np.nan, np.float32)
         thickness = np.full((count, NUM_JOINTS), np.nan, np.float32)
         status = np.full(count, FrameStatus.NO_PERSON, np.uint8)
-        for position, (pose, translation, error, clothing) in self.fits.items():
-            poses[position], trans[position], residual[position], thickness[position] = pose, translation, error, clothing
+        for position, fit in self.fits.items():
+            poses[position], trans[position] = fit.pose[0].cpu().numpy(), fit.trans[0].cpu().numpy()
+            residual[position] = float(fit.residual_mm[0])
+            thickness[position] = 0.0 if fit.thickness is None else fit.thickness[0].cpu().numpy()
             status[position] = FrameStatus.FITTED
         status[_bad_fits(residual, status)] = FrameStatus.BAD_FIT
         status[self._out_of_view(poses, trans, status)] = FrameStatus.OUT_OF_VIEW
@@ -333,7 +395,7 @@ class _Tracker:
     def _out_of_view(self, poses: np.ndarray, trans: np.ndarray, status: np.ndarray) -> np.ndarray:
         """(N,) bool: fitted frames with more than a quarter of the body's joints outside the image."""
         flagged = np.zeros(len(poses), bool)
-        rows = [row for row in np.flatnonzero(status == FrameStatus.FITTED) if self.sizes[row] is not None]
+        rows = [row for row in np.flatnonzero(status == FrameStatus.FITTED) if self.sizes.get(row) is not None]
         if not rows:
             return flagged
         fitter = self.fitter
@@ -351,6 +413,13 @@ class _Tracker:
             outside = (u < 0) | (u >= width) | (v < 0) | (v >= height) | (row_joints[:, 2] <= 0)
             flagged[row] = outside.mean() > 0.25
         return flagged
+
+
+def _row(result: FitResult, row: int) -> FitResult:
+    """Frame ``row`` of a fit of several frames, as a one-frame :class:`FitResult`."""
+    pick = slice(row, row + 1)
+    return FitResult(result.pose[pick], result.trans[pick], result.residual_mm[pick],
+                     None if result.thickness is None else result.thickness[pick])
 
 
 def _bad_fits(residual: np.ndarray, status: np.ndarray) -> np.ndarray:

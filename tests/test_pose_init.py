@@ -17,7 +17,7 @@ from capture.synthetic import CameraPlacement, SyntheticSource
 from core.body import BodyModel
 from core.pointcloud import PointCloud, SegmentationOptions, occluded_clusters, person_cloud
 from core.pose_fit import (CAMERA_UP, GaussNewtonTracker, PoseFitOptions, PoseFitter, apply_step, FrameState,
-                           upright_facing_camera)
+                           midway, upright_facing_camera)
 from core.skeleton import JOINT_INDEX
 from core.pose_init import (FrameStatus, PoseInitError, PoseTrack, fit_pose_track, fit_recording_poses,
                             interpolate_invalid, load_cached, poses_path)
@@ -68,7 +68,38 @@ def test_fit_recovers_known_poses_and_interpolates_a_frame_without_person(body, 
     assert errors[EMPTY_FRAME].mean() < 20.0  # interpolated from its neighbours
     assert 2.0 < track.mean_residual_mm < 15.0
     assert track.phenotype[4] > 0.55  # taller than average, from the cloud
+    assert reports[-1] == (2 * CLIP_FRAMES, 2 * CLIP_FRAMES)  # both passes
+    assert all(later[0] >= earlier[0] for earlier, later in zip(reports, reports[1:]))
+
+
+def test_the_backward_pass_takes_each_pose_halfway_and_lowers_the_joint_error(body, clip):
+    """Tracked forward only (frames that cannot be read again: an iterator), each limb lags its
+    motion; halfway between the forward and a backward pass the lags cancel."""
+    frames, calibration, true_joints = clip
+    pairs = [(frame, calibration) for frame in frames]
+    reports = []
+    forward = fit_pose_track(iter(pairs), count=CLIP_FRAMES, body=body,
+                             progress=lambda done, total: reports.append((done, total)))
     assert reports[-1] == (CLIP_FRAMES, CLIP_FRAMES)
+    both = fit_pose_track(pairs, body=body)
+    assert not np.allclose(forward.poses, both.poses)
+    np.testing.assert_array_equal(forward.poses[-1], both.poses[-1])  # the backward pass starts there
+    forward_error = _joint_errors_mm(body, forward, true_joints).mean()
+    assert _joint_errors_mm(body, both, true_joints).mean() < forward_error - 0.3  # 6.6 -> 5.5 mm
+
+
+def test_midway_turns_each_rotation_half_way_and_averages_the_rest():
+    first = FrameState(np.eye(3), np.zeros((23, 3)), np.zeros(3), np.zeros(24))
+    turned = Rotation.from_rotvec([0.0, 0.8, 0.0]).as_matrix()
+    local = np.zeros((23, 3))
+    local[3] = [0.6, 0.0, 0.0]
+    second = FrameState(turned, local, np.array([0.02, 0.0, 2.0]), np.full(24, 0.01))
+    half = midway(first, second)
+    np.testing.assert_allclose(Rotation.from_matrix(half.root).as_rotvec(), [0.0, 0.4, 0.0], atol=1e-12)
+    np.testing.assert_allclose(half.local[3], [0.3, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(half.local[:3], 0.0, atol=1e-12)
+    np.testing.assert_allclose(half.trans, [0.01, 0.0, 1.0])
+    np.testing.assert_allclose(half.thickness, 0.005)
 
 
 def test_gauss_newton_jacobians_match_finite_differences(body):
@@ -151,6 +182,23 @@ def test_recording_poses_are_saved_reused_and_refitted_when_the_recording_change
     fit_recording_poses(recording, frames=range(1, 3), progress=lambda done, total: fits.append(done), options=quick)
     assert fits
     np.testing.assert_array_equal(load_cached(recording, range(1, 3)).frame_indices, [1, 2])
+
+
+def test_poses_cancelled_in_the_backward_pass_are_not_saved(body, clip, tmp_path, monkeypatch):
+    """Stopped after the forward pass, the track has every frame but is not the finished one:
+    it is returned and not saved as if complete."""
+    frames, calibration, _ = clip
+    recording = tmp_path / "take.mkv"
+    with MkvWriter(recording, calibration, 30) as writer:
+        for frame in frames[:3]:
+            writer.write(frame)
+    monkeypatch.setattr(BodyModel, "load", classmethod(lambda cls, device="cpu", dtype=None: body))
+    reports = []
+    quick = PoseFitOptions(first_gauss_newton_iterations=10)
+    track = fit_recording_poses(recording, progress=lambda done, total: reports.append((done, total)), options=quick,
+                                should_stop=lambda: bool(reports) and reports[-1][0] >= 3)
+    assert len(track) == 3 and reports[-1] == (3, 6)
+    assert not poses_path(recording).exists()
 
 
 def test_bad_recording_inputs_give_clear_errors(tmp_path):
