@@ -156,13 +156,19 @@ def test_interpolation_slerps_rotations_and_holds_the_ends():
     np.testing.assert_allclose(filled_trans[2], (trans[1] + trans[3]) / 2)
 
 
-def test_recording_poses_are_saved_reused_and_refitted_when_the_recording_changes(body, clip, tmp_path, monkeypatch):
+def _three_frame_recording(body, clip, tmp_path, monkeypatch):
+    """The clip's first 3 frames as ``take.mkv``; ``BodyModel.load`` returns the shared body."""
     frames, calibration, _ = clip
     recording = tmp_path / "take.mkv"
     with MkvWriter(recording, calibration, 30) as writer:
         for frame in frames[:3]:
             writer.write(frame)
     monkeypatch.setattr(BodyModel, "load", classmethod(lambda cls, device="cpu", dtype=None: body))
+    return recording
+
+
+def test_recording_poses_are_saved_reused_and_refitted_when_the_recording_changes(body, clip, tmp_path, monkeypatch):
+    recording = _three_frame_recording(body, clip, tmp_path, monkeypatch)
     fits = []
     quick = PoseFitOptions(shape_iterations=10, first_gauss_newton_iterations=10)  # caching, not accuracy
     first = fit_recording_poses(recording, progress=lambda done, total: fits.append(done), options=quick)
@@ -187,12 +193,7 @@ def test_recording_poses_are_saved_reused_and_refitted_when_the_recording_change
 def test_poses_cancelled_in_the_backward_pass_are_not_saved(body, clip, tmp_path, monkeypatch):
     """Stopped after the forward pass, the track has every frame but is not the finished one:
     it is returned and not saved as if complete."""
-    frames, calibration, _ = clip
-    recording = tmp_path / "take.mkv"
-    with MkvWriter(recording, calibration, 30) as writer:
-        for frame in frames[:3]:
-            writer.write(frame)
-    monkeypatch.setattr(BodyModel, "load", classmethod(lambda cls, device="cpu", dtype=None: body))
+    recording = _three_frame_recording(body, clip, tmp_path, monkeypatch)
     reports = []
     quick = PoseFitOptions(first_gauss_newton_iterations=10)
     track = fit_recording_poses(recording, progress=lambda done, total: reports.append((done, total)), options=quick,
