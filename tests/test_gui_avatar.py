@@ -113,7 +113,8 @@ def test_fit_poses_action_fits_and_saves_the_poses(window, qtbot, fitted_recordi
         assert panel.cancel_button.isEnabled() and not panel.fit_button.isEnabled()
     assert loaded.args[0] is not None and len(loaded.args[0].frame_indices) == 4
     assert poses_path(recording).is_file()
-    assert panel.bar.value() == 4 and not panel.cancel_button.isEnabled()
+    assert panel.bar.value() == panel.bar.maximum() == 8 and not panel.cancel_button.isEnabled()  # 2 passes
+    assert panel.bar.format() == "Fitting poses: 100 %"
     qtbot.waitUntil(lambda: window.color_view.skeleton_points() > 0, timeout=TIMEOUT_MS)
 
 

@@ -48,7 +48,7 @@ class PosePanel(QGroupBox):
             self.show_progress(0, 0)
 
     def show_progress(self, done: int, total: int) -> None:
-        """``done`` of ``total`` frames fitted (0 of 0: busy, no count yet)."""
+        """``done`` of ``total`` frame fits (both passes of the tracker; 0 of 0: busy, no count yet)."""
         self.bar.setRange(0, max(total, 1) if total else 0)
         self.bar.setValue(done)
-        self.bar.setFormat(f"{done} / {total} frames" if total else "Loading the body model…")
+        self.bar.setFormat(f"Fitting poses: {100 * done // total} %" if total else "Loading the body model…")
