@@ -5,7 +5,8 @@ reports every step through one callback of :class:`core.fit.FitProgress` (stages
 ``poses``, ``preprocess``, ``pretrain``, ``fit``, ``mesh``, ``done``, in this order), honours a cancel
 flag between steps, and resumes an interrupted fit from the avatar folder's checkpoint.
 
-Frame selection (long captures): poses are fitted on **every** frame first, because the
+Frame selection (long captures): poses are fitted on **every** frame first (forwards, then
+backwards: :func:`core.pose_init.fit_pose_track`), because the
 pose tracker follows the person from one frame to the next at the sensor's 30 fps (on the
 capture routine, skirt: 21 mm mean joint error tracking every frame; every 2nd frame lost
 the person for a second, up to 210 mm; every 9th or 27th frame lost them for good, 160 mm
