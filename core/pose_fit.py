@@ -206,10 +206,11 @@ class PoseFitOptions:
             frame's pose halfway between the two passes (:func:`core.pose_init.fit_pose_track`,
             where the frames can be read again). Smoothed towards the frames before it, a tracked
             limb lags its motion by 1-2 frames and falls short of its turning points; backwards
-            it lags the other way. 300-frame bench captures, mean joint error: trousers 10.7 →
-            9.3 mm, top 10.8 → 9.1, skirt 11.8 → 10.8; fast fits' IoU / Chamfer / NC trousers 0.877 /
-            0.55 / 0.954 → 0.886 / 0.51 / 0.955, top 0.874 / 0.57 / 0.947 → 0.889 / 0.49 / 0.950;
-            twice the tracking time.
+            it lags the other way. Mean joint error over the 300-frame bench captures, forward only
+            → both passes: trousers 10.7 → 9.3-9.4 mm, top 10.8 → 9.1-9.3, skirt 11.8 and 15.0 (two
+            subsample seeds; the second lost an arm) → 10.8-11.7 (three runs); twice the tracking
+            time. The fits' IoU moves by ±0.01 with the points' subsample alone, more than the
+            passes change it on average (bench fast, skirt: 0.865 / 0.841 forward, 0.844-0.859 both).
         seed: seed of the point subsampling.
     """
 

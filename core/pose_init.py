@@ -46,10 +46,10 @@ from core.pointcloud import PointCloud, person_cloud_and_floor
 from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
 
-POSES_VERSION = 9  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
+POSES_VERSION = 10  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
 # 5: per-axis joint prior (knee hinges, thigh twist); 6: clothing thickness per body part;
 # 7: lost arms found at 0.6 % stray points; 8: the clothing thickness expected to change 2 mm a frame, not 1 cm;
-# 9: a backward pass, each pose halfway between the two
+# 9: a backward pass, each pose halfway between the two; 10: each frame's points subsampled by its own seed
 KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
 """Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
 
@@ -260,7 +260,6 @@ def _fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]]
     tracker = _Tracker(fitter, name)
     backward = options.backward_pass and isinstance(frames, Sequence)
     passes = 2 if backward else 1
-    rng = np.random.default_rng(options.seed)
     indices: list[int] = []
 
     def report(done: int) -> None:
@@ -271,7 +270,7 @@ def _fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]]
         return should_stop is not None and should_stop()
 
     for position, item in enumerate(frames):
-        observation, size, index = _observe(item, position, options, fitter.device, image_size, keypoints, rng)
+        observation, size, index = _observe(item, position, options, fitter.device, image_size, keypoints)
         indices.append(index)
         tracker.add(position, observation, size)
         if tracker.ready():
@@ -285,7 +284,7 @@ def _fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]]
         start = tracker.turn_back()
         for position in range(start - 1, -1, -1):
             observation, size, _ = _observe(frames[position], position, options, fitter.device, image_size,
-                                            keypoints, rng)
+                                            keypoints)
             tracker.add(position, observation, size)
             if tracker.ready():
                 tracker.flush()
@@ -298,9 +297,11 @@ def _fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]]
 
 
 def _observe(item: PointCloud | tuple[RGBDFrame, Calibration], position: int, options: PoseFitOptions,
-             device: torch.device, image_size: tuple[int, int] | None, keypoints: KeypointSource | None,
-             rng: np.random.Generator) -> tuple[Observation | None, tuple[int, int] | None, int]:
-    """The observation of one stream item, its depth image size and its frame index."""
+             device: torch.device, image_size: tuple[int, int] | None,
+             keypoints: KeypointSource | None) -> tuple[Observation | None, tuple[int, int] | None, int]:
+    """The observation of one stream item, its depth image size and its frame index. Its points
+    are subsampled with a stream seeded by ``options.seed`` and the frame's position, so that both
+    passes of the tracker see the same points of a frame."""
     if isinstance(item, PointCloud):
         cloud, index, size, points_3d, depth_mm, floor = item, position, image_size, None, None, None
     else:
@@ -308,6 +309,7 @@ def _observe(item: PointCloud | tuple[RGBDFrame, Calibration], position: int, op
         cloud, floor = person_cloud_and_floor(frame, calibration)
         index, size, depth_mm = frame.index, (calibration.depth.width, calibration.depth.height), frame.depth
         points_3d = keypoints(frame, calibration, cloud) if keypoints is not None else None
+    rng = np.random.default_rng([options.seed, position])
     return make_observation(cloud, options, device, size, points_3d, rng, depth_mm, floor), size, index
 
 
