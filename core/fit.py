@@ -79,9 +79,12 @@ class FitConfig:
     pretrain_iterations: int = 300
     iterations: int = 2000
     lr: float = 1e-3
-    pose_lr: float = 1e-3            # 1e-4 barely moved the poses (joint error 25.5 → 24.6 mm on the skirt capture);
+    pose_lr: float = 5e-4            # 1e-4 barely moved the poses (joint error 25.5 → 24.6 mm on the skirt capture);
                                      # 1e-3: arms 61 → 49 mm, fast fit IoU 0.798 → 0.805, Chamfer 1.39 → 1.29 cm,
-                                     # NC 0.895 → 0.902; 3e-3 worse (joints 27.0 mm)
+                                     # NC 0.895 → 0.902; 3e-3 worse (joints 27.0 mm). From the two-pass tracker's
+                                     # 9 mm poses 1e-3 overshoots: fast top, two tracks, 1e-3 → 5e-4: IoU 0.879 →
+                                     # 0.887 and 0.866 → 0.881 (pose optimisation off: 0.885, 0.878), joints 8.5 →
+                                     # 8.4 and 8.9 → 8.7 mm; trousers 0.883 → 0.884
     lr_decay: float = 0.1            # stage 2's learning rates decay exponentially to this fraction at its end
                                      # (GT-pose fast skirt fit: IoU 0.83 → 0.86, Chamfer 1.2 → 0.94 cm; 0.03 the same)
     optimise_pose: bool = True
