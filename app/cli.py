@@ -142,7 +142,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 class _FitBar:
     """A tqdm bar per fit stage, fed by :class:`core.fit.FitProgress` reports."""
 
-    LABELS = {"preprocess": "preprocessing", "poses": "fitting poses", "pretrain": "pretraining",
+    LABELS = {"preprocess": "preprocessing", "poses": "fitting poses (2 passes)", "pretrain": "pretraining",
               "fit": "fitting avatar", "mesh": "meshing"}
 
     def __init__(self, quiet: bool) -> None:

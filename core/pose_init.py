@@ -281,18 +281,17 @@ def _fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]]
     tracker.flush()
     report(len(indices))
     if backward and tracker.fits and not stopped():
-        start = tracker.turn_back()
-        for position in range(start - 1, -1, -1):
+        position = tracker.turn_back()  # the frames from here on count as done in this pass
+        while position > 0 and not stopped():
+            position -= 1
             observation, size, _ = _observe(frames[position], position, options, fitter.device, image_size,
                                             keypoints)
             tracker.add(position, observation, size)
             if tracker.ready():
                 tracker.flush()
-                report(len(indices) + start - position)
-            if stopped():
-                break
+                report(2 * len(indices) - position)
         tracker.flush()
-        report(passes * len(indices))
+        report(2 * len(indices) - position)
     return tracker.result(np.asarray(indices, np.int64))
 
 
