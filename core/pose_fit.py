@@ -786,7 +786,7 @@ class PoseFitter:
         """One frame's two estimates (``first``, ``second``: one-row results of the forward and the
         backward pass over the clip) combined halfway (:func:`midway`), with its residual (mm)."""
         state = midway(FrameState.of(first, 0), FrameState.of(second, 0))
-        return self._result_of(state, self._tracker._residual_mm(self._tracker.posed(state), observation))
+        return self._result_of(state, self._tracker.residual_mm(state, observation))
 
     def _residual_jumped(self, residual_mm: float) -> bool:
         """Whether a tracked frame's residual (mm) lies far above the recent frames' median."""
@@ -1073,7 +1073,7 @@ class GaussNewtonTracker:
                 self._floor_terms(normal, posed, state, floor)
             step = _solve(normal, self.options.damping)
             state = apply_step(state, step, posed.local_jacobian)
-        return state, self._residual_mm(self.posed(state), observation)
+        return state, self.residual_mm(state, observation)
 
     def _data_terms(self, normal: _Normal, posed: _PosedFrame, observation: Observation,
                     view: "_ProjectiveView") -> np.ndarray:
@@ -1291,6 +1291,10 @@ class GaussNewtonTracker:
         outside, offset = self._beside_silhouette(posed, view, ray)
         violation[outside] = np.linalg.norm(offset, axis=1)
         return self._residual_mm(posed, observation) + float(1000.0 * np.minimum(violation, 0.1).mean())
+
+    def residual_mm(self, state: FrameState, observation: Observation) -> float:
+        """A state's residual (mm): :meth:`_residual_mm` of its posed body."""
+        return self._residual_mm(self.posed(state), observation)
 
     def _residual_mm(self, posed: _PosedFrame, observation: Observation) -> float:
         """Mean distance (mm, each capped at 100) of the observed points to the body's tangent planes."""
