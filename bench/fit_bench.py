@@ -10,13 +10,16 @@ which is cached beside the capture after its first run, the fit with its preproc
 the canonical mesh), peak memory and the mean joint error of the training frames' poses
 before and after the fit's pose optimisation. With ``--ablation`` the same preset runs again
 with pose optimisation off; ``--true-poses`` starts from the ground-truth poses, to tell the
-fit's errors from the pose initialisation's.
+fit's errors from the pose initialisation's. With ``--seeds 0 1 2`` each fit runs once per
+seed of the pose tracker's point subsample and of the fit's sampling (poses cached per seed)
+and the mean and spread over the seeds are printed: single runs differ by up to about 0.01 IoU
+with the seed alone, so compare configurations on means.
 
 Targets on the 2-core CPU (issue 4): standard IoU >= 0.90, Chamfer-L2 <= 1.0 cm,
 NC >= 0.93 in under 15 minutes; fast under 3 minutes with IoU >= 0.85; pose optimisation
 on beats off on every metric.
 
-    .venv/bin/python bench/fit_bench.py --presets fast --subjects skirt --frames 300
+    .venv/bin/python bench/fit_bench.py --presets fast --subjects skirt --frames 300 [--seeds 0 1 2]
 """
 
 from __future__ import annotations
@@ -36,7 +39,8 @@ from core.body import BodyModel, cache_dir
 from core.evaluation import evaluate_avatar
 from core.fit import PRESETS, FitProgress
 from core.pipeline import fit_recording
-from core.pose_init import PoseTrack
+from core.pose_fit import PoseFitOptions
+from core.pose_init import PoseTrack, fit_recording_poses
 
 SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
 
@@ -108,13 +112,31 @@ class StageClock:
                 f"mesh {self.seconds.get('mesh', 0.0):3.0f} s")
 
 
+def seeded(recording: Path, seed: int) -> Path:
+    """The capture under a name of its own for ``seed`` (a symbolic link; seed 0: the capture
+    itself), so that its poses and training frames are cached beside it apart from the others'."""
+    if seed == 0:
+        return recording
+    link = recording.with_name(f"{recording.stem}.seed{seed}{recording.suffix}")
+    if not link.exists():
+        link.symlink_to(recording.name)
+    return link
+
+
 def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool,
-        device: str, overrides: dict[str, int]) -> str:
-    config = replace(PRESETS[preset], optimise_pose=optimise_pose, **overrides)
+        device: str, overrides: dict[str, int], seed: int) -> tuple[str, tuple[float, float, float]]:
+    """One fit of ``recording``: its figures as a line, and (IoU, Chamfer-L2 cm, NC). ``seed``
+    seeds both the pose tracker's point subsample and the fit's sampling."""
+    config = replace(PRESETS[preset], optimise_pose=optimise_pose, seed=seed, **overrides)
     started = time.perf_counter()
-    poses = ground_truth_poses(recording) if true_poses else None
+    fitted = seeded(recording, seed)
     clock = StageClock()
-    fit_recording(recording, out, preset=preset, config=config, device=device, resume=False,
+    if true_poses:
+        poses = ground_truth_poses(recording)
+    else:
+        poses = fit_recording_poses(fitted, device=device, options=PoseFitOptions(seed=seed),
+                                    progress=lambda done, total: clock(FitProgress("poses", done, total, {}, 0.0, 0.0)))
+    fit_recording(fitted, out, preset=preset, config=config, device=device, resume=False,
                   mesh_resolution=resolution, poses=poses, report=clock)
     clock.lap()
     wall = time.perf_counter() - started
@@ -122,9 +144,17 @@ def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution
     avatar = Avatar.load(out, body)
     metrics = evaluate_avatar(avatar, load_ground_truth(recording), count=10, resolution=resolution).mean
     start_mm, optimised_mm = joint_error_mm(avatar, body, recording)
-    return (f"IoU {metrics.iou:.3f}  Chamfer-L2 {metrics.chamfer_l2_cm:5.2f} cm  NC {metrics.normal_consistency:.3f}  "
+    line = (f"IoU {metrics.iou:.3f}  Chamfer-L2 {metrics.chamfer_l2_cm:5.2f} cm  NC {metrics.normal_consistency:.3f}  "
             f"wall {wall / 60:5.1f} min ({clock.summary()})  peak RSS {peak_rss_gib():.1f} GiB  "
             f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm")
+    return line, (metrics.iou, metrics.chamfer_l2_cm, metrics.normal_consistency)
+
+
+def spread(figures: list[tuple[float, float, float]]) -> str:
+    """Mean and standard deviation over seeds of (IoU, Chamfer-L2 cm, NC)."""
+    mean, deviation = np.mean(figures, axis=0), np.std(figures, axis=0, ddof=1)
+    return (f"IoU {mean[0]:.3f} ± {deviation[0]:.3f}  Chamfer-L2 {mean[1]:5.2f} ± {deviation[1]:.2f} cm  "
+            f"NC {mean[2]:.3f} ± {deviation[2]:.3f}  over {len(figures)} seeds")
 
 
 def main() -> None:
@@ -140,6 +170,10 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda: where poses and the fit run (metrics: CPU)")
     parser.add_argument("--iterations", type=int, help="override the presets' stage-2 iterations (tuning)")
     parser.add_argument("--pretrain-iterations", type=int, help="override the presets' stage-1 iterations (tuning)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
+                        help="seeds of the pose tracker's point subsample and the fit's sampling; with several, "
+                             "each fit is repeated per seed and the mean and spread printed (single runs differ "
+                             "by up to about 0.01 IoU with the seed alone)")
     args = parser.parse_args()
     overrides = {key: value for key, value in (("iterations", args.iterations),
                                                ("pretrain_iterations", args.pretrain_iterations)) if value}
@@ -150,10 +184,15 @@ def main() -> None:
         for preset in args.presets:
             for optimise_pose in (True, False) if args.ablation else (True,):
                 label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
-                out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}"
-                result = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses, args.device,
-                             overrides)
-                print(f"{label}  {result}", flush=True)
+                figures = []
+                for seed in args.seeds:
+                    out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{f'_seed{seed}' if seed else ''}"
+                    line, metrics = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses,
+                                        args.device, overrides, seed)
+                    figures.append(metrics)
+                    print(f"{label}{f'  seed {seed}' if len(args.seeds) > 1 else ''}  {line}", flush=True)
+                if len(figures) > 1:
+                    print(f"{label}  mean  {spread(figures)}", flush=True)
 
 
 if __name__ == "__main__":
