@@ -120,7 +120,12 @@ class PoseFitOptions:
     """Sizes, step counts and weights of the fit (defaults: the benchmark's settings).
 
     Attributes:
-        observed_points: observed points per frame used by the fit (random subsample).
+        observed_points: observed points per frame used by the fit (random subsample). 2,000
+            instead of 1,000: mean joint error over the 300-frame bench captures 9.3 → 9.1 mm
+            (trousers), 9.3 → 8.9 (top), 11.0 → 10.6 (skirt), the arms most (9.3 → 8.8, 10.8 →
+            9.9, 9.2 → 8.3), for 4 % more CPU time; the fast fits from those poses: IoU 0.886 →
+            0.880, 0.881 → 0.888, 0.855 → 0.857 (within the seeds' spread). At 4,000: 9.1, 8.7,
+            but the skirt's hidden legs drifted (11.7), for 13 % more.
         body_points: body vertices used by the fit (fixed, area-weighted subset).
         first_iterations: Adam steps fitting the first frame's root and pose.
         shape_iterations: Adam steps then fitting the phenotype jointly with that pose; 0 keeps
@@ -214,7 +219,7 @@ class PoseFitOptions:
         seed: seed of the point subsampling.
     """
 
-    observed_points: int = 1000
+    observed_points: int = 2000
     body_points: int = 1200
     first_iterations: int = 150
     shape_iterations: int = 0
