@@ -12,8 +12,8 @@ before and after the fit's pose optimisation. With ``--ablation`` the same prese
 with pose optimisation off; ``--true-poses`` starts from the ground-truth poses, to tell the
 fit's errors from the pose initialisation's. With ``--seeds 0 1 2`` each fit runs once per
 seed of the pose tracker's point subsample and of the fit's sampling (poses cached per seed)
-and the mean and spread over the seeds are printed: single runs differ by up to about 0.01 IoU
-with the seed alone, so compare configurations on means.
+and the mean and spread over the seeds are printed: single runs differ by up to 0.02 IoU
+with the seed alone (fast, trousers: 0.869-0.886), so compare configurations on means.
 
 Targets on the 2-core CPU (issue 4): standard IoU >= 0.90, Chamfer-L2 <= 1.0 cm,
 NC >= 0.93 in under 15 minutes; fast under 3 minutes with IoU >= 0.85; pose optimisation
@@ -173,7 +173,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0],
                         help="seeds of the pose tracker's point subsample and the fit's sampling; with several, "
                              "each fit is repeated per seed and the mean and spread printed (single runs differ "
-                             "by up to about 0.01 IoU with the seed alone)")
+                             "by up to 0.02 IoU with the seed alone)")
     args = parser.parse_args()
     overrides = {key: value for key, value in (("iterations", args.iterations),
                                                ("pretrain_iterations", args.pretrain_iterations)) if value}
