@@ -124,7 +124,8 @@ class PoseFitOptions:
             instead of 1,000: mean joint error over the 300-frame bench captures 9.3 → 9.1 mm
             (trousers), 9.3 → 8.9 (top), 11.0 → 10.6 (skirt), the arms most (9.3 → 8.8, 10.8 →
             9.9, 9.2 → 8.3), for 4 % more CPU time; the fast fits from those poses: IoU 0.886 →
-            0.880, 0.881 → 0.888, 0.855 → 0.857 (within the seeds' spread). At 4,000: 9.1, 8.7,
+            0.880, 0.881 → 0.888, 0.855 → 0.857, trousers over seeds 0-2 0.877 ± 0.008 → 0.874 ± 0.006
+            (``bench/fit_bench.py --seeds``): within the seeds' spread. At 4,000: 9.1, 8.7,
             but the skirt's hidden legs drifted (11.7), for 13 % more.
         body_points: body vertices used by the fit (fixed, area-weighted subset).
         first_iterations: Adam steps fitting the first frame's root and pose.
