@@ -85,7 +85,7 @@ def test_the_backward_pass_takes_each_pose_halfway_and_lowers_the_joint_error(bo
     assert not np.allclose(forward.poses, both.poses)
     np.testing.assert_array_equal(forward.poses[-1], both.poses[-1])  # the backward pass starts there
     forward_error = _joint_errors_mm(body, forward, true_joints).mean()
-    assert _joint_errors_mm(body, both, true_joints).mean() < forward_error - 0.3  # 6.5 -> 5.6 mm
+    assert _joint_errors_mm(body, both, true_joints).mean() < forward_error - 0.3  # 7.0 -> 6.0 mm
 
 
 def test_midway_turns_each_rotation_half_way_and_averages_the_rest():
