@@ -73,12 +73,18 @@ def pose_transforms(avatar, poses: torch.Tensor, trans: torch.Tensor) -> torch.T
 
 
 def blended_transforms(rig: Rig, transforms: torch.Tensor) -> torch.Tensor:
-    """(N, 24, 4, 4) transforms → (N, V, 3, 4) per-vertex ``Σ_k w_k B_{j_k}`` of the rig's top-k skinning."""
+    """(N, 24, 4, 4) transforms → (N, V, 3, 4) per-vertex ``Σ_k w_k B_{j_k}`` of the rig's top-k skinning.
+
+    One (V, 24) @ (24, 12) matrix product over the rig's weights scattered into all 24 joints'
+    columns, instead of gathering each vertex's k transforms: 32,436 vertices, one frame,
+    one thread, 11.6 → 2.2 ms (``bench/animate_bench.py``'s fast mode)."""
     transforms = transforms.detach()
     joints = torch.as_tensor(rig.joints, device=transforms.device)
     weights = torch.as_tensor(rig.weights, device=transforms.device, dtype=transforms.dtype)
-    selected = transforms[:, joints, :3, :]  # (N, V, k, 3, 4)
-    return (weights[None, :, :, None, None] * selected).sum(2)
+    dense = torch.zeros(rig.num_vertices, transforms.shape[1], device=transforms.device, dtype=transforms.dtype)
+    dense.scatter_(1, joints, weights)
+    rows = transforms[:, :, :3, :].reshape(len(transforms), transforms.shape[1], 12)
+    return (dense @ rows).reshape(len(transforms), rig.num_vertices, 3, 4)
 
 
 def skin(rig: Rig, transforms: torch.Tensor) -> torch.Tensor:
@@ -90,10 +96,16 @@ def skin(rig: Rig, transforms: torch.Tensor) -> torch.Tensor:
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(N, V, 3) vertices of meshes sharing (F, 3) faces → (N, V, 3) unit vertex normals
-    (area-weighted face normals; outward for outward-facing triangles)."""
-    corners = vertices[:, faces]  # (N, F, 3, 3)
-    face_normals = torch.linalg.cross(corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0])
-    normals = torch.zeros_like(vertices)
-    for corner in range(3):
-        normals.index_add_(1, faces[:, corner], face_normals)
-    return torch.nn.functional.normalize(normals, dim=-1)
+    (area-weighted face normals; outward for outward-facing triangles).
+
+    Vertices are laid out (V, N·3) so that gathering the corners and summing the face normals
+    into them are row operations (``index_select``/``index_add_`` along dim 0); along dim 1 of
+    (N, V, 3) the same sums took 31 ms instead of 4.5 for a 64,868-face mesh (one thread)."""
+    count, num_vertices, _ = vertices.shape
+    rows = vertices.permute(1, 0, 2).reshape(num_vertices, count * 3)
+    corners = [rows.index_select(0, faces[:, k].contiguous()).view(-1, count, 3) for k in range(3)]
+    face_normals = torch.linalg.cross(corners[1] - corners[0], corners[2] - corners[0]).reshape(-1, count * 3)
+    sums = torch.zeros_like(rows)
+    for k in range(3):
+        sums.index_add_(0, faces[:, k].contiguous(), face_normals)
+    return torch.nn.functional.normalize(sums.view(num_vertices, count, 3).permute(1, 0, 2), dim=-1)
