@@ -29,7 +29,7 @@ from core.metrics import evaluate
 from core.motion import Motion
 from core.networks import SkinningNetwork, pose_condition
 from core.pina import PinaModel, canonical_body
-from core.rig import pose_transforms, rig_avatar, skin
+from core.rig import Rig, pose_transforms, rig_avatar, skin, vertex_normals
 from core.skeleton import JOINT_INDEX
 
 CONFIG = replace(PRESETS["tiny"], threads=1)
@@ -126,6 +126,34 @@ def test_fast_frames_are_the_rig_skinned_by_each_pose(model, body_model):
         np.testing.assert_allclose(np.linalg.norm(frame.normals, axis=1), 1.0, atol=1e-4)
     # the left foot moves with the bending knee; the head stays
     assert not np.allclose(frames[0].vertices, frames[-1].vertices, atol=0.02)
+
+
+def test_skin_blends_each_vertex_by_its_top_joints_transforms():
+    generator = np.random.default_rng(0)
+    count = 50
+    joints = np.stack([generator.choice(24, 4, replace=False) for _ in range(count)])
+    weights = generator.random((count, 4)).astype(np.float32)
+    weights /= weights.sum(1, keepdims=True)
+    vertices = generator.normal(size=(count, 3)).astype(np.float32)
+    rig = Rig(vertices, np.zeros((0, 3), np.int64), np.zeros_like(vertices), joints, weights, np.zeros((24, 3)))
+    transforms = torch.as_tensor(generator.normal(size=(2, 24, 4, 4)), dtype=torch.float32)
+    posed = skin(rig, transforms).numpy()
+    for frame in range(2):
+        for v in range(count):
+            blend = sum(w * transforms[frame, j].numpy() for j, w in zip(joints[v], weights[v]))
+            np.testing.assert_allclose(posed[frame, v], blend[:3, :3] @ vertices[v] + blend[:3, 3], atol=1e-5)
+
+
+def test_vertex_normals_point_out_of_a_sphere_in_every_frame_of_a_batch():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    vertices = torch.as_tensor(np.asarray(sphere.vertices), dtype=torch.float32)
+    batch = torch.stack([vertices, 2 * vertices + torch.tensor([0.0, 1.0, 0.0])])
+    normals = vertex_normals(batch, torch.as_tensor(np.asarray(sphere.faces))).numpy()
+    radial = vertices.numpy() / np.linalg.norm(vertices.numpy(), axis=1, keepdims=True)
+    for frame in normals:
+        assert np.einsum("ij,ij->i", frame, radial).min() > 0.999
 
 
 def test_exact_lands_where_fast_does_on_a_body_tight_avatar(model, body_model):
