@@ -120,12 +120,14 @@ PRESETS: dict[str, FitConfig] = {
     # 0.851 / 0.94 / 0.925 -> 0.850 / 0.96 / 0.923, trousers 0.870 / 0.57 / 0.955 -> 0.868 / 0.60 / 0.952, top
     # 0.882 / 0.55 / 0.947 -> 0.871 / 0.60 / 0.946 (100 + 450: 0.847, 0.866, 0.879)
     "fast": _preset(max_frames=40, pretrain_iterations=100, iterations=500, frames_per_step=2, points_per_frame=512),
-    # standard: 1600 stage-2 iterations instead of 2000 (bench/fit_bench.py --presets standard, the same poses):
-    # IoU / Chamfer / NC skirt 0.861 / 0.87 / 0.934 -> 0.864 / 0.85 / 0.933, trousers 0.881 / 0.52 / 0.957 ->
-    # 0.883 / 0.52 / 0.958, top 0.866 / 0.62 / 0.950 -> 0.877 / 0.57 / 0.950; the fit is limited by the tracked
-    # poses of hidden limbs, not by iterations (true poses: fast trousers 0.922); 2000 took 17 min, 1600 14.8 min
-    # on a 2-core machine whose speed swings by 1.5x
-    "standard": _preset(iterations=1600),
+    # standard: 800 stage-2 iterations instead of 1600 (the decay of the learning rates follows the count);
+    # bench/fit_bench.py's fit with iterations 300 / 600 / 800 / 1600, the same seed-0 two-pass poses, two fits
+    # side by side on the 2 cores, IoU / Chamfer cm / NC: skirt 0.861 / 0.90 / 0.927, 0.862 / 0.87 / 0.930,
+    # 0.864 / 0.86 / 0.931, 0.866 / 0.83 / 0.933; trousers 600 0.886 / 0.50 / 0.956, 1600 0.885 / 0.50 / 0.958;
+    # top 300 0.886 / 0.52 / 0.949, 600 0.890 / 0.49 / 0.951, 1600 0.877 / 0.55 / 0.953 — the IoU within the
+    # seeds' spread (±0.008), NC 0.002 lower; the fit is limited by the tracked poses (true poses: fast trousers
+    # 0.926), not by iterations. Wall time 8.2 min (skirt, 800) instead of 15.1-16.9 min (1600)
+    "standard": _preset(iterations=800),
     "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048),
 }
 
