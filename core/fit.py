@@ -123,10 +123,11 @@ PRESETS: dict[str, FitConfig] = {
     # standard: 800 stage-2 iterations instead of 1600 (the decay of the learning rates follows the count);
     # bench/fit_bench.py's fit with iterations 300 / 600 / 800 / 1600, the same seed-0 two-pass poses, two fits
     # side by side on the 2 cores, IoU / Chamfer cm / NC: skirt 0.861 / 0.90 / 0.927, 0.862 / 0.87 / 0.930,
-    # 0.864 / 0.86 / 0.931, 0.866 / 0.83 / 0.933; trousers 600 0.886 / 0.50 / 0.956, 1600 0.885 / 0.50 / 0.958;
-    # top 300 0.886 / 0.52 / 0.949, 600 0.890 / 0.49 / 0.951, 1600 0.877 / 0.55 / 0.953 — the IoU within the
-    # seeds' spread (±0.008), NC 0.002 lower; the fit is limited by the tracked poses (true poses: fast trousers
-    # 0.926), not by iterations. Wall time 8.2 min (skirt, 800) instead of 15.1-16.9 min (1600)
+    # 0.864 / 0.86 / 0.931, 0.866 / 0.83 / 0.933; trousers -, 0.886 / 0.50 / 0.956, 0.880 / 0.53 / 0.956,
+    # 0.885 / 0.50 / 0.958; top 0.886 / 0.52 / 0.949, 0.890 / 0.49 / 0.951, 0.885 / 0.52 / 0.952, 0.877 / 0.55 /
+    # 0.953 — at 800 the mean IoU of the three is 1600's (0.876), each within the seeds' spread (±0.008), NC
+    # 0.001-0.002 lower; the fit is limited by the tracked poses (true poses: fast trousers 0.926), not by
+    # iterations. Wall time 7.6-8.2 min instead of 15.1-16.9 min
     "standard": _preset(iterations=800),
     "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048),
 }
