@@ -103,9 +103,10 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     (N, V, 3) the same sums took 31 ms instead of 4.5 for a 64,868-face mesh (one thread)."""
     count, num_vertices, _ = vertices.shape
     rows = vertices.permute(1, 0, 2).reshape(num_vertices, count * 3)
-    corners = [rows.index_select(0, faces[:, k].contiguous()).view(-1, count, 3) for k in range(3)]
+    columns = [faces[:, k].contiguous() for k in range(3)]  # each face's k-th corner
+    corners = [rows.index_select(0, column).view(-1, count, 3) for column in columns]
     face_normals = torch.linalg.cross(corners[1] - corners[0], corners[2] - corners[0]).reshape(-1, count * 3)
     sums = torch.zeros_like(rows)
-    for k in range(3):
-        sums.index_add_(0, faces[:, k].contiguous(), face_normals)
+    for column in columns:
+        sums.index_add_(0, column, face_normals)
     return torch.nn.functional.normalize(sums.view(num_vertices, count, 3).permute(1, 0, 2), dim=-1)
