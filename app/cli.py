@@ -212,17 +212,15 @@ def cmd_mesh(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    """IoU, Chamfer-L2 and NC of the avatar's posed meshes against a capture's ground truth."""
+    """IoU, Chamfer-L2, NC and volume ratio of the avatar's posed meshes against a capture's ground truth."""
     from capture.synthetic import load_ground_truth
     from core.evaluation import evaluate_avatar
 
     avatar = _load_avatar(args.avatar, args.device)
     metrics = evaluate_avatar(avatar, load_ground_truth(args.gt), count=args.frames, resolution=args.resolution)
     for k, frame in enumerate(metrics.frames):
-        print(f"  frame {k}: IoU {frame.iou:.3f}  Chamfer-L2 {frame.chamfer_l2_cm:.2f} cm  NC {frame.normal_consistency:.3f}")
-    mean = metrics.mean
-    print(f"mean over {len(metrics.frames)} frames: IoU {mean.iou:.3f}  Chamfer-L2 {mean.chamfer_l2_cm:.2f} cm  "
-          f"NC {mean.normal_consistency:.3f}")
+        print(f"  frame {k}: {frame.summary()}")
+    print(f"mean over {len(metrics.frames)} frames: {metrics.mean.summary()}")
     return 0
 
 

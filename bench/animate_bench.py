@@ -82,11 +82,9 @@ def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, fram
                 metrics.append(evaluate((vertices, frame.faces), (gt, truth.template.faces)))
         mean = average(metrics)
         all_metrics += metrics
-        print(f"  {name:<14} {mode} {resolution}³, {len(metrics)} frames: IoU {mean.iou:.3f}  "
-              f"Chamfer-L2 {mean.chamfer_l2_cm:.2f} cm  NC {mean.normal_consistency:.3f}")
+        print(f"  {name:<14} {mode} {resolution}³, {len(metrics)} frames: {mean.summary()}")
     mean = average(all_metrics)
-    print(f"  all held-out   {mode}: IoU {mean.iou:.3f}  Chamfer-L2 {mean.chamfer_l2_cm:.2f} cm  "
-          f"NC {mean.normal_consistency:.3f}   (targets: IoU ≥ 0.93, Chamfer ≤ 0.8 cm, NC ≥ 0.90)")
+    print(f"  all held-out   {mode}: {mean.summary()}   (targets: IoU ≥ 0.93, Chamfer ≤ 0.8 cm, NC ≥ 0.90)")
 
 
 def motion_subset(motion, indices: list[int]):

@@ -144,8 +144,7 @@ def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution
     avatar = Avatar.load(out, body)
     metrics = evaluate_avatar(avatar, load_ground_truth(recording), count=10, resolution=resolution).mean
     start_mm, optimised_mm = joint_error_mm(avatar, body, recording)
-    line = (f"IoU {metrics.iou:.3f}  Chamfer-L2 {metrics.chamfer_l2_cm:5.2f} cm  NC {metrics.normal_consistency:.3f}  "
-            f"wall {wall / 60:5.1f} min ({clock.summary()})  peak RSS {peak_rss_gib():.1f} GiB  "
+    line = (f"{metrics.summary()}  wall {wall / 60:5.1f} min ({clock.summary()})  peak RSS {peak_rss_gib():.1f} GiB  "
             f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm")
     return line, (metrics.iou, metrics.chamfer_l2_cm, metrics.normal_consistency)
 

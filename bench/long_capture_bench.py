@@ -204,8 +204,7 @@ def main() -> None:
             print(stage_line(*row))
     pipeline_peak = max(peak for stage, _, peak in log.rows if stage in PIPELINE_STAGES)
     print(f"  pipeline    {pipeline_s / 60:6.1f} min   peak RSS {pipeline_peak:5.2f} GiB (target < 8)")
-    print(f"quality (10 frames, {args.resolution}^3): IoU {metrics.iou:.3f}  "
-          f"Chamfer-L2 {metrics.chamfer_l2_cm:.2f} cm  NC {metrics.normal_consistency:.3f}")
+    print(f"quality (10 frames, {args.resolution}^3): {metrics.summary()}")
     for line in poses:
         print(line)
 

@@ -48,12 +48,15 @@ def test_concentric_spheres_give_the_papers_example_values() -> None:
     assert metrics.chamfer_l2_cm == pytest.approx(10.0, abs=0.05)
     assert metrics.normal_consistency > 0.999
     assert metrics.closed
+    assert metrics.volume_ratio == pytest.approx(0.9**3, abs=IOU_TOLERANCE)  # the smaller inside the larger
+    assert evaluate(sphere(1.0), sphere(0.9)).volume_ratio == pytest.approx(1 / 0.9**3, rel=0.005)
 
 
 @pytest.mark.parametrize("offset", [0.5, 1.0, 1.5])
 def test_offset_spheres_match_the_lens_volume(offset: float) -> None:
     metrics = evaluate(sphere(1.0, (offset, 0.0, 0.0)), sphere(1.0), samples=1_000)
     assert metrics.iou == pytest.approx(lens_iou(1.0, offset), abs=IOU_TOLERANCE)
+    assert metrics.volume_ratio == pytest.approx(1.0, abs=0.01)  # as big, only elsewhere
 
 
 def test_identical_meshes_are_perfect() -> None:
@@ -121,8 +124,9 @@ def test_sequence_average() -> None:
     assert len(result.frames) == 2
     assert result.mean.iou == pytest.approx((0.729 + 1.0) / 2, abs=IOU_TOLERANCE)
     assert result.mean.chamfer_l2_cm == pytest.approx(5.0, abs=0.05)
-    mean = average([MeshMetrics(0.5, 1.0, 0.8, True), MeshMetrics(0.7, 3.0, 0.9, False)])
-    assert (mean.iou, mean.chamfer_l2_cm, mean.normal_consistency) == pytest.approx((0.6, 2.0, 0.85))
+    assert result.mean.volume_ratio == pytest.approx((0.729 + 1.0) / 2, abs=IOU_TOLERANCE)
+    mean = average([MeshMetrics(0.5, 1.0, 0.8, True, 0.9), MeshMetrics(0.7, 3.0, 0.9, False, 1.1)])
+    assert (mean.iou, mean.chamfer_l2_cm, mean.normal_consistency, mean.volume_ratio) == pytest.approx((0.6, 2.0, 0.85, 1.0))
     assert not mean.closed
 
 
