@@ -10,10 +10,17 @@ which is cached beside the capture after its first run, the fit with its preproc
 the canonical mesh), peak memory and the mean joint error of the training frames' poses
 before and after the fit's pose optimisation. With ``--ablation`` the same preset runs again
 with pose optimisation off; ``--true-poses`` starts from the ground-truth poses, to tell the
-fit's errors from the pose initialisation's. With ``--seeds 0 1 2`` each fit runs once per
-seed of the pose tracker's point subsample and of the fit's sampling (poses cached per seed)
-and the mean and spread over the seeds are printed: single runs differ by up to 0.02 IoU
-with the seed alone (fast, trousers: 0.869-0.886), so compare configurations on means.
+fit's errors from the pose initialisation's, and ``--pose-noise σ`` with it perturbs them by
+temporally smooth noise, a tracker of known accuracy. Fast trousers, seed 0, ``--ablation``, σ
+0 / 0.005 / 0.0075 / 0.01 rad: mean joint error 0 / 5.2 / 7.7 / 10.3 mm (after the fit's pose
+optimisation – / 4.1 / 5.7 / 7.3), IoU with pose optimisation 0.926 / 0.915 / 0.905 / 0.884,
+without 0.936 / 0.907 / 0.884 / 0.863; the tracker's 9.0 mm poses, which the fit barely
+corrects (8.9), give 0.880. Another draw of the noise moves these by up to ±0.015.
+
+With ``--seeds 0 1 2`` each fit runs once per seed of the pose tracker's point subsample and
+of the fit's sampling (poses cached per seed) and the mean and spread over the seeds are
+printed: single runs differ by up to 0.02 IoU with the seed alone (fast, trousers:
+0.869-0.886), so compare configurations on means.
 
 Targets on the 2-core CPU (issue 4): standard IoU >= 0.90, Chamfer-L2 <= 1.0 cm,
 NC >= 0.93 in under 15 minutes; fast under 3 minutes with IoU >= 0.85; pose optimisation
@@ -32,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.ndimage import gaussian_filter1d
 
 from capture.synthetic import load_ground_truth, write_synthetic_capture
 from core.avatar import Avatar
@@ -68,6 +76,27 @@ def ground_truth_poses(recording: Path) -> PoseTrack:
                      phenotype=truth.phenotype.astype(np.float32), status=np.zeros(count, np.uint8),
                      residual_mm=np.zeros(count, np.float32), frame_indices=np.arange(count),
                      thickness=np.zeros((count, 24), np.float32))
+
+
+POSE_NOISE_FRAMES = 5.0  # the noise's temporal correlation: a Gaussian of this σ in frames (the tracker's errors last)
+POSE_NOISE_TRANS_M = 0.3  # pelvis translation noise, metres per radian of joint-angle noise
+
+
+def perturbed(track: PoseTrack, sigma_rad: float, seed: int) -> PoseTrack:
+    """``track`` with smooth Gaussian noise: σ ``sigma_rad`` on each local joint angle component
+    (not the root's orientation), ``POSE_NOISE_TRANS_M · sigma_rad`` metres on the pelvis
+    position, each correlated over ``POSE_NOISE_FRAMES`` frames so that neighbouring frames err
+    alike, as a tracker's do."""
+    rng = np.random.default_rng(seed)
+
+    def smooth_unit(shape: tuple[int, ...]) -> np.ndarray:
+        noise = gaussian_filter1d(rng.normal(size=shape), POSE_NOISE_FRAMES, axis=0)
+        return noise / noise.std()
+
+    poses = track.poses.copy()
+    poses[:, 1:] += (sigma_rad * smooth_unit(poses[:, 1:].shape)).astype(np.float32)
+    trans = track.trans + (POSE_NOISE_TRANS_M * sigma_rad * smooth_unit(track.trans.shape)).astype(np.float32)
+    return replace(track, poses=poses, trans=trans)
 
 
 def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[float, float]:
@@ -124,15 +153,19 @@ def seeded(recording: Path, seed: int) -> Path:
 
 
 def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool,
-        device: str, overrides: dict[str, int], seed: int) -> tuple[str, tuple[float, float, float]]:
+        device: str, overrides: dict[str, int], seed: int,
+        pose_noise_rad: float = 0.0) -> tuple[str, tuple[float, float, float]]:
     """One fit of ``recording``: its figures as a line, and (IoU, Chamfer-L2 cm, NC). ``seed``
-    seeds both the pose tracker's point subsample and the fit's sampling."""
+    seeds both the pose tracker's point subsample and the fit's sampling (and the noise of
+    ``pose_noise_rad``, :func:`perturbed`, on the true poses)."""
     config = replace(PRESETS[preset], optimise_pose=optimise_pose, seed=seed, **overrides)
     started = time.perf_counter()
     fitted = seeded(recording, seed)
     clock = StageClock()
     if true_poses:
         poses = ground_truth_poses(recording)
+        if pose_noise_rad:
+            poses = perturbed(poses, pose_noise_rad, seed + 1)
     else:
         poses = fit_recording_poses(fitted, device=device, options=PoseFitOptions(seed=seed),
                                     progress=lambda done, total: clock(FitProgress("poses", done, total, {}, 0.0, 0.0)))
@@ -165,6 +198,9 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=256, help="meshing resolution for the metrics")
     parser.add_argument("--true-poses", action="store_true",
                         help="start from the ground-truth poses instead of the pose initialisation (diagnostic)")
+    parser.add_argument("--pose-noise", type=float, default=0.0, metavar="RAD",
+                        help="with --true-poses: perturb them by temporally smooth noise of this σ per joint angle "
+                             "(0.0075: ~7.7 mm mean joint error; see the module doc)")
     parser.add_argument("--work", type=Path, default=cache_dir() / "bench")
     parser.add_argument("--device", default="cpu", help="cpu or cuda: where poses and the fit run (metrics: CPU)")
     parser.add_argument("--iterations", type=int, help="override the presets' stage-2 iterations (tuning)")
@@ -174,6 +210,8 @@ def main() -> None:
                              "each fit is repeated per seed and the mean and spread printed (single runs differ "
                              "by up to 0.02 IoU with the seed alone)")
     args = parser.parse_args()
+    if args.pose_noise and not args.true_poses:
+        parser.error("--pose-noise perturbs the true poses: give --true-poses too")
     overrides = {key: value for key, value in (("iterations", args.iterations),
                                                ("pretrain_iterations", args.pretrain_iterations)) if value}
     args.work.mkdir(parents=True, exist_ok=True)
@@ -185,9 +223,11 @@ def main() -> None:
                 label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
                 figures = []
                 for seed in args.seeds:
-                    out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{f'_seed{seed}' if seed else ''}"
+                    tag = (f"_true{f'_noise{args.pose_noise:g}' if args.pose_noise else ''}" if args.true_poses
+                           else "")  # not over the tracked poses' avatars
+                    out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{tag}{f'_seed{seed}' if seed else ''}"
                     line, metrics = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses,
-                                        args.device, overrides, seed)
+                                        args.device, overrides, seed, args.pose_noise)
                     figures.append(metrics)
                     print(f"{label}{f'  seed {seed}' if len(args.seeds) > 1 else ''}  {line}", flush=True)
                 if len(figures) > 1:
