@@ -214,6 +214,9 @@ def main() -> None:
         parser.error("--pose-noise perturbs the true poses: give --true-poses too")
     overrides = {key: value for key, value in (("iterations", args.iterations),
                                                ("pretrain_iterations", args.pretrain_iterations)) if value}
+    poses_tag = "_true" if args.true_poses else ""  # the true poses' avatars apart from the tracked ones'
+    if args.pose_noise:
+        poses_tag += f"_noise{args.pose_noise:g}"
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
     for subject in args.subjects:
@@ -223,9 +226,7 @@ def main() -> None:
                 label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
                 figures = []
                 for seed in args.seeds:
-                    tag = (f"_true{f'_noise{args.pose_noise:g}' if args.pose_noise else ''}" if args.true_poses
-                           else "")  # not over the tracked poses' avatars
-                    out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{tag}{f'_seed{seed}' if seed else ''}"
+                    out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{poses_tag}{f'_seed{seed}' if seed else ''}"
                     line, metrics = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses,
                                         args.device, overrides, seed, args.pose_noise)
                     figures.append(metrics)
