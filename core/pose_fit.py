@@ -689,7 +689,7 @@ class PoseFitter:
         self._recent_residuals = []
         self._good_arms = {}
         self.floor = observation.floor
-        self.set_phenotype(self.stature_phenotype(observation.stature_m))
+        self.set_phenotype(self.stature_phenotype(observation))
         root, local_pose, trans = initial_guesses(observation, headings=(0.0,), arm_drops=(A_POSE_ARM_DROP,))
         trans = self.standing_where_seen(observation, root, local_pose, trans)
         result = self._gauss_newton_first(observation, FitResult(
@@ -723,16 +723,27 @@ class PoseFitter:
         return FitResult(as_tensor(state.pose()[None]), as_tensor(state.trans[None]), as_tensor([residual_mm]),
                          as_tensor(state.thickness[None]))
 
-    def stature_phenotype(self, stature_m: float) -> torch.Tensor:
-        """The average phenotype with its ``height`` parameter set so that the bind body (standing)
-        is ``stature_m`` tall (interpolated over a grid of heights; clamped to 0..1)."""
-        grid = torch.linspace(0.0, 1.0, 5, dtype=self.body.dtype, device=self.device)
+    def stature_phenotype(self, observation: Observation) -> torch.Tensor:
+        """The average phenotype with its ``height`` parameter set so that the body, standing in
+        the A-pose where the camera saw the person and facing it, shows the camera the stature it
+        measured (:attr:`Observation.stature_m`; interpolated over a grid of heights, clamped to
+        0..1). Like with like: the highest point a camera below eye level sees is the top of the
+        head's front, not the crown, so the body's whole height would read every person short
+        (1.0–1.3 cm on the bench captures, 2.2 m away: height 0.49 for a true 0.50)."""
+        root, local_pose, trans = initial_guesses(observation, headings=(0.0,), arm_drops=(A_POSE_ARM_DROP,))
+        trans = self.standing_where_seen(observation, root, local_pose, trans)
+        pose = torch.cat([torch.zeros_like(local_pose[:, :1]), local_pose], 1).to(self.body.dtype)
+        up = torch.as_tensor(observation.up, dtype=self.body.dtype, device=self.device)
+        grid = torch.linspace(0.0, 1.0, 11, dtype=self.body.dtype, device=self.device)
         statures = []
         with torch.no_grad():
             for height in grid:
-                vertices = self.body.bind_shape(self.body.phenotype(height=float(height))).vertices[0]
-                statures.append(float(vertices[:, 1].max() - vertices[:, 1].min()))
-        height = float(np.interp(stature_m, statures, grid.cpu().numpy()))
+                bind_posed = self.body(pose, None, self.body.phenotype(height=float(height))).vertices[0]
+                vertices = bind_posed @ root[0].T.to(bind_posed) + trans[0].to(bind_posed)  # camera frame
+                facing = (_vertex_normals(vertices, self.body.faces) * vertices).sum(-1) < 0  # camera at the origin
+                heights = vertices @ up
+                statures.append(float(heights[facing].max() - heights.min()))
+        height = float(np.interp(observation.stature_m, statures, grid.cpu().numpy()))
         return self.body.phenotype(height=height)
 
     def standing_where_seen(self, observation: Observation, root: torch.Tensor, local_pose: torch.Tensor,

@@ -14,10 +14,10 @@ from capture.frames import CaptureError, RGBDFrame
 from capture.mkv_writer import MkvWriter
 from capture.subjects import SUBJECTS, BodySubject
 from capture.synthetic import CameraPlacement, SyntheticSource
-from core.body import BodyModel
-from core.pointcloud import PointCloud, SegmentationOptions, occluded_clusters, person_cloud
+from core.body import PHENOTYPE_LABELS, BodyModel
+from core.pointcloud import PointCloud, SegmentationOptions, occluded_clusters, person_cloud, person_cloud_and_floor
 from core.pose_fit import (CAMERA_UP, GaussNewtonTracker, PoseFitOptions, PoseFitter, apply_step, FrameState,
-                           midway, upright_facing_camera)
+                           make_observation, midway, upright_facing_camera)
 from core.skeleton import JOINT_INDEX
 from core.pose_init import (FrameStatus, PoseInitError, PoseTrack, fit_pose_track, fit_recording_poses,
                             interpolate_invalid, load_cached, poses_path)
@@ -86,6 +86,17 @@ def test_the_backward_pass_takes_each_pose_halfway_and_lowers_the_joint_error(bo
     np.testing.assert_array_equal(forward.poses[-1], both.poses[-1])  # the backward pass starts there
     forward_error = _joint_errors_mm(body, forward, true_joints).mean()
     assert _joint_errors_mm(body, both, true_joints).mean() < forward_error - 0.3  # 7.0 -> 6.0 mm
+
+
+def test_the_stature_is_read_as_the_camera_sees_the_body(body, clip):
+    """The camera, below eye level, sees the front of the head, not its crown: the highest point
+    it sees is about 1 cm below the top. Compared with the model's visible top the clip's
+    first frame reads the true height (0.645 for 0.65); compared with the model's whole height,
+    as before, it read 0.635, every person 1 cm short."""
+    frames, calibration, _ = clip
+    cloud, floor = person_cloud_and_floor(frames[0], calibration)
+    phenotype = PoseFitter(body).stature_phenotype(make_observation(cloud, PoseFitOptions(), floor=floor))
+    assert abs(float(phenotype[PHENOTYPE_LABELS.index("height")]) - 0.65) < 0.01
 
 
 def test_midway_turns_each_rotation_half_way_and_averages_the_rest():
@@ -230,8 +241,7 @@ def test_silhouette_term_ignores_pixels_where_something_stands_in_front(body, cl
     camera saw the scene behind it, not where the depth image shows a surface in front of it
     (e.g. a forearm the segmentation cut off as a separate object)."""
     frames, calibration, _ = clip
-    from core.pointcloud import person_cloud
-    from core.pose_fit import _ProjectiveView, make_observation
+    from core.pose_fit import _ProjectiveView
 
     size = (calibration.depth.width, calibration.depth.height)
     cloud = person_cloud(frames[0], calibration)
@@ -390,7 +400,7 @@ def test_body_points_behind_the_observed_surface_are_hidden(body, pitched_clip, 
     """Visibility along each body point's camera ray: the thighs under the skirt are hidden
     (the observed surface lies centimetres in front of them), the face and the front of the
     upper arms are not; hidden points get no weight in the data terms."""
-    from core.pose_fit import _ProjectiveView, _RayLookup, make_observation
+    from core.pose_fit import _ProjectiveView, _RayLookup
 
     frames, calibration = pitched_clip[:2]
     options = PoseFitOptions()
