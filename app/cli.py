@@ -142,8 +142,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
 class _FitBar:
     """A tqdm bar per fit stage, fed by :class:`core.fit.FitProgress` reports."""
 
-    LABELS = {"preprocess": "preprocessing", "poses": "fitting poses (2 passes)", "pretrain": "pretraining",
-              "fit": "fitting avatar", "mesh": "meshing"}
+    LABELS = {"preprocess": "preprocessing", "poses": "fitting poses (2 passes)", "draft": "fitting a draft avatar",
+              "refine": "refining poses on the draft", "pretrain": "pretraining", "fit": "fitting avatar",
+              "mesh": "meshing"}
 
     def __init__(self, quiet: bool) -> None:
         self.quiet, self.stage, self.bar = quiet, None, None

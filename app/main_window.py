@@ -28,7 +28,7 @@ from PySide6.QtWidgets import (QApplication, QFileDialog, QFrame, QHBoxLayout, Q
 
 from app.models import (USER_PRESETS, AnimationClip, Countdown, FitFolderState, FitMonitor, RateMeter, RecordingInfo,
                         RecordingProgress, ReplayState, SkeletonTrack, SourceKind, canonical_to_view, color_pixels,
-                        default_avatar_folder, fit_folder_state)
+                        default_avatar_folder, fit_folder_state, fit_stages)
 from app.settings import StudioSettings
 from app.views.avatar_panels import AnimatePanel, ExportPanel
 from app.views.fit_panel import FitPanel
@@ -723,7 +723,8 @@ class MainWindow(QMainWindow):
 
     def _on_fit_configured(self, config: FitConfig) -> None:
         if self.sender() is self._fit:
-            self._fit_monitor = FitMonitor(pretrain_iterations=config.pretrain_iterations)
+            self._fit_monitor = FitMonitor(pretrain_iterations=config.pretrain_iterations,
+                                           names=fit_stages(config.draft_iterations > 0))
 
     def _on_fit_progressed(self) -> None:
         if self.sender() is self._fit:

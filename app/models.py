@@ -153,14 +153,25 @@ class RateMeter:
 
 
 # ---------------------------------------------------------------------- fit
-FIT_STAGES = ("poses", "preprocess", "pretrain", "fit", "mesh")
+FIT_STAGES = ("poses", "preprocess", "draft", "refine", "pretrain", "fit", "mesh")
 """The stages of :func:`core.pipeline.fit_recording` in the order they run (``done`` ends it)."""
-FIT_STAGE_LABELS = {"preprocess": "Preprocess", "poses": "Poses", "pretrain": "Pretrain", "fit": "Fit",
-                    "mesh": "Mesh"}
+DRAFT_STAGES = ("draft", "refine")
+"""The stages only a fit with a draft runs (``FitConfig.draft_iterations`` > 0)."""
+FIT_STAGE_LABELS = {"preprocess": "Preprocess", "poses": "Poses", "draft": "Draft", "refine": "Refine poses",
+                    "pretrain": "Pretrain", "fit": "Fit", "mesh": "Mesh"}
+
+
+def fit_stages(draft: bool) -> tuple[str, ...]:
+    """The stages a fit runs, in order: all of :data:`FIT_STAGES`, or those without the draft."""
+    return FIT_STAGES if draft else tuple(stage for stage in FIT_STAGES if stage not in DRAFT_STAGES)
 USER_PRESETS = ("fast", "standard", "best")
 """Presets offered in the window (``tiny`` exists for tests; a settings file may still name it)."""
 CHECKPOINT_FILE = "checkpoint.pt"
 """The fit's checkpoint in the avatar folder (``core.fit.CHECKPOINT``; a test keeps the two equal)."""
+DRAFT_FOLDER = "draft"
+"""The draft fit's folder in the avatar folder (``core.pipeline.DRAFT_FOLDER``)."""
+REFINED_POSES_FILE = "refined_poses.npz"
+"""The refined poses in the avatar folder (``core.pipeline.REFINED_POSES``)."""
 
 
 def default_avatar_folder(recording: str | Path) -> Path:
@@ -177,15 +188,17 @@ class FitFolderState(enum.Enum):
     """What an avatar folder holds, which decides the Fit button: Fit, Resume or Refit."""
 
     NEW = "Fit"              # no checkpoint: a fresh fit
-    RESUMABLE = "Resume"     # an interrupted fit's checkpoint, newer than any finished mesh
+    RESUMABLE = "Resume"     # an interrupted fit's checkpoint (or its draft's), newer than any finished mesh
     FINISHED = "Refit"       # a finished fit: its mesh is newer than the checkpoint; fit again from scratch
 
 
 def fit_folder_state(avatar_folder: str | Path) -> FitFolderState:
     """Classify ``avatar_folder`` by its checkpoint and canonical mesh (file times)."""
-    checkpoint, mesh = Path(avatar_folder) / CHECKPOINT_FILE, Path(avatar_folder) / CANONICAL_MESH_FILE
+    folder = Path(avatar_folder)
+    checkpoint, mesh = folder / CHECKPOINT_FILE, folder / CANONICAL_MESH_FILE
     if not checkpoint.is_file():
-        return FitFolderState.NEW
+        drafted = (folder / DRAFT_FOLDER / CHECKPOINT_FILE).is_file() or (folder / REFINED_POSES_FILE).is_file()
+        return FitFolderState.RESUMABLE if drafted else FitFolderState.NEW
     if mesh.is_file() and mesh.stat().st_mtime_ns >= checkpoint.stat().st_mtime_ns:
         return FitFolderState.FINISHED
     return FitFolderState.RESUMABLE
@@ -242,10 +255,14 @@ class FitMonitor:
     """
 
     pretrain_iterations: int
-    stages: dict[str, StageProgress] = field(default_factory=lambda: {s: StageProgress() for s in FIT_STAGES})
+    names: tuple[str, ...] = FIT_STAGES  # the stages this fit runs (:func:`fit_stages`)
+    stages: dict[str, StageProgress] = field(default_factory=dict)
     losses: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
     current: str | None = None
     last_elapsed_s: float = 0.0  # the previous report's elapsed time: when the current stage began
+
+    def __post_init__(self) -> None:
+        self.stages = {name: self.stages.get(name, StageProgress()) for name in self.names}
 
     def add(self, progress) -> None:
         """Account for one ``FitProgress`` (stage, iteration, total, losses, elapsed_s, eta_s)."""
@@ -256,7 +273,7 @@ class FitMonitor:
         if progress.stage != self.current:
             stage.started_at_s = self.last_elapsed_s if self.last_elapsed_s <= progress.elapsed_s else 0.0
         self.last_elapsed_s = progress.elapsed_s
-        self._complete_through(_previous_stage(progress.stage))
+        self._complete_through(self._previous_stage(progress.stage))
         self.current = progress.stage
         stage.done, stage.total = progress.iteration, max(progress.total, progress.iteration)
         stage.eta_s = progress.eta_s if progress.eta_s == progress.eta_s else self._extrapolated_eta(stage, progress)
@@ -266,7 +283,7 @@ class FitMonitor:
 
     def finish(self) -> None:
         """The fit returned its avatar: every bar is full."""
-        self._complete_through(FIT_STAGES[-1])
+        self._complete_through(self.names[-1])
 
     @staticmethod
     def _extrapolated_eta(stage: StageProgress, progress) -> float:
@@ -279,16 +296,15 @@ class FitMonitor:
         """Mark ``last`` and every stage before it complete (a later stage has begun)."""
         if last is None:
             return
-        for name in FIT_STAGES[: FIT_STAGES.index(last) + 1]:
+        for name in self.names[: self.names.index(last) + 1]:
             stage = self.stages[name]
             stage.total = max(stage.total, 1)
             stage.done = stage.total
             stage.eta_s = 0.0
 
-
-def _previous_stage(stage: str) -> str | None:
-    index = FIT_STAGES.index(stage)
-    return FIT_STAGES[index - 1] if index > 0 else None
+    def _previous_stage(self, stage: str) -> str | None:
+        index = self.names.index(stage)
+        return self.names[index - 1] if index > 0 else None
 
 
 # ---------------------------------------------------------------------- fitted skeleton

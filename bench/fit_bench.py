@@ -135,9 +135,11 @@ class StageClock:
         self._since = now
 
     def summary(self) -> str:
-        """Pose tracking, preprocessing + both fit stages, canonical meshing."""
-        fit_s = sum(self.seconds.get(stage, 0.0) for stage in ("preprocess", "pretrain", "fit"))
-        return (f"poses {self.seconds.get('poses', 0.0) / 60:4.1f} min, fit {fit_s / 60:4.1f} min, "
+        """Pose tracking, preprocessing + the draft with its pose refinement + both fit stages, canonical meshing."""
+        draft_s = sum(self.seconds.get(stage, 0.0) for stage in ("draft", "refine"))
+        fit_s = draft_s + sum(self.seconds.get(stage, 0.0) for stage in ("preprocess", "pretrain", "fit"))
+        draft = f" with the draft's {draft_s / 60:.1f}" if draft_s else ""
+        return (f"poses {self.seconds.get('poses', 0.0) / 60:4.1f} min, fit {fit_s / 60:4.1f} min{draft}, "
                 f"mesh {self.seconds.get('mesh', 0.0):3.0f} s")
 
 
@@ -205,6 +207,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda: where poses and the fit run (metrics: CPU)")
     parser.add_argument("--iterations", type=int, help="override the presets' stage-2 iterations (tuning)")
     parser.add_argument("--pretrain-iterations", type=int, help="override the presets' stage-1 iterations (tuning)")
+    parser.add_argument("--draft-iterations", type=int,
+                        help="override the presets' draft (0: none; > 0: a draft fit of this many stage-2 iterations "
+                             "whose surface refines the poses first)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0],
                         help="seeds of the pose tracker's point subsample and the fit's sampling; with several, "
                              "each fit is repeated per seed and the mean and spread printed (single runs differ "
@@ -213,7 +218,8 @@ def main() -> None:
     if args.pose_noise and not args.true_poses:
         parser.error("--pose-noise perturbs the true poses: give --true-poses too")
     overrides = {key: value for key, value in (("iterations", args.iterations),
-                                               ("pretrain_iterations", args.pretrain_iterations)) if value}
+                                               ("pretrain_iterations", args.pretrain_iterations),
+                                               ("draft_iterations", args.draft_iterations)) if value is not None}
     poses_tag = "_true" if args.true_poses else ""  # the true poses' avatars apart from the tracked ones'
     if args.pose_noise:
         poses_tag += f"_noise{args.pose_noise:g}"

@@ -88,6 +88,8 @@ class FitConfig:
     lr_decay: float = 0.1            # stage 2's learning rates decay exponentially to this fraction at its end
                                      # (GT-pose fast skirt fit: IoU 0.83 → 0.86, Chamfer 1.2 → 0.94 cm; 0.03 the same)
     optimise_pose: bool = True
+    draft_iterations: int = 0        # > 0: a draft fit of this many stage-2 iterations first, the poses refined on
+                                     # its surface (core.pipeline.refined_data)
     frames_per_step: int = 4
     points_per_frame: int = 1024     # observed points per frame per step
     off_points_per_frame: int = 128  # 92 % find a root (see _around): what 256 uniform ones did, 15 % faster
@@ -120,15 +122,17 @@ PRESETS: dict[str, FitConfig] = {
     # 0.851 / 0.94 / 0.925 -> 0.850 / 0.96 / 0.923, trousers 0.870 / 0.57 / 0.955 -> 0.868 / 0.60 / 0.952, top
     # 0.882 / 0.55 / 0.947 -> 0.871 / 0.60 / 0.946 (100 + 450: 0.847, 0.866, 0.879)
     "fast": _preset(max_frames=40, pretrain_iterations=100, iterations=500, frames_per_step=2, points_per_frame=512),
-    # standard: 800 stage-2 iterations instead of 1600 (the decay of the learning rates follows the count);
-    # bench/fit_bench.py's fit with iterations 300 / 600 / 800 / 1600, the same seed-0 two-pass poses, two fits
-    # side by side on the 2 cores, IoU / Chamfer cm / NC: skirt 0.861 / 0.90 / 0.927, 0.862 / 0.87 / 0.930,
-    # 0.864 / 0.86 / 0.931, 0.866 / 0.83 / 0.933; trousers -, 0.886 / 0.50 / 0.956, 0.880 / 0.53 / 0.956,
-    # 0.885 / 0.50 / 0.958; top 0.886 / 0.52 / 0.949, 0.890 / 0.49 / 0.951, 0.885 / 0.52 / 0.952, 0.877 / 0.55 /
-    # 0.953 — at 800 the mean IoU of the three is 1600's (0.876), each within the seeds' spread (±0.008), NC
-    # 0.001-0.002 lower; the fit is limited by the tracked poses (true poses: fast trousers 0.926), not by
-    # iterations. Wall time 7.6-8.2 min instead of 15.1-16.9 min
-    "standard": _preset(iterations=800),
+    # standard: a draft first (core.pipeline.refined_data: a fast-schedule fit of 500 iterations, each training
+    # frame's pose refitted on its surface), then 600 stage-2 iterations. Without the draft, iterations 300 / 600 /
+    # 800 / 1600 (bench/fit_bench.py, seed 0, the same poses, two fits side by side), IoU / Chamfer cm / NC: skirt
+    # 0.861 / 0.90 / 0.927, 0.862 / 0.87 / 0.930, 0.864 / 0.86 / 0.931, 0.866 / 0.83 / 0.933; trousers -, 0.886 /
+    # 0.50 / 0.956, 0.880 / 0.53 / 0.956, 0.885 / 0.50 / 0.958; top 0.886 / 0.52 / 0.949, 0.890 / 0.49 / 0.951,
+    # 0.885 / 0.52 / 0.952, 0.877 / 0.55 / 0.953: limited by the tracked poses (true poses: fast trousers 0.926),
+    # not by iterations (600 is 800 within the seeds' spread of ±0.008). With the draft and 600 iterations:
+    # trousers 0.879 / 0.53 / 0.955 (800, no draft) -> 0.893 / 0.46 / 0.958, top 0.885 / 0.52 / 0.952 -> 0.896 /
+    # 0.47 / 0.954, skirt 0.864 / 0.86 / 0.931 -> 0.879 / 0.77 / 0.935; fit 10.6 min (3.4 the draft), 12.8-13.1
+    # with two side by side (800 without a draft: 7.6-8.8)
+    "standard": _preset(iterations=600, draft_iterations=500),
     "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048),
 }
 

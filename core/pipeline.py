@@ -2,8 +2,10 @@
 
 :func:`fit_recording` is what ``pina-studio fit`` and the GUI's **Fit** button run. It
 reports every step through one callback of :class:`core.fit.FitProgress` (stages
-``poses``, ``preprocess``, ``pretrain``, ``fit``, ``mesh``, ``done``, in this order), honours a cancel
-flag between steps, and resumes an interrupted fit from the avatar folder's checkpoint.
+``poses``, ``preprocess``, [``draft``, ``refine``,] ``pretrain``, ``fit``, ``mesh``, ``done``, in this
+order; the two in brackets where ``FitConfig.draft_iterations`` > 0, see :func:`refined_data`),
+honours a cancel flag between steps, and resumes an interrupted fit from the avatar folder's
+checkpoint.
 
 Frame selection (long captures): poses are fitted on **every** frame first (forwards, then
 backwards: :func:`core.pose_init.fit_pose_track`), because the
@@ -18,7 +20,10 @@ tracks 5,400 frames and preprocesses and trains on 100 of them.
 
 from __future__ import annotations
 
+import hashlib
+import shutil
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
@@ -26,6 +31,7 @@ import numpy as np
 import torch
 
 from core.avatar import Avatar
+from core.files import write_atomic
 from core.fit import PRESETS, CHECKPOINT, FitConfig, FitData, FitProgress, build_model, fit, select_frames
 from core.frameset import FrameSet, frameset_for_recording
 from core.pina import canonical_body
@@ -35,6 +41,8 @@ if TYPE_CHECKING:
     from core.pose_init import PoseTrack
 
 CANONICAL_MESH = "canonical.ply"
+DRAFT_FOLDER = "draft"  # the draft fit's checkpoint, in the avatar folder until the poses are refined
+REFINED_POSES = "refined_poses.npz"  # the training frames' refined poses, so that a resumed fit skips the draft
 
 Report = Callable[[FitProgress], None]
 
@@ -64,6 +72,9 @@ def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "
 
     body_model = BodyModel.load(device)
     data = training_data(recording, config, body_model, poses, stage_report, stopped)
+    if data is not None and config.draft_iterations > 0:
+        data = refined_data(recording, data, config, body_model, out, device=device, resume=resume,
+                            report=report, stage_report=stage_report, should_stop=stopped)
     if data is None:
         return None
     for progress in fit(data, config, body_model, out, device=device, resume=resume, should_stop=stopped):
@@ -111,3 +122,61 @@ def fit_data(frameset: FrameSet, track: PoseTrack, body_model: BodyModel) -> Fit
                    trans=torch.as_tensor(track.trans[rows], dtype=torch.float32, device=device),
                    body=canonical_body(body_model, phenotype),
                    clothing=torch.as_tensor(track.clothing_thickness_m, dtype=torch.float32, device=device))
+
+
+def draft_config(config: FitConfig) -> FitConfig:
+    """The draft fit of :func:`refined_data`: ``config``'s training frames, networks, loss weights
+    and seed, ``config.draft_iterations`` stage-2 iterations, and at most the ``fast`` preset's
+    pretraining and batch (a draft only has to show the clothed surface)."""
+    fast = PRESETS["fast"]
+    return replace(config, iterations=config.draft_iterations, draft_iterations=0,
+                   pretrain_iterations=min(config.pretrain_iterations, fast.pretrain_iterations),
+                   frames_per_step=min(config.frames_per_step, fast.frames_per_step),
+                   points_per_frame=min(config.points_per_frame, fast.points_per_frame))
+
+
+def refined_data(recording: str | Path, data: FitData, config: FitConfig, body_model: BodyModel, out: Path, *,
+                 device: str, resume: bool, report: Report,
+                 stage_report: Callable[[str], Callable[[int, int | None], None]],
+                 should_stop: Callable[[], bool]) -> FitData | None:
+    """``data`` with its poses refined against a draft avatar (:mod:`core.refine`); None when cancelled.
+
+    A draft fit (:func:`draft_config`, reported as stage ``draft``, its checkpoint in
+    ``out/draft``), then each training frame's pose refitted on the draft's surface (stage
+    ``refine``). The refined poses are saved in ``out`` with the data's and the draft's
+    fingerprint, so a resumed fit skips both; the draft's folder goes once they are saved.
+    """
+    from core.pose_init import recording_observations
+    from core.refine import refine_poses
+
+    draft = draft_config(config)
+    fingerprint = f"{data.fingerprint()}-{hashlib.sha256(repr(asdict(draft)).encode()).hexdigest()[:16]}"
+    path = out / REFINED_POSES
+    if resume and path.is_file():
+        with np.load(path) as saved:
+            if str(saved["fingerprint"]) == fingerprint:
+                return _with_poses(data, saved["poses"], saved["trans"])
+    folder = out / DRAFT_FOLDER
+    total = draft.pretrain_iterations + draft.iterations
+    for progress in fit(data, draft, body_model, folder, device=device, resume=resume, should_stop=should_stop):
+        if progress.stage in ("pretrain", "fit"):
+            done = progress.iteration + (draft.pretrain_iterations if progress.stage == "fit" else 0)
+            report(FitProgress("draft", done, total, {}, progress.elapsed_s, progress.eta_s, model=progress.model))
+    if should_stop():
+        return None
+    model = build_model(data, draft, body_model).to(device)
+    model.load_state_dict(torch.load(folder / CHECKPOINT, map_location=device, weights_only=False)["model"])
+    avatar = Avatar(model, body_model, draft, data.frameset.frame_indices[data.frames], {})
+    observations = recording_observations(recording, avatar.frame_indices, device=device)
+    refined = refine_poses(avatar, observations, progress=stage_report("refine"), should_stop=should_stop)
+    if refined is None:
+        return None
+    write_atomic(path, lambda file: np.savez(file, fingerprint=fingerprint, poses=refined[0], trans=refined[1]))
+    shutil.rmtree(folder, ignore_errors=True)
+    return _with_poses(data, *refined)
+
+
+def _with_poses(data: FitData, poses: np.ndarray, trans: np.ndarray) -> FitData:
+    """``data`` with (F, 24, 3) poses and (F, 3) trans of its training frames replaced."""
+    as_tensor = lambda values: torch.as_tensor(values, dtype=data.poses.dtype, device=data.poses.device)  # noqa: E731
+    return replace(data, poses=as_tensor(poses), trans=as_tensor(trans))

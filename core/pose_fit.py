@@ -973,6 +973,21 @@ def mirrored_arms(local: np.ndarray, source: np.ndarray, sides: list[str]) -> np
     return result
 
 
+@dataclasses.dataclass(frozen=True)
+class SkinnedSurface:
+    """A surface for :class:`GaussNewtonTracker` to fit in place of the body model's: M points of
+    it in the bind pose (canonical frame of :mod:`core.skeleton`, T-pose, metres) with unit
+    normals, their skinning weights over the 24 joints and the joints' bind positions, all
+    torch (``points``/``normals`` (M, 3), ``weights`` (M, 24), ``joints`` (24, 3)). E.g. a fitted
+    avatar's clothed surface (:func:`core.refine.avatar_surface`), which needs no clothing
+    thickness (fit it with ``thickness_bounds_m`` (0, 0))."""
+
+    joints: torch.Tensor
+    points: torch.Tensor
+    normals: torch.Tensor
+    weights: torch.Tensor
+
+
 class GaussNewtonTracker:
     """Per-frame pose tracking by Gauss–Newton (iteratively reweighted least squares).
 
@@ -995,11 +1010,12 @@ class GaussNewtonTracker:
       joints the camera barely sees now (hidden limbs hold their pose instead of drifting).
     """
 
-    def __init__(self, fitter: "PoseFitter") -> None:
+    def __init__(self, fitter: "PoseFitter", surface: SkinnedSurface | None = None) -> None:
         self.fitter = fitter
         self.options = fitter.options
+        self.surface = surface
         body = fitter.body
-        self.weights = fitter.weights.detach().cpu().double().numpy()
+        self.weights = (fitter.weights if surface is None else surface.weights).detach().cpu().double().numpy()
         self.subtree = _subtree_matrix()
         self.subtree_weights = self.weights @ self.subtree.T
         self.weights_by_joint = np.ascontiguousarray(self.weights.T)  # (24, M), for the joint-major posing
@@ -1010,8 +1026,11 @@ class GaussNewtonTracker:
         self._last_posed: tuple[FrameState, _PosedFrame] | None = None
 
     def _bind(self) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
-        """The fitter's bind joints (torch, for FK) and bind points and normals (numpy)."""
-        joints, points, normals = self.fitter._bind
+        """The bind joints (torch, for FK) and bind points and normals (numpy) of the surface
+        fitted: the fitter's body subset, or the :class:`SkinnedSurface` given."""
+        surface = self.surface
+        joints, points, normals = self.fitter._bind if surface is None else (surface.joints, surface.points,
+                                                                            surface.normals)
         return joints, points.detach().cpu().double().numpy(), normals.detach().cpu().double().numpy()
 
     def posed(self, state: FrameState) -> _PosedFrame:

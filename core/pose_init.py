@@ -202,6 +202,19 @@ def fit_recording_poses(path: str | os.PathLike, *, device: str | torch.device =
     return track
 
 
+def recording_observations(path: str | os.PathLike, frame_indices: Sequence[int], *,
+                           device: str | torch.device = "cpu",
+                           options: PoseFitOptions | None = None) -> list[Observation | None]:
+    """The pose fit's observations of the given frames of a k4a recording (None where a frame
+    shows no person), each frame's points subsampled as the tracker's forward pass did."""
+    from capture.mkv_reader import MkvReader
+
+    options = options or PoseFitOptions()
+    with MkvReader(Path(path)) as reader:
+        return [_observe((reader.frame(int(index)), reader.calibration), int(index), options, torch.device(device),
+                         None, None)[0] for index in frame_indices]
+
+
 class _RecordingFrames(Sequence):
     """The ``(frame, calibration)`` pairs of the selected frames of an open recording: read in one
     sweep when iterated, by seeking when indexed (the backward pass of :func:`fit_pose_track`)."""

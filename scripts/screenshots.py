@@ -9,7 +9,7 @@ Stages: ``01-live.png`` (synthetic live capture with the person's point cloud),
 ``05-error.png`` (a corrupt ``.mkv`` opened: the error banner), ``06-skeleton.png`` (the
 recording replayed with its fitted skeleton over the colour image and the cloud, after
 Fit poses), ``07-fitting.png`` (the recording being fitted: stage bars, live loss curves
-and the live canonical mesh; a ``tiny`` fit lengthened to 100 + 30 iterations),
+and the live canonical mesh; a ``tiny`` fit lengthened to 100 + 30 iterations, after a draft),
 ``08-mesh.png`` (its canonical mesh in the viewport, 64-cell grid), ``09-animation.png``
 (a shipped motion playing on it, fast mode), ``10-export.png`` (a rigged ``.glb`` with
 that motion written). Without ``DISPLAY`` the
@@ -155,7 +155,8 @@ def fit_stages(window, wait, save, recording: Path, avatar: Path) -> None:
 
     window.settings.mesh_resolution, window.settings.preview_every = 64, 10
     window.fit_panel.set_folder(avatar)
-    config = dataclasses.replace(PRESETS["tiny"], pretrain_iterations=100, iterations=30, checkpoint_every=10)
+    config = dataclasses.replace(PRESETS["tiny"], pretrain_iterations=100, iterations=30, checkpoint_every=10,
+                                 draft_iterations=30)  # a draft, as standard fits one
     window.start_fit(config)
     wait(window.fit_mesh_updated, lambda: window.fit_monitor.stages["fit"].done >= 10, timeout_s=600.0)
     wait(window.viewport.rendered)

@@ -15,7 +15,8 @@ from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools
                       posed_bodies, surface_area_weights)
 from core.frameset import build_frameset
 from core.pina import PinaModel, canonical_body
-from core.pipeline import CANONICAL_MESH, fit_recording
+from core.pipeline import CANONICAL_MESH, DRAFT_FOLDER, REFINED_POSES, fit_recording
+from core.pose_init import PoseTrack, poses_path
 
 TINY = PRESETS["tiny"]
 
@@ -53,6 +54,29 @@ def test_whole_pipeline_smoke_on_a_tiny_capture(tmp_path):
     assert avatar.meta["preset"] == "tiny" and len(avatar.frame_indices) == 4
     pose, trans = avatar.frame_pose(0)
     assert pose.shape == (24, 3) and trans.shape == (3,)
+
+
+def test_a_draft_refines_the_poses_and_a_resumed_fit_skips_it(tmp_path):
+    """With ``draft_iterations`` the pipeline fits a draft, refits the training frames' poses on
+    its surface, saves them and fits from them; run again on the same folder it reuses them."""
+    recording = tmp_path / "tiny.mkv"
+    write_synthetic_capture(recording, subject="body", motion="turn", num_frames=4)
+    config = replace(TINY, draft_iterations=2)
+    stages = []
+    avatar_dir = fit_recording(recording, tmp_path / "avatar", config=config, mesh_resolution=32,
+                               report=lambda p: stages.append(p.stage))
+    order = [stage for k, stage in enumerate(stages) if k == 0 or stages[k - 1] != stage]
+    assert order == ["poses", "preprocess", "draft", "refine", "pretrain", "fit", "mesh", "done"]
+    assert not (avatar_dir / DRAFT_FOLDER).exists()
+    with np.load(avatar_dir / REFINED_POSES) as saved:
+        refined = saved["poses"]
+    avatar = Avatar.load(avatar_dir, BodyModel.load())
+    assert np.allclose(avatar.model.base_poses.numpy(), refined)
+    tracked = PoseTrack.load(poses_path(recording)).poses[avatar.frame_indices]
+    assert not np.allclose(refined, tracked, atol=1e-4)  # the refinement moved them
+    stages.clear()
+    fit_recording(recording, avatar_dir, config=config, mesh_resolution=32, report=lambda p: stages.append(p.stage))
+    assert "draft" not in stages and "refine" not in stages
 
 
 def test_resuming_from_a_checkpoint_gives_the_same_state(data, body_model, tmp_path):

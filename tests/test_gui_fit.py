@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from conftest_gui import no_leftover_workers, studio_settings, window  # noqa: F401 (fixtures)
 
-from app.models import (CANONICAL_MESH_FILE, CHECKPOINT_FILE, FitFolderState, FitMonitor, canonical_to_view,
-                        default_avatar_folder, fit_folder_state)
+from app.models import (CANONICAL_MESH_FILE, CHECKPOINT_FILE, DRAFT_FOLDER, REFINED_POSES_FILE, FitFolderState,
+                        FitMonitor, canonical_to_view, default_avatar_folder, fit_folder_state, fit_stages)
 from app.workers import ProgressMailbox
 from core.fit import FitProgress
 
@@ -54,7 +54,7 @@ def fit_window(window, qtbot, studio_settings, fit_recording_path, tmp_path):
 
 # ---------------------------------------------------------------------- models (no Qt)
 def test_monitor_fills_stage_bars_and_continues_loss_steps_after_pretraining():
-    monitor = FitMonitor(pretrain_iterations=2)
+    monitor = FitMonitor(pretrain_iterations=2, names=fit_stages(draft=False))
     monitor.add(_progress("poses", 1, 4, elapsed_s=1.0))
     assert monitor.stages["poses"].eta_s == pytest.approx(3.0)  # 1 s a frame, 3 frames left
     monitor.add(_progress("preprocess", 2, 4, elapsed_s=5.0))
@@ -68,11 +68,28 @@ def test_monitor_fills_stage_bars_and_continues_loss_steps_after_pretraining():
     assert monitor.stages["fit"].label("fit") == "Fit done" and monitor.stages["mesh"].label("mesh") == "Mesh"
     monitor.finish()
     assert all(stage.fraction == 1.0 for stage in monitor.stages.values())
+    assert "draft" not in monitor.stages  # a fit without a draft has no draft bars
+
+
+def test_monitor_of_a_fit_with_a_draft_shows_the_draft_and_the_refinement_in_order():
+    monitor = FitMonitor(pretrain_iterations=2, names=fit_stages(draft=True))
+    monitor.add(_progress("draft", 3, 6, elapsed_s=1.0, eta_s=2.0))
+    assert monitor.stages["preprocess"].fraction == 1.0 and monitor.stages["draft"].label("draft") == "Draft 3 / 6   ETA 0:02"
+    monitor.add(_progress("refine", 1, 4, elapsed_s=2.0))
+    assert monitor.stages["draft"].fraction == 1.0 and monitor.stages["pretrain"].fraction == 0.0
+    monitor.add(_progress("pretrain", 1, 2, elapsed_s=3.0, eta_s=5.0, off=0.5))
+    assert monitor.stages["refine"].fraction == 1.0 and monitor.losses == {"off": [(1, 0.5)]}
 
 
 def test_folder_state_decides_fit_resume_or_refit(tmp_path):
     assert default_avatar_folder(tmp_path / "take.mkv") == tmp_path / "take_avatar"
     assert fit_folder_state(tmp_path) is FitFolderState.NEW
+    (tmp_path / DRAFT_FOLDER).mkdir()
+    (tmp_path / DRAFT_FOLDER / CHECKPOINT_FILE).write_bytes(b"x")  # a draft fit was interrupted
+    assert fit_folder_state(tmp_path) is FitFolderState.RESUMABLE
+    (tmp_path / DRAFT_FOLDER / CHECKPOINT_FILE).unlink()
+    (tmp_path / REFINED_POSES_FILE).write_bytes(b"x")  # the fit after the draft had not begun
+    assert fit_folder_state(tmp_path) is FitFolderState.RESUMABLE
     checkpoint = tmp_path / CHECKPOINT_FILE
     checkpoint.write_bytes(b"x")
     assert fit_folder_state(tmp_path) is FitFolderState.RESUMABLE
@@ -83,9 +100,10 @@ def test_folder_state_decides_fit_resume_or_refit(tmp_path):
 
 def test_file_names_and_frames_agree_with_core():
     from core.fit import CHECKPOINT
-    from core.pipeline import CANONICAL_MESH
+    from core.pipeline import CANONICAL_MESH, DRAFT_FOLDER as core_draft, REFINED_POSES as core_refined
 
     assert (CHECKPOINT_FILE, CANONICAL_MESH_FILE) == (CHECKPOINT, CANONICAL_MESH)
+    assert (DRAFT_FOLDER, REFINED_POSES_FILE) == (core_draft, core_refined)
     # canonical y up, facing +z → the viewport's image-down y, the avatar facing the viewer (−z)
     assert canonical_to_view(np.array([[0.1, 1.0, 0.2]])).tolist() == [[0.1, -1.0, -0.2]]
 
@@ -147,9 +165,22 @@ def test_fit_cancel_resume_then_the_mesh_appears(fit_window, qtbot, tmp_path):
     assert curves["off"][0][0] == stopped_at + 1                          # resumed, not restarted
     assert {"sdf", "normal", "off", "eikonal"} <= set(curves)
     assert all(count > 0 for count in panel.curve_points().values()) and "sdf" in panel.curve_points()
-    assert all(bar.value() == bar.maximum() for bar in panel.bars.values())
+    assert all(bar.value() == bar.maximum() for name, bar in panel.bars.items() if name in window.fit_monitor.stages)
+    assert not panel.bars["draft"].isVisibleTo(panel) and panel.bars["fit"].isVisibleTo(panel)  # tiny has no draft
     assert _variance(window.viewport.rendered_image()) > 50.0           # the mesh is drawn
     assert panel.fit_button.text() == "Refit"
+
+
+def test_a_fit_with_a_draft_shows_and_fills_its_draft_and_refinement_bars(fit_window, qtbot):
+    from core.fit import PRESETS
+
+    window, panel = fit_window, fit_window.fit_panel
+    with qtbot.waitSignal(window.fit_finished, timeout=FIT_TIMEOUT_MS):
+        window.start_fit(dataclasses.replace(PRESETS["tiny"], draft_iterations=2))
+    qtbot.waitUntil(lambda: not window.fit_is_running(), timeout=FIT_TIMEOUT_MS)
+    assert panel.bars["draft"].isVisibleTo(panel) and panel.bars["refine"].isVisibleTo(panel)
+    assert all(bar.value() == bar.maximum() for bar in panel.bars.values())
+    assert panel.bars["refine"].format() == "Refine poses done"
 
 
 @pytest.mark.parametrize("error_type", ["FitError", "CaptureError"])

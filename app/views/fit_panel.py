@@ -16,7 +16,7 @@ from PySide6.QtCore import Signal
 from PySide6.QtWidgets import (QComboBox, QFileDialog, QFormLayout, QHBoxLayout, QLabel, QLineEdit,
                                QProgressBar, QPushButton, QToolButton, QVBoxLayout, QWidget)
 
-from app.models import FIT_STAGES, FitMonitor, StageProgress
+from app.models import DRAFT_STAGES, FIT_STAGES, FitMonitor, StageProgress
 
 _BAR_STEPS = 1000  # progress bars count in thousandths of their stage
 _CURVE_HUES = 8  # distinct colours for the loss terms (seven in stage 2), before they repeat
@@ -117,9 +117,14 @@ class FitPanel(QWidget):
     def show_monitor(self, monitor: FitMonitor | None) -> None:
         """Redraw the stage bars and the loss curves from ``monitor`` (empty when None)."""
         for name, bar in self.bars.items():
-            stage = monitor.stages[name] if monitor is not None else StageProgress()
-            bar.setValue(round(stage.fraction * _BAR_STEPS))
-            bar.setFormat(stage.label(name))
+            if monitor is not None:
+                stage = monitor.stages.get(name)
+            else:
+                stage = None if name in DRAFT_STAGES else StageProgress()
+            bar.setVisible(stage is not None)  # a bar for each stage this fit runs
+            if stage is not None:
+                bar.setValue(round(stage.fraction * _BAR_STEPS))
+                bar.setFormat(stage.label(name))
         losses = monitor.losses if monitor is not None else {}
         for name, points in losses.items():
             steps, values = np.asarray(points, dtype=np.float64).reshape(-1, 2).T

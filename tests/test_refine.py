@@ -1,0 +1,90 @@
+"""Pose refinement against a fitted avatar: its surface in the bind pose, and the refit poses."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from capture.synthetic import SyntheticSource
+from core import skeleton
+from core.avatar import Avatar
+from core.body import BodyModel
+from core.fit import CHECKPOINT, PRESETS, FitData, build_model, fit
+from core.frameset import build_frameset
+from core.pina import canonical_body
+from core.pointcloud import person_cloud_and_floor
+from core.pose_fit import FrameState, GaussNewtonTracker, PoseFitOptions, PoseFitter, make_observation
+from core.refine import avatar_surface, refine_poses
+
+TINY = PRESETS["tiny"]
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """Four synthetic frames of a plain body (no clothes), their calibration and true poses."""
+    with SyntheticSource(num_frames=4, seed=3) as source:
+        return ([source.frame(i) for i in range(len(source))], source.calibration,
+                [source.ground_truth(i).body for i in range(len(source))])
+
+
+def _avatar(frames, tmp_path, config=TINY, offset: np.ndarray | None = None) -> Avatar:
+    """An avatar fitted with ``config`` to ``frames`` from their true poses plus ``offset`` (24, 3)."""
+    body_model = BodyModel.load()
+    frame_list, calibration, truths = frames
+    frameset = build_frameset(iter(frame_list), calibration, max_points=800)
+    poses = np.stack([t.pose for t in truths]) + (0.0 if offset is None else offset)
+    data = FitData(frameset, np.arange(len(frame_list)), torch.tensor(poses, dtype=torch.float32),
+                   torch.tensor(np.stack([t.trans for t in truths]), dtype=torch.float32),
+                   canonical_body(body_model, torch.tensor(truths[0].phenotype, dtype=torch.float32)))
+    list(fit(data, config, body_model, tmp_path))
+    model = build_model(data, config, body_model)
+    model.load_state_dict(torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"])
+    return Avatar(model, body_model, config, frameset.frame_indices, {})
+
+
+@pytest.fixture(scope="module")
+def avatar(frames, tmp_path_factory) -> Avatar:
+    return _avatar(frames, tmp_path_factory.mktemp("fit"))
+
+
+def test_the_surface_in_the_bind_pose_skins_back_onto_the_canonical_mesh(avatar):
+    """Unposed by the learned skinning and posed by the tracker's own skinning in the Da-pose,
+    the surface points are the canonical mesh's vertices again, with their normals."""
+    mesh = avatar.canonical_mesh(32)
+    surface = avatar_surface(avatar, count=300, resolution=32)
+    tracker = GaussNewtonTracker(PoseFitter(avatar.body_model), surface)
+    da_pose = skeleton.canonical_pose().double().numpy()
+    posed = tracker.posed(FrameState(np.eye(3), da_pose[1:], np.zeros(3)))
+    assert np.abs(surface.points.numpy() - posed.points).max() > 0.05  # the bind pose is no Da-pose
+    distance, nearest = cKDTree(np.asarray(mesh.vertices)).query(posed.points)
+    assert distance.max() < 1e-5
+    assert (np.einsum("mc,mc->m", posed.normals, mesh.vertex_normals[nearest]) > 0.999).all()
+
+
+def test_refinement_on_a_body_tight_avatar_brings_a_displaced_arm_back(frames, tmp_path):
+    """An avatar pretrained on the body (no clothes to learn) whose training poses hold the
+    right arm 0.3 rad off: refit on its own surface, each frame's wrist comes more than half way back."""
+    frame_list, calibration, truths = frames
+    shoulder = skeleton.JOINT_INDEX["right_shoulder"]
+    offset = np.zeros((24, 3))
+    offset[shoulder, 2] = 0.3
+    body_tight = replace(TINY, pretrain_iterations=300, iterations=0)
+    avatar = _avatar(frames, tmp_path, body_tight, offset)
+    size = (calibration.depth.width, calibration.depth.height)
+    observations = []
+    for frame in frame_list:
+        cloud, floor = person_cloud_and_floor(frame, calibration)
+        observations.append(make_observation(cloud, PoseFitOptions(), image_size=size, depth_mm=frame.depth, floor=floor))
+    poses, trans = refine_poses(avatar, observations)
+    body = avatar.body_model
+    with torch.no_grad():
+        def wrist_error_mm(pose: np.ndarray) -> np.ndarray:
+            joints = body(torch.as_tensor(pose, dtype=torch.float32), torch.as_tensor(trans), avatar.model_phenotype()).joints
+            true = body(torch.tensor(np.stack([t.pose for t in truths]), dtype=torch.float32), torch.as_tensor(trans),
+                        avatar.model_phenotype()).joints
+            return 1000.0 * (joints - true)[:, skeleton.JOINT_INDEX["right_wrist"]].norm(dim=-1).numpy()
+        before = wrist_error_mm(avatar.model.base_poses.numpy())
+        after = wrist_error_mm(poses)
+    assert (before > 100.0).all() and (after < 0.5 * before).all()  # 143 mm -> 50-56 mm
