@@ -164,6 +164,8 @@ FIT_STAGE_LABELS = {"preprocess": "Preprocess", "poses": "Poses", "draft": "Draf
 def fit_stages(draft: bool) -> tuple[str, ...]:
     """The stages a fit runs, in order: all of :data:`FIT_STAGES`, or those without the draft."""
     return FIT_STAGES if draft else tuple(stage for stage in FIT_STAGES if stage not in DRAFT_STAGES)
+
+
 USER_PRESETS = ("fast", "standard", "best")
 """Presets offered in the window (``tiny`` exists for tests; a settings file may still name it)."""
 CHECKPOINT_FILE = "checkpoint.pt"
