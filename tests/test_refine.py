@@ -70,7 +70,7 @@ def test_refinement_on_a_body_tight_avatar_brings_a_displaced_arm_back(frames, t
     shoulder = skeleton.JOINT_INDEX["right_shoulder"]
     offset = np.zeros((24, 3))
     offset[shoulder, 2] = 0.3
-    body_tight = replace(TINY, pretrain_iterations=300, iterations=0)
+    body_tight = replace(TINY, pretrain_iterations=600, iterations=0)  # at 300 the result swung 45-96 mm with 1e-4 rad
     avatar = _avatar(frames, tmp_path, body_tight, offset)
     size = (calibration.depth.width, calibration.depth.height)
     observations = []
@@ -87,4 +87,4 @@ def test_refinement_on_a_body_tight_avatar_brings_a_displaced_arm_back(frames, t
             return 1000.0 * (joints - true)[:, skeleton.JOINT_INDEX["right_wrist"]].norm(dim=-1).numpy()
         before = wrist_error_mm(avatar.model.base_poses.numpy())
         after = wrist_error_mm(poses)
-    assert (before > 100.0).all() and (after < 0.5 * before).all()  # 143 mm -> 50-56 mm
+    assert (before > 100.0).all() and (after < 0.5 * before).all()  # 143 mm -> 23-30 mm
