@@ -129,8 +129,8 @@ PRESETS: dict[str, FitConfig] = {
     # 0.50 / 0.956, 0.880 / 0.53 / 0.956, 0.885 / 0.50 / 0.958; top 0.886 / 0.52 / 0.949, 0.890 / 0.49 / 0.951,
     # 0.885 / 0.52 / 0.952, 0.877 / 0.55 / 0.953: limited by the tracked poses (true poses: fast trousers 0.926),
     # not by iterations (600 is 800 within the seeds' spread of ±0.008). With the draft and 600 iterations:
-    # trousers 0.879 / 0.53 / 0.955 (800, no draft) -> 0.893 / 0.46 / 0.958, top 0.885 / 0.52 / 0.952 -> 0.896 /
-    # 0.47 / 0.954, skirt 0.864 / 0.86 / 0.931 -> 0.879 / 0.77 / 0.935 (seed 1, trousers: 0.873 / 0.60 / 0.950 ->
+    # trousers 0.879 / 0.53 / 0.955 (800, no draft) -> 0.893 / 0.46 / 0.958, top 0.881 / 0.54 / 0.950 -> 0.896 /
+    # 0.47 / 0.954, skirt 0.865 / 0.85 / 0.932 -> 0.879 / 0.77 / 0.935 (seed 1, trousers: 0.873 / 0.60 / 0.950 ->
     # 0.881 / 0.54 / 0.953); fit 10.6 min (3.4 the draft), 12.8-13.1
     # with two side by side (800 without a draft: 7.6-8.8)
     "standard": _preset(iterations=600, draft_iterations=500),
