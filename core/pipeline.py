@@ -82,14 +82,19 @@ def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "
             report(progress)
     if stopped():
         return None
-    model = build_model(data, config, body_model).to(device)
-    model.load_state_dict(torch.load(out / CHECKPOINT, map_location=device, weights_only=False)["model"])
-    Avatar.save(model, data, config, out, recording=str(recording), preset=preset)
+    avatar = trained_avatar(data, config, body_model, out, device)
+    Avatar.save(avatar.model, data, config, out, recording=str(recording), preset=preset)
     report(FitProgress("mesh", 0, 1, {}, time.perf_counter() - started, float("nan")))
-    avatar = Avatar(model, body_model, config, data.frameset.frame_indices[data.frames], {})
     avatar.canonical_mesh(mesh_resolution).export(out / CANONICAL_MESH)
     report(FitProgress("done", 1, 1, {}, time.perf_counter() - started, 0.0))
     return out
+
+
+def trained_avatar(data: FitData, config: FitConfig, body_model: BodyModel, folder: Path, device: str) -> Avatar:
+    """The avatar in ``folder``'s checkpoint of a fit of ``data`` with ``config`` (on ``device``)."""
+    model = build_model(data, config, body_model).to(device)
+    model.load_state_dict(torch.load(folder / CHECKPOINT, map_location=device, weights_only=False)["model"])
+    return Avatar(model, body_model, config, data.frameset.frame_indices[data.frames], {})
 
 
 def training_data(recording: str | Path, config: FitConfig, body_model: BodyModel, poses: PoseTrack | None,
@@ -164,9 +169,7 @@ def refined_data(recording: str | Path, data: FitData, config: FitConfig, body_m
             report(FitProgress("draft", done, total, {}, progress.elapsed_s, progress.eta_s, model=progress.model))
     if should_stop():
         return None
-    model = build_model(data, draft, body_model).to(device)
-    model.load_state_dict(torch.load(folder / CHECKPOINT, map_location=device, weights_only=False)["model"])
-    avatar = Avatar(model, body_model, draft, data.frameset.frame_indices[data.frames], {})
+    avatar = trained_avatar(data, draft, body_model, folder, device)
     observations = recording_observations(recording, avatar.frame_indices, device=device)
     refined = refine_poses(avatar, observations, progress=stage_report("refine"), should_stop=should_stop)
     if refined is None:

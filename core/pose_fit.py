@@ -1557,17 +1557,24 @@ def _vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor
 
 
 def _area_weighted_subset(body: BodyModel, count: int, seed: int) -> torch.Tensor:
-    """(M,) indices of ``count`` distinct vertices drawn with probability ∝ their surface area."""
+    """(M,) indices of ``count`` distinct vertices of the average bind body, drawn by area."""
     with torch.no_grad():
         vertices = body.bind_shape(body.default_phenotype()).vertices[0]
-        corners = vertices[body.faces]
+    return torch.as_tensor(area_weighted_vertices(vertices, body.faces, count, seed), device=body.device)
+
+
+def area_weighted_vertices(vertices: torch.Tensor, faces: torch.Tensor, count: int, seed: int) -> np.ndarray:
+    """(M,) sorted indices of ``count`` distinct vertices (at most all) of a mesh, (V, 3) and
+    (F, 3) long, drawn with probability ∝ the area of their faces (seeded)."""
+    with torch.no_grad():
+        corners = vertices[faces]
         areas = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).norm(dim=-1)
         vertex_area = torch.zeros(len(vertices), dtype=areas.dtype, device=areas.device)
-        vertex_area.index_add_(0, body.faces.reshape(-1), areas.repeat_interleave(3))
+        vertex_area.index_add_(0, faces.reshape(-1), areas.repeat_interleave(3))
     probability = (vertex_area / vertex_area.sum()).cpu().numpy().astype(np.float64)
     rng = np.random.default_rng(seed)
     chosen = rng.choice(len(probability), min(count, len(probability)), replace=False, p=probability / probability.sum())
-    return torch.as_tensor(np.sort(chosen), device=body.device)
+    return np.sort(chosen)
 
 
 def _prior_tables(device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from core.pose_fit import FrameState, GaussNewtonTracker, Observation, PoseFitOptions, PoseFitter, SkinnedSurface
+from core.pose_fit import (FrameState, GaussNewtonTracker, Observation, PoseFitOptions, PoseFitter, SkinnedSurface,
+                           area_weighted_vertices)
 
 SURFACE_POINTS = 2000  # avatar surface points the tracker fits (the body model's subset: PoseFitOptions.body_points)
 SURFACE_RESOLUTION = 128  # the canonical mesh they are drawn from
@@ -47,10 +48,7 @@ def avatar_surface(avatar, count: int = SURFACE_POINTS, resolution: int = SURFAC
     (in the Da-pose: the canonical mesh again, normals included)."""
     model = avatar.model
     mesh = avatar.canonical_mesh(resolution)
-    area = np.zeros(len(mesh.vertices))
-    np.add.at(area, mesh.faces.reshape(-1), np.repeat(mesh.area_faces / 3.0, 3))
-    rng = np.random.default_rng(seed)
-    pick = rng.choice(len(area), size=min(count, len(area)), replace=False, p=area / area.sum())
+    pick = area_weighted_vertices(torch.as_tensor(mesh.vertices), torch.as_tensor(mesh.faces), count, seed)
     canonical = torch.as_tensor(mesh.vertices[pick], dtype=torch.float32, device=avatar.device)
     normals = torch.as_tensor(mesh.vertex_normals[pick], dtype=torch.float32, device=avatar.device)
     with torch.no_grad():

@@ -11,9 +11,10 @@ from capture.synthetic import SyntheticSource
 from core import skeleton
 from core.avatar import Avatar
 from core.body import BodyModel
-from core.fit import CHECKPOINT, PRESETS, FitData, build_model, fit
+from core.fit import PRESETS, FitData, fit
 from core.frameset import build_frameset
 from core.pina import canonical_body
+from core.pipeline import trained_avatar
 from core.pointcloud import person_cloud_and_floor
 from core.pose_fit import FrameState, GaussNewtonTracker, PoseFitOptions, PoseFitter, make_observation
 from core.refine import avatar_surface, refine_poses
@@ -39,9 +40,7 @@ def _avatar(frames, tmp_path, config=TINY, offset: np.ndarray | None = None) -> 
                    torch.tensor(np.stack([t.trans for t in truths]), dtype=torch.float32),
                    canonical_body(body_model, torch.tensor(truths[0].phenotype, dtype=torch.float32)))
     list(fit(data, config, body_model, tmp_path))
-    model = build_model(data, config, body_model)
-    model.load_state_dict(torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"])
-    return Avatar(model, body_model, config, frameset.frame_indices, {})
+    return trained_avatar(data, config, body_model, tmp_path, "cpu")
 
 
 @pytest.fixture(scope="module")
