@@ -15,7 +15,7 @@ from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools
                       posed_bodies, surface_area_weights)
 from core.frameset import build_frameset
 from core.pina import PinaModel, canonical_body
-from core.pipeline import CANONICAL_MESH, DRAFT_FOLDER, REFINED_POSES, fit_recording
+from core.pipeline import CANONICAL_MESH, DRAFT_FOLDER, REFINED_POSES, fit_recording, trained_avatar
 from core.pose_init import PoseTrack, poses_path
 
 TINY = PRESETS["tiny"]
@@ -138,8 +138,7 @@ def test_a_fit_that_keeps_diverging_stops_with_a_clear_message(data, body_model,
 
 def test_avatar_round_trip_and_bad_files(data, body_model, tmp_path):
     run(data, body_model, tmp_path)
-    model = PinaModel(TINY.model, data.body, data.poses, data.trans, body_model.skinning_transforms)
-    model.load_state_dict(torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"])
+    model = trained_avatar(data, TINY, body_model, tmp_path, "cpu").model
     Avatar.save(model, data, TINY, tmp_path / "avatar", recording="x.mkv", preset="tiny")
     avatar = Avatar.load(tmp_path / "avatar", body_model)
     for name, value in model.state_dict().items():
@@ -163,10 +162,9 @@ def test_avatar_round_trip_and_bad_files(data, body_model, tmp_path):
 
 
 def test_posed_mesh_sits_where_the_frame_was_seen(data, body_model, tmp_path):
-    run(data, body_model, tmp_path, replace(TINY, pretrain_iterations=30))
-    model = PinaModel(TINY.model, data.body, data.poses, data.trans, body_model.skinning_transforms)
-    model.load_state_dict(torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"])
-    avatar = Avatar(model, body_model, TINY, data.frameset.frame_indices, {})
+    config = replace(TINY, pretrain_iterations=30)
+    run(data, body_model, tmp_path, config)
+    avatar = trained_avatar(data, config, body_model, tmp_path, "cpu")
     mesh = avatar.posed_mesh(*avatar.frame_pose(0), resolution=32)
     observed = data.frameset.frame(0)[0]
     assert len(mesh.faces) > 100
@@ -198,13 +196,12 @@ def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_mod
 
 def test_observed_points_find_from_their_body_vertex_the_root_the_nine_bones_find(data, body_model, tmp_path):
     from core.deformer import posed_sdf
-    from core.fit import _Sampler, build_model
+    from core.fit import _Sampler
     from core.networks import pose_condition
 
     config = replace(TINY, pretrain_iterations=30, iterations=1, points_per_frame=256)
     run(data, body_model, tmp_path, config)
-    model = build_model(data, config, body_model)
-    model.load_state_dict(torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"])
+    model = trained_avatar(data, config, body_model, tmp_path, "cpu").model
     batch = _Sampler(data, model, config, body_model, torch.device("cpu")).batch()
     with torch.no_grad():
         pose, trans = model.poses(batch["frames"])
