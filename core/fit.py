@@ -134,7 +134,10 @@ PRESETS: dict[str, FitConfig] = {
     # 0.881 / 0.54 / 0.953); fit 10.6 min (3.4 the draft), 12.8-13.1
     # with two side by side (800 without a draft: 7.6-8.8)
     "standard": _preset(iterations=600, draft_iterations=500),
-    "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048),
+    # best: standard's draft too (its 0.014-0.015 IoU on every bench subject comes from the poses, which more
+    # iterations do not fix); best itself is unmeasured on 2 cores (hours)
+    "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048,
+                    draft_iterations=500),
 }
 
 
