@@ -119,13 +119,16 @@ class SDFConfig:
     skip_layer: int | None = 3  # hidden layer that re-receives the input (None: no skip)
     num_freqs: int = 6  # positional-encoding frequencies of x_c
     pose_dim: int = POSE_CONDITION_DIM  # size P of the conditioning vector (see pose_condition)
-    # pose conditioning → this many dims by a linear projection; 0: the P values enter the first and skip
-    # layers directly. 0 measured better than the 8 used before, everywhere (fast fits of the 300-frame
-    # captures, IoU / Chamfer: skirt 0.823 / 1.14 cm → 0.837 / 1.04, trousers 0.685 / 1.46 → 0.722 / 1.28;
-    # standard skirt 0.832 / 1.06 → 0.838 / 1.02; held-out motions, exact 0.720 → 0.734), although DESIGN.md
-    # expects a projection to generalise better; 2 lies in between. With 8 the fast skirt fit's side turned
-    # away from the camera lay 1.4-6.3 mm inside the truth (median per frame), with 0 0.8-3.6 mm.
-    pose_embed_dim: int = 0
+    # pose conditioning → this many dims by a linear projection (PINA's small projection); 0: the P values
+    # enter the first and skip layers directly. With 69 values straight in, each training frame's pose
+    # could carry a shape of its own, and it fitted that frame's sensor noise: the posed meshes conditioned
+    # on the mean pose instead scored higher on every evaluation frame (standard trousers IoU 0.888 →
+    # 0.892). Through 4 dims, standard fits from the same refined poses (seed 0; the draft without it),
+    # IoU / Chamfer cm / NC: trousers 0.888 / 0.49 / 0.957 → 0.898 / 0.44 / 0.960 (fit seed 1: 0.889 / 0.48 /
+    # 0.958 → 0.898 / 0.45 / 0.958), top 0.893 / 0.48 / 0.953 → 0.903 / 0.45 / 0.953, every evaluation frame of the
+    # trousers better. (Long before the poses were tracked as well, 0 had beaten 8: fast skirt IoU 0.823
+    # → 0.837, trousers 0.685 → 0.722.)
+    pose_embed_dim: int = 4
     feature_dim: int = 0  # extra per-point output feature (e.g. for a later colour field)
     softplus_beta: float = 100.0  # Softplus(β): smooth ReLU, keeps second derivatives (Eikonal)
     init_radius: float = 0.5  # initial sphere radius, in units of CanonicalBox.scale

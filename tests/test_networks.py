@@ -30,9 +30,15 @@ def shell_points(box: CanonicalBox, radius_fraction: float, count: int = 2000) -
     return box.centre + direction * radius_fraction * box.scale
 
 
+# The initial sphere of a few Softplus layers is only as good as its random draw, and a pose projection
+# (SDFConfig.pose_embed_dim) changes the draw: the init tests below pin the draw they were checked on,
+# without a projection (at init the projection's output meets zero weights either way).
+NO_PROJECTION = 0
+
+
 def test_geometric_init_is_a_sphere_sdf(box: CanonicalBox) -> None:
     torch.manual_seed(0)
-    config = SDFConfig()
+    config = SDFConfig(pose_embed_dim=NO_PROJECTION)
     network = SDFNetwork(config, box.low, box.high)
     pose = torch.zeros(1, config.pose_dim)
     radius = config.init_radius * box.scale
@@ -48,7 +54,7 @@ def test_geometric_init_is_a_sphere_sdf(box: CanonicalBox) -> None:
 
 def test_gradient_has_unit_norm_at_init_and_keeps_a_graph(box: CanonicalBox) -> None:
     torch.manual_seed(0)
-    network = SDFNetwork(SDFConfig(), box.low, box.high)
+    network = SDFNetwork(SDFConfig(pose_embed_dim=NO_PROJECTION), box.low, box.high)
     points = shell_points(box, 0.5)
     sdf, gradient = network.gradient(points, torch.zeros(1, 69))
     norms = gradient.norm(dim=-1)
@@ -63,13 +69,13 @@ def test_gradient_has_unit_norm_at_init_and_keeps_a_graph(box: CanonicalBox) -> 
 
 def test_gradient_works_under_no_grad(box: CanonicalBox) -> None:
     torch.manual_seed(0)  # a 32-wide network's initial sphere is rough: its gradient norm depends on the draw
-    network = SDFNetwork(SDFConfig(width=32, depth=3, skip_layer=1), box.low, box.high)
+    network = SDFNetwork(SDFConfig(width=32, depth=3, skip_layer=1, pose_embed_dim=NO_PROJECTION), box.low, box.high)
     with torch.no_grad():
         result = network.gradient(shell_points(box, 0.5, 10), torch.zeros(1, 69), create_graph=False)
     assert not result.sdf.requires_grad and result.gradient.norm(dim=-1).min() > 0.3
 
 
-@pytest.mark.parametrize("pose_embed_dim", [0, 8])  # the pose straight into the layers, or through a projection
+@pytest.mark.parametrize("pose_embed_dim", [0, 4, 8])  # the pose straight into the layers, or through a projection
 def test_pose_conditioning_starts_neutral_and_learns(box: CanonicalBox, pose_embed_dim: int) -> None:
     torch.manual_seed(0)
     network = SDFNetwork(SDFConfig(width=64, depth=4, skip_layer=2, pose_embed_dim=pose_embed_dim), box.low, box.high)
@@ -87,13 +93,14 @@ def test_pose_conditioning_starts_neutral_and_learns(box: CanonicalBox, pose_emb
 
 
 def test_sdf_broadcasts_frames_and_returns_features(box: CanonicalBox) -> None:
-    network = SDFNetwork(SDFConfig(width=32, depth=3, skip_layer=1, feature_dim=4), box.low, box.high)
+    network = SDFNetwork(SDFConfig(width=32, depth=3, skip_layer=1, feature_dim=4, pose_embed_dim=NO_PROJECTION),
+                         box.low, box.high)
     points = shell_points(box, 0.5, 30).reshape(2, 15, 3)
     output = network.evaluate(points, torch.zeros(2, 1, 69))
     assert output.sdf.shape == (2, 15) and output.feature.shape == (2, 15, 4)
 
 
-@pytest.mark.parametrize("pose_embed_dim", [0, 8])
+@pytest.mark.parametrize("pose_embed_dim", [0, 4, 8])
 def test_pose_rows_picked_per_point_match_the_layers_on_the_concatenated_input(box: CanonicalBox,
                                                                                 pose_embed_dim: int) -> None:
     """The first and skip layers take the pose's product once per row; the result is the MLP on
