@@ -133,6 +133,9 @@ PRESETS: dict[str, FitConfig] = {
     # 0.47 / 0.954, skirt 0.865 / 0.85 / 0.932 -> 0.879 / 0.77 / 0.935 (seed 1, trousers: 0.873 / 0.60 / 0.950 ->
     # 0.881 / 0.54 / 0.953); fit 10.6 min (3.4 the draft), 12.8-13.1
     # with two side by side (800 without a draft: 7.6-8.8)
+    # With the SDF's pose conditioning through 4 dims (core.networks.SDFConfig.pose_embed_dim), the draft's
+    # too: trousers 0.898 / 0.44 / 0.960, top 0.903 / 0.45 / 0.953, skirt 0.883 / 0.74 / 0.936 (fits 8.1-10.5
+    # min beside two other jobs)
     "standard": _preset(iterations=600, draft_iterations=500),
     # best: standard's draft too (its 0.014-0.015 IoU on every bench subject comes from the poses, which more
     # iterations do not fix); best itself is unmeasured on 2 cores (hours)
