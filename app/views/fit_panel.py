@@ -16,7 +16,7 @@ from PySide6.QtCore import Signal
 from PySide6.QtWidgets import (QComboBox, QFileDialog, QFormLayout, QHBoxLayout, QLabel, QLineEdit,
                                QProgressBar, QPushButton, QToolButton, QVBoxLayout, QWidget)
 
-from app.models import DRAFT_STAGES, FIT_STAGES, FitMonitor, StageProgress
+from app.models import FIT_STAGES, FitMonitor, StageProgress, fit_stages
 
 _BAR_STEPS = 1000  # progress bars count in thousandths of their stage
 _CURVE_HUES = 8  # distinct colours for the loss terms (seven in stage 2), before they repeat
@@ -116,11 +116,9 @@ class FitPanel(QWidget):
 
     def show_monitor(self, monitor: FitMonitor | None) -> None:
         """Redraw the stage bars and the loss curves from ``monitor`` (empty when None)."""
+        stages = monitor.stages if monitor is not None else {name: StageProgress() for name in fit_stages(draft=False)}
         for name, bar in self.bars.items():
-            if monitor is not None:
-                stage = monitor.stages.get(name)
-            else:
-                stage = None if name in DRAFT_STAGES else StageProgress()
+            stage = stages.get(name)
             bar.setVisible(stage is not None)  # a bar for each stage this fit runs
             if stage is not None:
                 bar.setValue(round(stage.fraction * _BAR_STEPS))
