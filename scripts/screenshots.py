@@ -102,6 +102,7 @@ def take_screenshots(out: Path, avatar: Path | None = None) -> int:
     started = time.perf_counter()
     window.start_synthetic()
     wait(window.frame_shown, lambda index: index >= 2)
+    wait(window.viewport.rendered)  # the point cloud drawn too, not only the images
     save("01-live.png")
 
     window.start_recording()
