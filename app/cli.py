@@ -144,7 +144,7 @@ class _FitBar:
 
     LABELS = {"preprocess": "preprocessing", "poses": "fitting poses (2 passes)", "draft": "fitting a draft avatar",
               "refine": "refining poses on the draft", "pretrain": "pretraining", "fit": "fitting avatar",
-              "mesh": "meshing"}
+              "polish": "polishing the poses", "mesh": "meshing"}
 
     def __init__(self, quiet: bool) -> None:
         self.quiet, self.stage, self.bar = quiet, None, None

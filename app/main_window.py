@@ -723,8 +723,10 @@ class MainWindow(QMainWindow):
 
     def _on_fit_configured(self, config: FitConfig) -> None:
         if self.sender() is self._fit:
+            polish = config.polish_iterations > 0 and config.optimise_pose
             self._fit_monitor = FitMonitor(pretrain_iterations=config.pretrain_iterations,
-                                           names=fit_stages(config.draft_iterations > 0))
+                                           fit_iterations=config.iterations,
+                                           names=fit_stages(config.draft_iterations > 0, polish))
 
     def _on_fit_progressed(self) -> None:
         if self.sender() is self._fit:

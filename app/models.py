@@ -153,17 +153,21 @@ class RateMeter:
 
 
 # ---------------------------------------------------------------------- fit
-FIT_STAGES = ("poses", "preprocess", "draft", "refine", "pretrain", "fit", "mesh")
+FIT_STAGES = ("poses", "preprocess", "draft", "refine", "pretrain", "fit", "polish", "mesh")
 """The stages of :func:`core.pipeline.fit_recording` in the order they run (``done`` ends it)."""
 DRAFT_STAGES = ("draft", "refine")
 """The stages only a fit with a draft runs (``FitConfig.draft_iterations`` > 0)."""
+POLISH_STAGE = "polish"
+"""The stage only a fit with a pose polish runs (``FitConfig.polish_iterations`` > 0, poses optimised)."""
 FIT_STAGE_LABELS = {"preprocess": "Preprocess", "poses": "Poses", "draft": "Draft", "refine": "Refine poses",
-                    "pretrain": "Pretrain", "fit": "Fit", "mesh": "Mesh"}
+                    "pretrain": "Pretrain", "fit": "Fit", "polish": "Polish poses", "mesh": "Mesh"}
 
 
-def fit_stages(draft: bool) -> tuple[str, ...]:
-    """The stages a fit runs, in order: all of :data:`FIT_STAGES`, or those without the draft."""
-    return FIT_STAGES if draft else tuple(stage for stage in FIT_STAGES if stage not in DRAFT_STAGES)
+def fit_stages(draft: bool, polish: bool = False) -> tuple[str, ...]:
+    """The stages a fit runs, in order: :data:`FIT_STAGES` less the draft's and the polish where
+    the fit runs none."""
+    skipped = (() if draft else DRAFT_STAGES) + (() if polish else (POLISH_STAGE,))
+    return tuple(stage for stage in FIT_STAGES if stage not in skipped)
 
 
 USER_PRESETS = ("fast", "standard", "best")
@@ -257,6 +261,7 @@ class FitMonitor:
     """
 
     pretrain_iterations: int
+    fit_iterations: int = 0  # stage 2's, so that the polish's loss curves carry on after it
     names: tuple[str, ...] = FIT_STAGES  # the stages this fit runs (:func:`fit_stages`)
     stages: dict[str, StageProgress] = field(default_factory=dict)
     losses: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
@@ -279,7 +284,8 @@ class FitMonitor:
         self.current = progress.stage
         stage.done, stage.total = progress.iteration, max(progress.total, progress.iteration)
         stage.eta_s = progress.eta_s if progress.eta_s == progress.eta_s else self._extrapolated_eta(stage, progress)
-        step = progress.iteration + (self.pretrain_iterations if progress.stage == "fit" else 0)
+        offset = {"fit": self.pretrain_iterations, POLISH_STAGE: self.pretrain_iterations + self.fit_iterations}
+        step = progress.iteration + offset.get(progress.stage, 0)
         for name, value in progress.losses.items():
             self.losses.setdefault(name, []).append((step, float(value)))
 

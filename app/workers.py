@@ -539,8 +539,9 @@ class FitTask(Task):
                 self.preview_ready.emit()
 
     def _wants_preview(self, progress: Any) -> bool:
-        """A training report at a multiple of ``preview_every`` or at the end of its stage."""
-        if not self._preview_every or progress.model is None or self.cancelled:
+        """A training report at a multiple of ``preview_every`` or at the end of its stage (not in the
+        polish, whose frozen networks keep the shape the fit's last preview showed)."""
+        if not self._preview_every or progress.model is None or self.cancelled or progress.stage == "polish":
             return False
         return progress.iteration % self._preview_every == 0 or progress.iteration == progress.total
 

@@ -135,9 +135,9 @@ class StageClock:
         self._since = now
 
     def summary(self) -> str:
-        """Pose tracking, preprocessing + the draft with its pose refinement + both fit stages, canonical meshing."""
+        """Pose tracking, preprocessing + the draft with its pose refinement + the fit's stages, canonical meshing."""
         draft_s = sum(self.seconds.get(stage, 0.0) for stage in ("draft", "refine"))
-        fit_s = draft_s + sum(self.seconds.get(stage, 0.0) for stage in ("preprocess", "pretrain", "fit"))
+        fit_s = draft_s + sum(self.seconds.get(stage, 0.0) for stage in ("preprocess", "pretrain", "fit", "polish"))
         draft = f" with the draft's {draft_s / 60:.1f}" if draft_s else ""
         return (f"poses {self.seconds.get('poses', 0.0) / 60:4.1f} min, fit {fit_s / 60:4.1f} min{draft}, "
                 f"mesh {self.seconds.get('mesh', 0.0):3.0f} s")

@@ -1,4 +1,9 @@
-"""The PINA fit: stage 1 canonical pretraining, stage 2 joint optimisation, checkpoints.
+"""The PINA fit: stage 1 canonical pretraining, stage 2 joint optimisation, a pose polish, checkpoints.
+
+The polish (``polish_iterations`` > 0) optimises the per-frame pose corrections alone on the
+stage-2 loss, the networks frozen, in batches of many frames: stage 2's batches of 4 frames
+give each of 100 training frames only about 24 pose updates, which leaves the poses short of
+the surface they fit.
 
 A pure function of (FrameSet, poses, config, device) → avatar folder, run as a generator
 that yields :class:`FitProgress` after every iteration, so the CLI can draw a progress
@@ -88,6 +93,10 @@ class FitConfig:
     lr_decay: float = 0.1            # stage 2's learning rates decay exponentially to this fraction at its end
                                      # (GT-pose fast skirt fit: IoU 0.83 → 0.86, Chamfer 1.2 → 0.94 cm; 0.03 the same)
     optimise_pose: bool = True
+    polish_iterations: int = 0       # > 0: a third stage that optimises the per-frame pose corrections alone, the
+                                     # networks frozen (see _make_optimizer); skipped without optimise_pose
+    polish_frames_per_step: int = 20  # its batch: stage 2's points per step spread over this many frames
+    polish_lr: float = 1e-3          # its learning rate, decaying as stage 2's does
     draft_iterations: int = 0        # > 0: a draft fit of this many stage-2 iterations first, the poses refined on
                                      # its surface (core.pipeline.refined_data)
     frames_per_step: int = 4
@@ -136,17 +145,21 @@ PRESETS: dict[str, FitConfig] = {
     # With the SDF's pose conditioning through 4 dims (core.networks.SDFConfig.pose_embed_dim), the draft's
     # too: trousers 0.898 / 0.44 / 0.960, top 0.903 / 0.45 / 0.953, skirt 0.883 / 0.74 / 0.936 (fits 8.1-10.5
     # min beside two other jobs)
-    "standard": _preset(iterations=600, draft_iterations=500),
+    # The polish (200 iterations of 20 frames, the networks frozen): trousers 0.898 / 0.44 / 0.960 -> 0.900 /
+    # 0.43 / 0.960, top 0.903 / 0.45 / 0.953 -> 0.904 / 0.44 / 0.954, skirt 0.883 / 0.74 / 0.936 -> 0.885 / 0.74 /
+    # 0.936 (the same draft and stage 2, bit for bit); wall 8.8-10.0 min beside another job
+    "standard": _preset(iterations=600, draft_iterations=500, polish_iterations=200),
     # best: standard's draft too (its 0.014-0.015 IoU on every bench subject comes from the poses, which more
-    # iterations do not fix); best itself is unmeasured on 2 cores (hours)
+    # iterations do not fix), and a polish of 40 updates a frame as standard's; best itself is unmeasured on 2
+    # cores (hours)
     "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048,
-                    draft_iterations=500),
+                    draft_iterations=500, polish_iterations=600),
 }
 
 
 @dataclass(frozen=True)
 class FitProgress:
-    """One iteration's report: stage ("pretrain" | "fit" | "done"), 1-based iteration
+    """One iteration's report: stage ("pretrain" | "fit" | "polish" | "done"), 1-based iteration
     within the stage, the stage's total, each loss term (unweighted), seconds elapsed in
     this run and the estimated seconds left for the whole fit.
 
@@ -231,13 +244,18 @@ class _Sampler:
         return {"points": self.canonical["points"][rows].clone(), "sdf_body": self.canonical["sdf"][rows],
                 "weights_body": self.canonical["weights"][rows], "pose": self.poses[frames]}
 
-    def batch(self) -> dict[str, torch.Tensor]:
+    def batch(self, frames_per_step: int | None = None) -> dict[str, torch.Tensor]:
+        """A stage-2 batch of ``frames_per_step`` frames (default the config's), its observed and
+        off-surface points per step as many as the config's batch has."""
         c = self.config
-        frames = self._randint(self.num_frames, (c.frames_per_step,))
-        offset = (torch.rand((c.frames_per_step, c.points_per_frame), generator=self.generator).to(self.device)
+        count = frames_per_step or c.frames_per_step
+        points = max(1, c.points_per_frame * c.frames_per_step // count)
+        off_points = max(1, c.off_points_per_frame * c.frames_per_step // count)
+        frames = self._randint(self.num_frames, (count,))
+        offset = (torch.rand((count, points), generator=self.generator).to(self.device)
                   * self.count[frames, None]).long()
         rows = self.start[frames, None] + offset
-        off_rows = self._randint(self.off_points.shape[1], (c.frames_per_step, c.off_points_per_frame))
+        off_rows = self._randint(self.off_points.shape[1], (count, off_points))
         eik = self._randint(len(self.canonical["uniform"]), (c.eikonal_points,))
         body = self._randint(len(self.canonical["surface"]), (c.body_points,))
         return {
@@ -468,8 +486,15 @@ def _checkpoint(model, optimizer, sampler, state: _RunState, fingerprint: str, c
 
 
 def _make_optimizer(model: PinaModel, config: FitConfig, stage: str, lr_scale: float) -> torch.optim.Optimizer:
+    """Adam over what ``stage`` trains: the networks (pretrain), the networks and the pose
+    corrections (fit), the pose corrections alone (polish: the networks' gradients are off, so
+    the stage costs no network backward pass)."""
+    for parameter in (*model.sdf.parameters(), *model.skinning.parameters()):
+        parameter.requires_grad_(stage != "polish")
     if stage == "pretrain":
         groups = model.param_groups(config.lr * lr_scale, 0.0, optimise_pose=False)
+    elif stage == "polish":
+        groups = [{"params": [model.pose_delta, model.trans_delta], "lr": config.polish_lr * lr_scale, "name": "pose"}]
     else:
         groups = model.param_groups(config.lr * lr_scale, config.pose_lr * lr_scale, config.optimise_pose)
     optimizer = torch.optim.Adam(groups)
@@ -479,11 +504,12 @@ def _make_optimizer(model: PinaModel, config: FitConfig, stage: str, lr_scale: f
 
 
 def _lr_factor(config: FitConfig, state: _RunState) -> float:
-    """The learning-rate schedule: constant in stage 1; in stage 2 an exponential decay from
-    1 to ``config.lr_decay``, so late steps average the noisy per-frame batches out."""
-    if state.stage != "fit":
+    """The learning-rate schedule: constant in stage 1; in stage 2 and the polish an exponential
+    decay from 1 to ``config.lr_decay``, so late steps average the noisy per-frame batches out."""
+    if state.stage == "pretrain":
         return 1.0
-    return config.lr_decay ** (state.iteration / max(1, config.iterations))
+    total = config.iterations if state.stage == "fit" else config.polish_iterations
+    return config.lr_decay ** (state.iteration / max(1, total))
 
 
 # ---------------------------------------------------------------------- the loop
@@ -547,18 +573,23 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
             state = _RunState(**saved["run"])
             model.load_state_dict(saved["model"])
             optimizer = _make_optimizer(model, config, state.stage, state.lr_scale)
-            optimizer.load_state_dict(saved["optimizer"])
+            if state.stage != "done":  # a finished fit has nothing left to optimise
+                optimizer.load_state_dict(saved["optimizer"])
             sampler.set_state(saved["rng"])
     good = copy.deepcopy(_checkpoint(model, optimizer, sampler, state, fingerprint, config))
-    totals = {"pretrain": config.pretrain_iterations, "fit": config.iterations}
+    totals = {"pretrain": config.pretrain_iterations, "fit": config.iterations,
+              "polish": config.polish_iterations if config.optimise_pose else 0}
+    stages = [*totals, "done"]
     start = time.perf_counter()
     done_this_run = 0
     running = None
     while state.stage != "done":
         total = totals[state.stage]
         if state.iteration >= total:
-            state = _RunState("fit" if state.stage == "pretrain" else "done", 0, state.lr_scale, state.retries)
-            if state.stage == "fit":
+            later = stages[stages.index(state.stage) + 1:-1]
+            following = next((name for name in later if totals[name] > 0), "done")  # empty stages skipped
+            state = _RunState(following, 0, state.lr_scale, state.retries)
+            if state.stage != "done":
                 optimizer = _make_optimizer(model, config, state.stage, state.lr_scale)
             good = _checkpoint(model, optimizer, sampler, state, fingerprint, config)
             save_atomic(good, checkpoint_path)
@@ -582,7 +613,7 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
             save_atomic(good, checkpoint_path)
             good = copy.deepcopy(good)
         elapsed = time.perf_counter() - start
-        remaining = (total - state.iteration) + (config.iterations if state.stage == "pretrain" else 0)
+        remaining = (total - state.iteration) + sum(totals[name] for name in stages[stages.index(state.stage) + 1:-1])
         yield FitProgress(state.stage, state.iteration, total, losses, elapsed,
                           elapsed / done_this_run * remaining, model=model)
     yield FitProgress("done", 0, 0, {}, time.perf_counter() - start, 0.0)
@@ -596,6 +627,10 @@ def _step(model: PinaModel, optimizer, sampler: _Sampler, config: FitConfig,
         group["lr"] = group["base_lr"] * _lr_factor(config, state)
     if state.stage == "pretrain":
         terms = model.pretrain_loss_dict(sampler.pretrain_batch())
+    elif state.stage == "polish":  # the networks are frozen: only the terms the poses move
+        terms = model.loss_dict(sampler.batch(config.polish_frames_per_step))
+        for name in ("eikonal", "skinning"):
+            terms.pop(name)
     else:
         terms = model.loss_dict(sampler.batch())
         if state.iteration >= config.skinning_until * config.iterations:

@@ -2,8 +2,9 @@
 
 :func:`fit_recording` is what ``pina-studio fit`` and the GUI's **Fit** button run. It
 reports every step through one callback of :class:`core.fit.FitProgress` (stages
-``poses``, ``preprocess``, [``draft``, ``refine``,] ``pretrain``, ``fit``, ``mesh``, ``done``, in this
-order; the two in brackets where ``FitConfig.draft_iterations`` > 0, see :func:`refined_data`),
+``poses``, ``preprocess``, [``draft``, ``refine``,] ``pretrain``, ``fit``, [``polish``,] ``mesh``, ``done``,
+in this order; the two in the first brackets where ``FitConfig.draft_iterations`` > 0, see
+:func:`refined_data`, the polish where ``FitConfig.polish_iterations`` > 0, see :mod:`core.fit`),
 honours a cancel flag between steps, and resumes an interrupted fit from the avatar folder's
 checkpoint.
 
@@ -131,10 +132,11 @@ def fit_data(frameset: FrameSet, track: PoseTrack, body_model: BodyModel) -> Fit
 
 def draft_config(config: FitConfig) -> FitConfig:
     """The draft fit of :func:`refined_data`: ``config``'s training frames, networks, loss weights
-    and seed, ``config.draft_iterations`` stage-2 iterations, and at most the ``fast`` preset's
-    pretraining and batch (a draft only has to show the clothed surface)."""
+    and seed, ``config.draft_iterations`` stage-2 iterations, no polish (its poses are refined
+    next), and at most the ``fast`` preset's pretraining and batch (a draft only has to show
+    the clothed surface)."""
     fast = PRESETS["fast"]
-    return replace(config, iterations=config.draft_iterations, draft_iterations=0,
+    return replace(config, iterations=config.draft_iterations, draft_iterations=0, polish_iterations=0,
                    pretrain_iterations=min(config.pretrain_iterations, fast.pretrain_iterations),
                    frames_per_step=min(config.frames_per_step, fast.frames_per_step),
                    points_per_frame=min(config.points_per_frame, fast.points_per_frame))

@@ -79,17 +79,18 @@ def test_a_draft_refines_the_poses_and_a_resumed_fit_skips_it(tmp_path):
     assert "draft" not in stages and "refine" not in stages
 
 
-def test_resuming_from_a_checkpoint_gives_the_same_state(data, body_model, tmp_path):
-    config = replace(TINY, pretrain_iterations=2, iterations=3)
+@pytest.mark.parametrize("steps_before_stop", [3, 6])  # stopped in stage 2, in the polish
+def test_resuming_from_a_checkpoint_gives_the_same_state(data, body_model, tmp_path, steps_before_stop):
+    config = replace(TINY, pretrain_iterations=2, iterations=3, polish_iterations=3)
     run(data, body_model, tmp_path / "straight", config)
     calls = []
 
-    def stop_after_three() -> bool:
+    def stop_after_some() -> bool:
         calls.append(1)
-        return len(calls) > 3
+        return len(calls) > steps_before_stop
 
-    interrupted = run(data, body_model, tmp_path / "resumed", config, should_stop=stop_after_three)
-    assert interrupted[-1].stage != "done"
+    interrupted = run(data, body_model, tmp_path / "resumed", config, should_stop=stop_after_some)
+    assert interrupted[-1].stage == ("fit" if steps_before_stop == 3 else "polish")
     run(data, body_model, tmp_path / "resumed", config)
     straight = torch.load(tmp_path / "straight" / CHECKPOINT, weights_only=False)
     resumed = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=False)
@@ -99,6 +100,25 @@ def test_resuming_from_a_checkpoint_gives_the_same_state(data, body_model, tmp_p
         # steps can grow to ~1e-6 in a few iterations (see the issue note). A resume that lost the
         # random stream or the optimiser state moves weights by ~lr = 1e-3: a hundred times this bound.
         assert torch.allclose(value, resumed["model"][name], rtol=0, atol=1e-5), name
+
+
+def test_the_polish_moves_the_poses_and_leaves_the_networks(data, body_model, tmp_path):
+    """The polish optimises the per-frame pose corrections alone: the networks end as a fit without
+    it leaves them (it runs after stage 2, on the same random stream), the poses do not."""
+    reports = run(data, body_model, tmp_path / "polished", replace(TINY, polish_iterations=3))
+    assert [(r.iteration, r.total) for r in reports if r.stage == "polish"] == [(1, 3), (2, 3), (3, 3)]
+    assert not {"eikonal", "skinning"} & set(reports[-2].losses)  # terms the poses do not move
+    run(data, body_model, tmp_path / "plain", TINY)
+    polished = torch.load(tmp_path / "polished" / CHECKPOINT, weights_only=False)["model"]
+    plain = torch.load(tmp_path / "plain" / CHECKPOINT, weights_only=False)["model"]
+    networks = [name for name in plain if name.startswith(("sdf.", "skinning."))]
+    assert networks and all(torch.equal(polished[name], plain[name]) for name in networks)
+    assert not torch.allclose(polished["pose_delta"], plain["pose_delta"])
+
+
+def test_without_pose_optimisation_there_is_no_polish(data, body_model, tmp_path):
+    reports = run(data, body_model, tmp_path, replace(TINY, polish_iterations=3, optimise_pose=False))
+    assert "polish" not in {r.stage for r in reports}
 
 
 def test_cancel_stops_within_one_iteration(data, body_model, tmp_path):

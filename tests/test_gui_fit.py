@@ -81,6 +81,16 @@ def test_monitor_of_a_fit_with_a_draft_shows_the_draft_and_the_refinement_in_ord
     assert monitor.stages["refine"].fraction == 1.0 and monitor.losses == {"off": [(1, 0.5)]}
 
 
+def test_monitor_of_a_fit_with_a_polish_shows_it_after_the_fit_and_continues_the_loss_steps():
+    assert "polish" not in fit_stages(draft=True)
+    monitor = FitMonitor(pretrain_iterations=2, fit_iterations=3, names=fit_stages(draft=False, polish=True))
+    assert monitor.names[-3:] == ("fit", "polish", "mesh")
+    monitor.add(_progress("fit", 3, 3, elapsed_s=1.0, eta_s=2.0, sdf=0.2))
+    monitor.add(_progress("polish", 1, 4, elapsed_s=2.0, eta_s=1.0, sdf=0.1))
+    assert monitor.stages["fit"].fraction == 1.0 and monitor.stages["polish"].label("polish") == "Polish poses 1 / 4   ETA 0:01"
+    assert monitor.losses == {"sdf": [(5, 0.2), (6, 0.1)]}  # after 2 pretraining and 3 fitting iterations
+
+
 def test_folder_state_decides_fit_resume_or_refit(tmp_path):
     assert default_avatar_folder(tmp_path / "take.mkv") == tmp_path / "take_avatar"
     assert fit_folder_state(tmp_path) is FitFolderState.NEW
@@ -179,7 +189,8 @@ def test_a_fit_with_a_draft_shows_and_fills_its_draft_and_refinement_bars(fit_wi
         window.start_fit(dataclasses.replace(PRESETS["tiny"], draft_iterations=2))
     qtbot.waitUntil(lambda: not window.fit_is_running(), timeout=FIT_TIMEOUT_MS)
     assert panel.bars["draft"].isVisibleTo(panel) and panel.bars["refine"].isVisibleTo(panel)
-    assert all(bar.value() == bar.maximum() for bar in panel.bars.values())
+    assert not panel.bars["polish"].isVisibleTo(panel)  # tiny has no polish
+    assert all(bar.value() == bar.maximum() for bar in panel.bars.values() if bar.isVisibleTo(panel))
     assert panel.bars["refine"].format() == "Refine poses done"
 
 
