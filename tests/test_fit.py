@@ -1,6 +1,7 @@
 """The PINA fit: a 2-iteration smoke test of the whole pipeline, checkpoint/resume,
 cancel, divergence handling, and the avatar file."""
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -96,24 +97,28 @@ def test_resuming_from_a_checkpoint_gives_the_same_state(data, body_model, tmp_p
     resumed = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=False)
     assert straight["run"] == resumed["run"]
     for name, value in straight["model"].items():
-        # Bit-exact in most runs; now and then float rounding differs at ~1e-9, which Adam's normalised
-        # steps can grow to ~1e-6 in a few iterations (see the issue note). A resume that lost the
-        # random stream or the optimiser state moves weights by ~lr = 1e-3: a hundred times this bound.
-        assert torch.allclose(value, resumed["model"][name], rtol=0, atol=1e-5), name
+        # Bit-exact in most runs; now and then float rounding differs at ~1e-9 between two runs in
+        # one process, which Adam's normalised steps grow on weights whose gradients are that small
+        # (2.4e-5 measured on one weight of sdf.layers.2 after 5 steps). A resume that lost the random
+        # stream or the optimiser state moves weights by ~lr = 1e-3: ten times this bound.
+        assert torch.allclose(value, resumed["model"][name], rtol=0, atol=1e-4), name
 
 
 def test_the_polish_moves_the_poses_and_leaves_the_networks(data, body_model, tmp_path):
-    """The polish optimises the per-frame pose corrections alone: the networks end as a fit without
-    it leaves them (it runs after stage 2, on the same random stream), the poses do not."""
-    reports = run(data, body_model, tmp_path / "polished", replace(TINY, polish_iterations=3))
+    """The polish optimises the per-frame pose corrections alone: the networks end as stage 2
+    left them, bit for bit, the poses do not."""
+    end_of_stage_two = {}
+    reports = []
+    for progress in fit(data, replace(TINY, polish_iterations=3), body_model, tmp_path):
+        reports.append(progress)
+        if progress.stage == "fit" and progress.iteration == progress.total:
+            end_of_stage_two = copy.deepcopy(progress.model.state_dict())
     assert [(r.iteration, r.total) for r in reports if r.stage == "polish"] == [(1, 3), (2, 3), (3, 3)]
     assert not {"eikonal", "skinning"} & set(reports[-2].losses)  # terms the poses do not move
-    run(data, body_model, tmp_path / "plain", TINY)
-    polished = torch.load(tmp_path / "polished" / CHECKPOINT, weights_only=False)["model"]
-    plain = torch.load(tmp_path / "plain" / CHECKPOINT, weights_only=False)["model"]
-    networks = [name for name in plain if name.startswith(("sdf.", "skinning."))]
-    assert networks and all(torch.equal(polished[name], plain[name]) for name in networks)
-    assert not torch.allclose(polished["pose_delta"], plain["pose_delta"])
+    polished = torch.load(tmp_path / CHECKPOINT, weights_only=False)["model"]
+    networks = [name for name in polished if name.startswith(("sdf.", "skinning."))]
+    assert networks and all(torch.equal(polished[name], end_of_stage_two[name]) for name in networks)
+    assert not torch.allclose(polished["pose_delta"], end_of_stage_two["pose_delta"])
 
 
 def test_without_pose_optimisation_there_is_no_polish(data, body_model, tmp_path):
