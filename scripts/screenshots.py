@@ -157,7 +157,7 @@ def fit_stages(window, wait, save, recording: Path, avatar: Path) -> None:
     window.settings.mesh_resolution, window.settings.preview_every = 64, 10
     window.fit_panel.set_folder(avatar)
     config = dataclasses.replace(PRESETS["tiny"], pretrain_iterations=100, iterations=30, checkpoint_every=10,
-                                 draft_iterations=30)  # a draft, as standard fits one
+                                 draft_iterations=30, polish_iterations=20)  # a draft and a polish, as standard
     window.start_fit(config)
     wait(window.fit_mesh_updated, lambda: window.fit_monitor.stages["fit"].done >= 10, timeout_s=600.0)
     wait(window.viewport.rendered)
