@@ -723,7 +723,7 @@ class MainWindow(QMainWindow):
 
     def _on_fit_configured(self, config: FitConfig) -> None:
         if self.sender() is self._fit:
-            polish = config.polish_iterations > 0 and config.optimise_pose
+            polish = config.stage_iterations()["polish"] > 0
             self._fit_monitor = FitMonitor(pretrain_iterations=config.pretrain_iterations,
                                            fit_iterations=config.iterations,
                                            names=fit_stages(config.draft_iterations > 0, polish))

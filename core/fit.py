@@ -117,6 +117,11 @@ class FitConfig:
     seed: int = 0
     threads: int = 0                 # CPU threads for torch; 0 = all cores but one (2 cores: 1)
 
+    def stage_iterations(self) -> dict[str, int]:
+        """Iterations of the fit's stages in the order they run (the polish needs pose optimisation)."""
+        return {"pretrain": self.pretrain_iterations, "fit": self.iterations,
+                "polish": self.polish_iterations if self.optimise_pose else 0}
+
 
 def _preset(**changes) -> FitConfig:
     return replace(FitConfig(), **changes)
@@ -508,8 +513,7 @@ def _lr_factor(config: FitConfig, state: _RunState) -> float:
     decay from 1 to ``config.lr_decay``, so late steps average the noisy per-frame batches out."""
     if state.stage == "pretrain":
         return 1.0
-    total = config.iterations if state.stage == "fit" else config.polish_iterations
-    return config.lr_decay ** (state.iteration / max(1, total))
+    return config.lr_decay ** (state.iteration / max(1, config.stage_iterations()[state.stage]))
 
 
 # ---------------------------------------------------------------------- the loop
@@ -577,8 +581,7 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
                 optimizer.load_state_dict(saved["optimizer"])
             sampler.set_state(saved["rng"])
     good = copy.deepcopy(_checkpoint(model, optimizer, sampler, state, fingerprint, config))
-    totals = {"pretrain": config.pretrain_iterations, "fit": config.iterations,
-              "polish": config.polish_iterations if config.optimise_pose else 0}
+    totals = config.stage_iterations()
     stages = [*totals, "done"]
     start = time.perf_counter()
     done_this_run = 0
@@ -628,9 +631,7 @@ def _step(model: PinaModel, optimizer, sampler: _Sampler, config: FitConfig,
     if state.stage == "pretrain":
         terms = model.pretrain_loss_dict(sampler.pretrain_batch())
     elif state.stage == "polish":  # the networks are frozen: only the terms the poses move
-        terms = model.loss_dict(sampler.batch(config.polish_frames_per_step))
-        for name in ("eikonal", "skinning"):
-            terms.pop(name)
+        terms = model.loss_dict(sampler.batch(config.polish_frames_per_step), networks=False)
     else:
         terms = model.loss_dict(sampler.batch())
         if state.iteration >= config.skinning_until * config.iterations:

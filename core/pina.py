@@ -128,8 +128,9 @@ class PinaModel(nn.Module):
             "skinning": ((weights - batch["weights_body"]) ** 2).sum(-1).mean(),
         }
 
-    def loss_dict(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Stage 2 terms for a batch of B frames (see the module doc).
+    def loss_dict(self, batch: dict[str, torch.Tensor], networks: bool = True) -> dict[str, torch.Tensor]:
+        """Stage 2 terms for a batch of B frames (see the module doc); ``networks=False``: only the
+        terms the poses move (no ``eikonal``, no ``skinning``: the polish, whose networks are frozen).
 
         batch: ``frames`` (B,) long training-frame indices; ``points``/``normals`` (B, N, 3)
         observed points and normals (camera frame), ``point_weights`` (B, N) their weights
@@ -151,13 +152,15 @@ class PinaModel(nn.Module):
             "normal": self._normal_loss(on, batch["normals"], tfs),
             "off": _masked_mean((off.sdf - batch["off_sdf"]).abs(), off.valid),
         }
-        eik_points = torch.cat([batch["eik_points"], on.xc[on.valid].detach()[: len(batch["eik_points"])]])
-        eik_points.requires_grad_(True)
-        pose_index = torch.arange(len(eik_points), device=eik_points.device) % len(pose)  # each frame's pose in turn
-        _, gradient = self.sdf.gradient(eik_points, condition, pose_index=pose_index)
-        losses["eikonal"] = ((gradient.norm(dim=-1) - 1) ** 2).mean()
-        weights = self.skinning(batch["body_points"])
-        losses["skinning"] = ((weights - batch["body_weights"]) ** 2).sum(-1).mean()
+        if networks:
+            eik_points = torch.cat([batch["eik_points"], on.xc[on.valid].detach()[: len(batch["eik_points"])]])
+            eik_points.requires_grad_(True)
+            # each frame's pose in turn
+            pose_index = torch.arange(len(eik_points), device=eik_points.device) % len(pose)
+            _, gradient = self.sdf.gradient(eik_points, condition, pose_index=pose_index)
+            losses["eikonal"] = ((gradient.norm(dim=-1) - 1) ** 2).mean()
+            weights = self.skinning(batch["body_points"])
+            losses["skinning"] = ((weights - batch["body_weights"]) ** 2).sum(-1).mean()
         losses["smooth"] = self.smoothness()
         losses["depth"] = self.depth_drift(batch["frames"], pose, trans)
         return losses
