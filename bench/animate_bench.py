@@ -8,7 +8,8 @@ Prints, for a fitted avatar (``--avatar DIR``):
   ``--exact-resolutions`` (a few frames each), with the grid points it evaluated;
 - with ``--subject NAME`` (the synthetic subject the avatar was fitted from, e.g. skirt):
   IoU, Chamfer-L2 (cm) and NC of the avatar driven by held-out shipped motions against
-  the ground-truth clothed subject posed by the same motion (:class:`capture.subjects.BodySubject`).
+  the ground-truth clothed subject posed by the same motion (:class:`capture.subjects.BodySubject`),
+  of Anny's average build or, with ``--phenotype``, the build the fit benchmark's capture had.
 
 Alignment: both are posed in the motion's canonical y-up frame, but the subject stands its
 first frame's soles on y = 0 and its body comes from its own phenotype, while the avatar's
@@ -33,6 +34,7 @@ from core.body import BodyModel
 from core.metrics import average, evaluate
 from core.motion import load_motion
 from core.rig import rig_avatar
+from fit_bench import parse_phenotype
 
 HELD_OUT = ("arm_raises", "squat", "walk_in_place")
 
@@ -61,13 +63,15 @@ def exact_seconds(avatar: Avatar, rig, motion_name: str, resolution: int, count:
     return float(np.mean(times)), int(np.mean(evaluations))
 
 
-def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, frames: int) -> None:
-    """IoU / Chamfer / NC against the ground-truth subject for each held-out motion."""
+def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, frames: int,
+             phenotype: dict[str, float] | None = None) -> None:
+    """IoU / Chamfer / NC against the ground-truth subject (Anny's average body or ``phenotype``,
+    as the capture the avatar was fitted from) for each held-out motion."""
     from capture.subjects import BodySubject, garments_for
 
     all_metrics = []
     for name in HELD_OUT:
-        truth = BodySubject(name, garments=garments_for(subject))
+        truth = BodySubject(name, phenotype or None, garments=garments_for(subject))
         motion = truth.motion
         chosen = set(np.linspace(0, motion.num_frames - 1, frames).round().astype(int).tolist())
         bind_pelvis = avatar.model.bind_joints[0].cpu().numpy()
@@ -103,8 +107,14 @@ def main() -> None:
     parser.add_argument("--exact-frames", type=int, default=3)
     parser.add_argument("--protocol-frames", type=int, default=5, help="frames per held-out motion")
     parser.add_argument("--protocol-resolution", type=int, default=128)
+    parser.add_argument("--phenotype", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="the subject's build, as the fit benchmark's --phenotype rendered its capture")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
+    try:
+        phenotype = parse_phenotype(args.phenotype)
+    except ValueError as error:
+        parser.error(str(error))
     torch.set_num_threads(args.threads)
     avatar = Avatar.load(args.avatar, BodyModel.load())
     avatar.config.threads = args.threads
@@ -124,7 +134,7 @@ def main() -> None:
         print(f"animation protocol, subject {args.subject!r}, held-out motions {', '.join(HELD_OUT)} "
               "(pelvis-aligned):")
         for mode in ("fast", "exact"):
-            protocol(avatar, rig, args.subject, mode, args.protocol_resolution, args.protocol_frames)
+            protocol(avatar, rig, args.subject, mode, args.protocol_resolution, args.protocol_frames, phenotype)
 
 
 if __name__ == "__main__":

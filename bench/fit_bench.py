@@ -17,6 +17,11 @@ optimisation – / 4.1 / 5.7 / 7.3), IoU with pose optimisation 0.926 / 0.915 / 
 without 0.936 / 0.907 / 0.884 / 0.863; the tracker's 9.0 mm poses, which the fit barely
 corrects (8.9), give 0.880. Another draw of the noise moves these by up to ±0.015.
 
+The bench subjects have Anny's average build, which the pose tracker starts from; ``--phenotype
+height=0.75 weight=0.65`` renders a capture of another build (cached under its own name) whose
+body the tracker has to find (it reads the stature; a heavier body's girth goes into the clothing
+thickness).
+
 With ``--seeds 0 1 2`` each fit runs once per seed of the pose tracker's point subsample and
 of the fit's sampling (poses cached per seed) and the mean and spread over the seeds are
 printed: single runs differ by up to 0.02 IoU with the seed alone (fast, trousers:
@@ -43,7 +48,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from capture.synthetic import load_ground_truth, write_synthetic_capture
 from core.avatar import Avatar
-from core.body import BodyModel, cache_dir
+from core.body import PHENOTYPE_LABELS, BodyModel, cache_dir
 from core.evaluation import evaluate_avatar
 from core.fit import PRESETS, FitProgress
 from core.pipeline import fit_recording
@@ -53,12 +58,35 @@ from core.pose_init import PoseTrack, fit_recording_poses
 SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
 
 
-def capture(subject: str, frames: int, folder: Path) -> Path:
-    """The cached benchmark capture of ``subject`` (rendered on first use)."""
-    path = folder / f"{subject}_{frames}.mkv"
+def parse_phenotype(items: list[str]) -> dict[str, float]:
+    """``["height=0.7", "weight=0.6"]`` → ``{"height": 0.7, "weight": 0.6}`` (Anny phenotype values
+    in 0..1, :data:`core.body.PHENOTYPE_LABELS`; the others stay 0.5). ValueError on a bad item."""
+    values = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        try:
+            values[name] = float(value)
+        except ValueError:
+            values[name] = float("nan")
+        if name not in PHENOTYPE_LABELS or not 0.0 <= values[name] <= 1.0:
+            raise ValueError(f"--phenotype takes NAME=VALUE with NAME one of {', '.join(PHENOTYPE_LABELS)} "
+                             f"and VALUE in 0..1, not {item!r}")
+    return values
+
+
+def phenotype_tag(phenotype: dict[str, float]) -> str:
+    """The file-name tag of a non-default phenotype (``_height0.7_weight0.6``; ``""`` for the default)."""
+    return "".join(f"_{name}{value:g}" for name, value in sorted(phenotype.items()))
+
+
+def capture(subject: str, frames: int, folder: Path, phenotype: dict[str, float] | None = None) -> Path:
+    """The cached benchmark capture of ``subject`` (rendered on first use), with Anny's average
+    body or ``phenotype`` (see :func:`parse_phenotype`)."""
+    path = folder / f"{subject}_{frames}{phenotype_tag(phenotype or {})}.mkv"
     if not path.exists():
         started = time.perf_counter()
-        write_synthetic_capture(path, subject=subject, motion="routine", num_frames=frames, fps=30, seed=0)
+        write_synthetic_capture(path, subject=subject, motion="routine", num_frames=frames, fps=30, seed=0,
+                                phenotype=phenotype or None)
         print(f"  rendered {path.name} in {time.perf_counter() - started:.0f} s")
     return path
 
@@ -214,25 +242,33 @@ def main() -> None:
                         help="seeds of the pose tracker's point subsample and the fit's sampling; with several, "
                              "each fit is repeated per seed and the mean and spread printed (single runs differ "
                              "by up to 0.02 IoU with the seed alone)")
+    parser.add_argument("--phenotype", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="a subject of another build than Anny's average (e.g. height=0.75 weight=0.65): its "
+                             "own capture and avatars; the pose tracker has to find its body")
     args = parser.parse_args()
+    try:
+        phenotype = parse_phenotype(args.phenotype)
+    except ValueError as error:
+        parser.error(str(error))
     if args.pose_noise and not args.true_poses:
         parser.error("--pose-noise perturbs the true poses: give --true-poses too")
     overrides = {key: value for key, value in (("iterations", args.iterations),
                                                ("pretrain_iterations", args.pretrain_iterations),
                                                ("draft_iterations", args.draft_iterations)) if value is not None}
-    poses_tag = "_true" if args.true_poses else ""  # the true poses' avatars apart from the tracked ones'
+    # avatars of another build, of the true poses or noisy ones apart from the tracked ones'
+    tag = phenotype_tag(phenotype) + ("_true" if args.true_poses else "")
     if args.pose_noise:
-        poses_tag += f"_noise{args.pose_noise:g}"
+        tag += f"_noise{args.pose_noise:g}"
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
     for subject in args.subjects:
-        recording = capture(subject, args.frames, args.work)
+        recording = capture(subject, args.frames, args.work, phenotype)
         for preset in args.presets:
             for optimise_pose in (True, False) if args.ablation else (True,):
                 label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
                 figures = []
                 for seed in args.seeds:
-                    out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{poses_tag}{f'_seed{seed}' if seed else ''}"
+                    out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{tag}{f'_seed{seed}' if seed else ''}"
                     line, metrics = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses,
                                         args.device, overrides, seed, args.pose_noise)
                     figures.append(metrics)
