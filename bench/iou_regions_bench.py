@@ -36,7 +36,7 @@ from core.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS
 BOX_PADDING_M = 0.02  # the union box's margin around both meshes
 
 
-def _part_of_bone() -> tuple[list[str], np.ndarray]:
+def part_of_bone() -> tuple[list[str], np.ndarray]:
     """Part names and, for joints 1..23, the part (index into the names) of the bone that ends
     there (from its parent); entry 0 unused."""
     parts: dict[str, list[str]] = {"torso": ["spine1", "spine2", "spine3", "left_collar", "right_collar"],
@@ -86,7 +86,7 @@ def main() -> None:
 
     avatar = Avatar.load(args.avatar, BodyModel.load())
     truth = load_ground_truth(args.work / f"{args.subject}_300.mkv")
-    names, part_of = _part_of_bone()
+    names, part_of = part_of_bone()
     rng = np.random.default_rng(0)
     avatar_only, truth_only, union_total = np.zeros(len(names)), np.zeros(len(names)), 0
     print("per frame: IoU, then each part's share of the union lost (%)")

@@ -8,6 +8,14 @@ the camera ray (estimated − true, mm, negative = towards the camera) for the t
 and the optimised ones. A side turned away from the camera lying inside the truth while the
 body sits too close is one view's shrink-and-approach ambiguity (see ``core.fit.surface_area_weights``).
 
+Then the canonical shape alone: the avatar posed at the *true* pose of the same frames, its
+median signed error per body part (nearest ground-truth bone) and per direction its surface
+faces in the body's own frame (front, back, left, right, up, down: the face normal within 45°
+of it). The bench's ``standard`` trousers avatar: the torso's front within 1 mm, the hips'
+sides 7-8 mm and the torso's back and sides 3-4 mm too big, where the tracked poses put the
+pelvis 6-13 mm too far along the camera ray while the body is side-on or turned away (a surface
+that faces the camera fits as well 7 mm further out on a body 7 mm further away).
+
     .venv/bin/python bench/signed_error_bench.py ~/.cache/pina-studio/bench/avatar_skirt_standard_1 \\
         ~/.cache/pina-studio/bench/skirt_300.mkv
 """
@@ -19,12 +27,14 @@ import argparse
 import numpy as np
 import torch
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from capture.synthetic import load_ground_truth
 from core.avatar import Avatar
 from core.body import BodyModel
 from core.body_sdf import BodySDF
 from core.evaluation import evaluation_frames
+from iou_regions_bench import nearest_bone, part_of_bone
 
 SAMPLES = 100_000
 
@@ -36,6 +46,38 @@ def side_errors(prediction: trimesh.Trimesh, truth: trimesh.Trimesh) -> tuple[fl
     towards = np.einsum("ij,ij->i", prediction.face_normals[faces], -points) > 0
     distance = 1000 * BodySDF(truth.vertices, truth.faces).signed_distance(torch.from_numpy(points), rays=3).numpy()
     return float(np.median(distance[towards])), float(np.median(distance[~towards]))
+
+
+DIRECTIONS = {"front": (2, 1), "back": (2, -1), "left": (0, 1), "right": (0, -1), "up": (1, 1), "down": (1, -1)}
+MIN_SAMPLES = 200  # a part's direction with fewer samples prints blank
+
+
+def part_direction_errors(avatar: Avatar, ground_truth, frames: list[int], resolution: int) -> None:
+    """Print the median signed error (mm, + = the avatar outside the truth) of the avatar posed at
+    each frame's true pose, per body part and per direction its surface faces in the body frame."""
+    names, part_of = part_of_bone()
+    errors: dict[tuple[int, str], list[np.ndarray]] = {}
+    for frame in frames:
+        pose, trans = (torch.as_tensor(values[frame]).float() for values in (ground_truth.pose, ground_truth.trans))
+        prediction = avatar.posed_mesh(pose, trans, resolution)
+        truth = trimesh.Trimesh(np.asarray(ground_truth.vertices[frame]), ground_truth.faces, process=False)
+        points, faces = trimesh.sample.sample_surface(prediction, SAMPLES, seed=0)
+        distance = 1000 * BodySDF(truth.vertices, truth.faces).signed_distance(torch.from_numpy(points), rays=3).numpy()
+        part = part_of[nearest_bone(points, ground_truth.joints[frame])]
+        # the face normals in the body frame (the root's rotation undone): x left, y up, z front
+        normals = prediction.face_normals[faces] @ Rotation.from_rotvec(ground_truth.pose[frame, 0]).as_matrix()
+        for direction, (axis, sign) in DIRECTIONS.items():
+            facing = sign * normals[:, axis] > np.cos(np.pi / 4)
+            for index in range(len(names)):
+                errors.setdefault((index, direction), []).append(distance[facing & (part == index)])
+    print("canonical shape at the true poses, median signed error (mm, + = avatar too big) by part and direction:")
+    print(f"{'':>8} " + " ".join(f"{direction:>6}" for direction in DIRECTIONS))
+    for index, name in enumerate(names):
+        cells = []
+        for direction in DIRECTIONS:
+            values = np.concatenate(errors[(index, direction)])
+            cells.append(f"{np.median(values):+6.1f}" if len(values) >= MIN_SAMPLES else " " * 6)
+        print(f"{name:>8} " + " ".join(cells))
 
 
 def along_ray_offsets(body: BodyModel, avatar: Avatar, ground_truth) -> None:
@@ -63,15 +105,18 @@ def main() -> None:
     body = BodyModel.load()
     avatar = Avatar.load(args.avatar, body)
     ground_truth = load_ground_truth(args.recording)
+    frames = []
     for k in evaluation_frames(avatar, args.frames):
         pose, trans = avatar.frame_pose(k)
         prediction = avatar.posed_mesh(pose, trans, args.resolution)
         frame = int(avatar.frame_indices[k])
+        frames.append(frame)
         truth = trimesh.Trimesh(np.asarray(ground_truth.vertices[frame]), ground_truth.faces, process=False)
         towards, away = side_errors(prediction, truth)
         print(f"frame {frame:4d}: volume {prediction.volume / truth.volume:.3f} of the truth's; median signed error "
               f"facing the camera {towards:+.1f} mm, facing away {away:+.1f} mm")
     along_ray_offsets(body, avatar, ground_truth)
+    part_direction_errors(avatar, ground_truth, frames, args.resolution)
 
 
 if __name__ == "__main__":
