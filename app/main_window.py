@@ -723,10 +723,9 @@ class MainWindow(QMainWindow):
 
     def _on_fit_configured(self, config: FitConfig) -> None:
         if self.sender() is self._fit:
-            polish = config.stage_iterations()["polish"] > 0
-            self._fit_monitor = FitMonitor(pretrain_iterations=config.pretrain_iterations,
-                                           fit_iterations=config.iterations,
-                                           names=fit_stages(config.draft_iterations > 0, polish))
+            iterations = config.stage_iterations()
+            self._fit_monitor = FitMonitor(stage_iterations=iterations,
+                                           names=fit_stages(config.draft_iterations > 0, iterations["polish"] > 0))
 
     def _on_fit_progressed(self) -> None:
         if self.sender() is self._fit:

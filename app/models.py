@@ -254,14 +254,15 @@ class FitMonitor:
     """What the Fit panel shows, folded from :class:`core.fit.FitProgress` reports.
 
     ``stages`` holds each stage's bar; ``losses`` each named loss term's curve as
-    ``(step, value)`` pairs, ``step`` counting pretraining then fitting iterations (so a
-    resumed fit continues its curves where the checkpoint left off). The ETA of the
+    ``(step, value)`` pairs, ``step`` counting the training stages' iterations in the order
+    they run (``stage_iterations``: :meth:`core.fit.FitConfig.stage_iterations`), so that the
+    fit's and the polish's curves carry on after the pretraining's and a resumed fit continues
+    its curves where the checkpoint left off. The ETA of the
     pretrain and fit stages is the fit's own (whole remaining training); preprocess and
     poses report none, so theirs is extrapolated from the stage's rate so far.
     """
 
-    pretrain_iterations: int
-    fit_iterations: int = 0  # stage 2's, so that the polish's loss curves carry on after it
+    stage_iterations: dict[str, int] = field(default_factory=dict)
     names: tuple[str, ...] = FIT_STAGES  # the stages this fit runs (:func:`fit_stages`)
     stages: dict[str, StageProgress] = field(default_factory=dict)
     losses: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
@@ -284,10 +285,16 @@ class FitMonitor:
         self.current = progress.stage
         stage.done, stage.total = progress.iteration, max(progress.total, progress.iteration)
         stage.eta_s = progress.eta_s if progress.eta_s == progress.eta_s else self._extrapolated_eta(stage, progress)
-        offset = {"fit": self.pretrain_iterations, POLISH_STAGE: self.pretrain_iterations + self.fit_iterations}
-        step = progress.iteration + offset.get(progress.stage, 0)
+        step = progress.iteration + self._iterations_before(progress.stage)
         for name, value in progress.losses.items():
             self.losses.setdefault(name, []).append((step, float(value)))
+
+    def _iterations_before(self, stage: str) -> int:
+        """The training iterations of the stages that run before ``stage`` (0 outside training)."""
+        if stage not in self.stage_iterations:
+            return 0
+        names = list(self.stage_iterations)
+        return sum(self.stage_iterations[name] for name in names[:names.index(stage)])
 
     def finish(self) -> None:
         """The fit returned its avatar: every bar is full."""

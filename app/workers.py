@@ -35,7 +35,7 @@ import numpy as np
 from PySide6.QtCore import QObject, Qt, QThread, Signal
 
 from app.background import import_heavy, lower_thread_priority
-from app.models import RecordingInfo, SkeletonTrack
+from app.models import POLISH_STAGE, RecordingInfo, SkeletonTrack
 from app.user_errors import user_errors
 from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
@@ -541,7 +541,7 @@ class FitTask(Task):
     def _wants_preview(self, progress: Any) -> bool:
         """A training report at a multiple of ``preview_every`` or at the end of its stage (not in the
         polish, whose frozen networks keep the shape the fit's last preview showed)."""
-        if not self._preview_every or progress.model is None or self.cancelled or progress.stage == "polish":
+        if not self._preview_every or progress.model is None or self.cancelled or progress.stage == POLISH_STAGE:
             return False
         return progress.iteration % self._preview_every == 0 or progress.iteration == progress.total
 

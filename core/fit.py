@@ -517,6 +517,12 @@ def _lr_factor(config: FitConfig, state: _RunState) -> float:
 
 
 # ---------------------------------------------------------------------- the loop
+def _stages_after(totals: dict[str, int], stage: str) -> list[str]:
+    """The training stages that run after ``stage`` (``totals``: :meth:`FitConfig.stage_iterations`)."""
+    names = list(totals)
+    return names[names.index(stage) + 1:]
+
+
 def fit(data: FitData, config: FitConfig, body_model, out_dir: str | Path, *, device: str | torch.device = "cpu",
         resume: bool = True, should_stop: Callable[[], bool] | None = None) -> Iterator[FitProgress]:
     """Run the fit, yielding progress; the trained model is in ``checkpoint.pt`` at the end.
@@ -582,15 +588,14 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
             sampler.set_state(saved["rng"])
     good = copy.deepcopy(_checkpoint(model, optimizer, sampler, state, fingerprint, config))
     totals = config.stage_iterations()
-    stages = [*totals, "done"]
     start = time.perf_counter()
     done_this_run = 0
     running = None
     while state.stage != "done":
         total = totals[state.stage]
         if state.iteration >= total:
-            later = stages[stages.index(state.stage) + 1:-1]
-            following = next((name for name in later if totals[name] > 0), "done")  # empty stages skipped
+            following = next((name for name in _stages_after(totals, state.stage) if totals[name] > 0),
+                             "done")  # empty stages skipped
             state = _RunState(following, 0, state.lr_scale, state.retries)
             if state.stage != "done":
                 optimizer = _make_optimizer(model, config, state.stage, state.lr_scale)
@@ -616,7 +621,7 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
             save_atomic(good, checkpoint_path)
             good = copy.deepcopy(good)
         elapsed = time.perf_counter() - start
-        remaining = (total - state.iteration) + sum(totals[name] for name in stages[stages.index(state.stage) + 1:-1])
+        remaining = (total - state.iteration) + sum(totals[name] for name in _stages_after(totals, state.stage))
         yield FitProgress(state.stage, state.iteration, total, losses, elapsed,
                           elapsed / done_this_run * remaining, model=model)
     yield FitProgress("done", 0, 0, {}, time.perf_counter() - start, 0.0)

@@ -54,7 +54,7 @@ def fit_window(window, qtbot, studio_settings, fit_recording_path, tmp_path):
 
 # ---------------------------------------------------------------------- models (no Qt)
 def test_monitor_fills_stage_bars_and_continues_loss_steps_after_pretraining():
-    monitor = FitMonitor(pretrain_iterations=2, names=fit_stages(draft=False))
+    monitor = FitMonitor(stage_iterations={"pretrain": 2, "fit": 3}, names=fit_stages(draft=False))
     monitor.add(_progress("poses", 1, 4, elapsed_s=1.0))
     assert monitor.stages["poses"].eta_s == pytest.approx(3.0)  # 1 s a frame, 3 frames left
     monitor.add(_progress("preprocess", 2, 4, elapsed_s=5.0))
@@ -72,7 +72,7 @@ def test_monitor_fills_stage_bars_and_continues_loss_steps_after_pretraining():
 
 
 def test_monitor_of_a_fit_with_a_draft_shows_the_draft_and_the_refinement_in_order():
-    monitor = FitMonitor(pretrain_iterations=2, names=fit_stages(draft=True))
+    monitor = FitMonitor(stage_iterations={"pretrain": 2, "fit": 3}, names=fit_stages(draft=True))
     monitor.add(_progress("draft", 3, 6, elapsed_s=1.0, eta_s=2.0))
     assert monitor.stages["preprocess"].fraction == 1.0 and monitor.stages["draft"].label("draft") == "Draft 3 / 6   ETA 0:02"
     monitor.add(_progress("refine", 1, 4, elapsed_s=2.0))
@@ -83,7 +83,8 @@ def test_monitor_of_a_fit_with_a_draft_shows_the_draft_and_the_refinement_in_ord
 
 def test_monitor_of_a_fit_with_a_polish_shows_it_after_the_fit_and_continues_the_loss_steps():
     assert "polish" not in fit_stages(draft=True)
-    monitor = FitMonitor(pretrain_iterations=2, fit_iterations=3, names=fit_stages(draft=False, polish=True))
+    monitor = FitMonitor(stage_iterations={"pretrain": 2, "fit": 3, "polish": 4},
+                         names=fit_stages(draft=False, polish=True))
     assert monitor.names[-3:] == ("fit", "polish", "mesh")
     monitor.add(_progress("fit", 3, 3, elapsed_s=1.0, eta_s=2.0, sdf=0.2))
     monitor.add(_progress("polish", 1, 4, elapsed_s=2.0, eta_s=1.0, sdf=0.1))
