@@ -34,7 +34,7 @@ from core.body import BodyModel
 from core.metrics import average, evaluate
 from core.motion import load_motion
 from core.rig import rig_avatar
-from fit_bench import parse_phenotype
+from fit_bench import phenotype_item
 
 HELD_OUT = ("arm_raises", "squat", "walk_in_place")
 
@@ -107,14 +107,10 @@ def main() -> None:
     parser.add_argument("--exact-frames", type=int, default=3)
     parser.add_argument("--protocol-frames", type=int, default=5, help="frames per held-out motion")
     parser.add_argument("--protocol-resolution", type=int, default=128)
-    parser.add_argument("--phenotype", nargs="+", default=[], metavar="NAME=VALUE",
+    parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="the subject's build, as the fit benchmark's --phenotype rendered its capture")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    try:
-        phenotype = parse_phenotype(args.phenotype)
-    except ValueError as error:
-        parser.error(str(error))
     torch.set_num_threads(args.threads)
     avatar = Avatar.load(args.avatar, BodyModel.load())
     avatar.config.threads = args.threads
@@ -134,7 +130,8 @@ def main() -> None:
         print(f"animation protocol, subject {args.subject!r}, held-out motions {', '.join(HELD_OUT)} "
               "(pelvis-aligned):")
         for mode in ("fast", "exact"):
-            protocol(avatar, rig, args.subject, mode, args.protocol_resolution, args.protocol_frames, phenotype)
+            protocol(avatar, rig, args.subject, mode, args.protocol_resolution, args.protocol_frames,
+                     dict(args.phenotype))
 
 
 if __name__ == "__main__":

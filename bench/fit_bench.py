@@ -58,20 +58,18 @@ from core.pose_init import PoseTrack, fit_recording_poses
 SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
 
 
-def parse_phenotype(items: list[str]) -> dict[str, float]:
-    """``["height=0.7", "weight=0.6"]`` → ``{"height": 0.7, "weight": 0.6}`` (Anny phenotype values
-    in 0..1, :data:`core.body.PHENOTYPE_LABELS`; the others stay 0.5). ValueError on a bad item."""
-    values = {}
-    for item in items:
-        name, _, value = item.partition("=")
-        try:
-            values[name] = float(value)
-        except ValueError:
-            values[name] = float("nan")
-        if name not in PHENOTYPE_LABELS or not 0.0 <= values[name] <= 1.0:
-            raise ValueError(f"--phenotype takes NAME=VALUE with NAME one of {', '.join(PHENOTYPE_LABELS)} "
-                             f"and VALUE in 0..1, not {item!r}")
-    return values
+def phenotype_item(item: str) -> tuple[str, float]:
+    """One ``--phenotype`` item, ``"height=0.7"`` → ``("height", 0.7)``: an Anny phenotype value in
+    0..1 (:data:`core.body.PHENOTYPE_LABELS`; the ones not given stay 0.5). An argparse ``type``."""
+    name, _, value = item.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = float("nan")
+    if name not in PHENOTYPE_LABELS or not 0.0 <= number <= 1.0:
+        raise argparse.ArgumentTypeError(f"NAME=VALUE with NAME one of {', '.join(PHENOTYPE_LABELS)} and VALUE "
+                                         f"in 0..1, not {item!r}")
+    return name, number
 
 
 def phenotype_tag(phenotype: dict[str, float]) -> str:
@@ -81,7 +79,7 @@ def phenotype_tag(phenotype: dict[str, float]) -> str:
 
 def capture(subject: str, frames: int, folder: Path, phenotype: dict[str, float] | None = None) -> Path:
     """The cached benchmark capture of ``subject`` (rendered on first use), with Anny's average
-    body or ``phenotype`` (see :func:`parse_phenotype`)."""
+    body or ``phenotype`` (``{"height": 0.75}``, see :func:`phenotype_item`)."""
     path = folder / f"{subject}_{frames}{phenotype_tag(phenotype or {})}.mkv"
     if not path.exists():
         started = time.perf_counter()
@@ -242,14 +240,11 @@ def main() -> None:
                         help="seeds of the pose tracker's point subsample and the fit's sampling; with several, "
                              "each fit is repeated per seed and the mean and spread printed (single runs differ "
                              "by up to 0.02 IoU with the seed alone)")
-    parser.add_argument("--phenotype", nargs="+", default=[], metavar="NAME=VALUE",
+    parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="a subject of another build than Anny's average (e.g. height=0.75 weight=0.65): its "
                              "own capture and avatars; the pose tracker has to find its body")
     args = parser.parse_args()
-    try:
-        phenotype = parse_phenotype(args.phenotype)
-    except ValueError as error:
-        parser.error(str(error))
+    phenotype = dict(args.phenotype)
     if args.pose_noise and not args.true_poses:
         parser.error("--pose-noise perturbs the true poses: give --true-poses too")
     overrides = {key: value for key, value in (("iterations", args.iterations),

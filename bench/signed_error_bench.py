@@ -39,12 +39,19 @@ from iou_regions_bench import nearest_bone, part_of_bone
 SAMPLES = 100_000
 
 
-def side_errors(prediction: trimesh.Trimesh, truth: trimesh.Trimesh) -> tuple[float, float]:
+def signed_errors_mm(prediction: trimesh.Trimesh, truth: BodySDF) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``SAMPLES`` points (P, 3) of the prediction's surface, their faces' normals (P, 3) and their
+    signed distance to the truth (P,) in mm, outside +."""
+    points, faces = trimesh.sample.sample_surface(prediction, SAMPLES, seed=0)
+    distance = 1000 * truth.signed_distance(torch.from_numpy(points), rays=3).numpy()
+    return points, prediction.face_normals[faces], distance
+
+
+def side_errors(prediction: trimesh.Trimesh, truth: BodySDF) -> tuple[float, float]:
     """Median signed distance (mm) to the truth of the prediction's surface facing the camera
     (at the origin of the camera frame) and of the surface facing away."""
-    points, faces = trimesh.sample.sample_surface(prediction, SAMPLES, seed=0)
-    towards = np.einsum("ij,ij->i", prediction.face_normals[faces], -points) > 0
-    distance = 1000 * BodySDF(truth.vertices, truth.faces).signed_distance(torch.from_numpy(points), rays=3).numpy()
+    points, normals, distance = signed_errors_mm(prediction, truth)
+    towards = np.einsum("ij,ij->i", normals, -points) > 0
     return float(np.median(distance[towards])), float(np.median(distance[~towards]))
 
 
@@ -52,20 +59,18 @@ DIRECTIONS = {"front": (2, 1), "back": (2, -1), "left": (0, 1), "right": (0, -1)
 MIN_SAMPLES = 200  # a part's direction with fewer samples prints blank
 
 
-def part_direction_errors(avatar: Avatar, ground_truth, frames: list[int], resolution: int) -> None:
+def part_direction_errors(avatar: Avatar, ground_truth, truths: dict[int, BodySDF], resolution: int) -> None:
     """Print the median signed error (mm, + = the avatar outside the truth) of the avatar posed at
-    each frame's true pose, per body part and per direction its surface faces in the body frame."""
+    the true pose of each frame of ``truths`` (its ground-truth mesh's SDF), per body part and per
+    direction its surface faces in the body frame."""
     names, part_of = part_of_bone()
     errors: dict[tuple[int, str], list[np.ndarray]] = {}
-    for frame in frames:
+    for frame, truth in truths.items():
         pose, trans = (torch.as_tensor(values[frame]).float() for values in (ground_truth.pose, ground_truth.trans))
-        prediction = avatar.posed_mesh(pose, trans, resolution)
-        truth = trimesh.Trimesh(np.asarray(ground_truth.vertices[frame]), ground_truth.faces, process=False)
-        points, faces = trimesh.sample.sample_surface(prediction, SAMPLES, seed=0)
-        distance = 1000 * BodySDF(truth.vertices, truth.faces).signed_distance(torch.from_numpy(points), rays=3).numpy()
+        points, normals, distance = signed_errors_mm(avatar.posed_mesh(pose, trans, resolution), truth)
         part = part_of[nearest_bone(points, ground_truth.joints[frame])]
         # the face normals in the body frame (the root's rotation undone): x left, y up, z front
-        normals = prediction.face_normals[faces] @ Rotation.from_rotvec(ground_truth.pose[frame, 0]).as_matrix()
+        normals = normals @ Rotation.from_rotvec(ground_truth.pose[frame, 0]).as_matrix()
         for direction, (axis, sign) in DIRECTIONS.items():
             facing = sign * normals[:, axis] > np.cos(np.pi / 4)
             for index in range(len(names)):
@@ -105,18 +110,18 @@ def main() -> None:
     body = BodyModel.load()
     avatar = Avatar.load(args.avatar, body)
     ground_truth = load_ground_truth(args.recording)
-    frames = []
+    truths = {}
     for k in evaluation_frames(avatar, args.frames):
         pose, trans = avatar.frame_pose(k)
         prediction = avatar.posed_mesh(pose, trans, args.resolution)
         frame = int(avatar.frame_indices[k])
-        frames.append(frame)
         truth = trimesh.Trimesh(np.asarray(ground_truth.vertices[frame]), ground_truth.faces, process=False)
-        towards, away = side_errors(prediction, truth)
+        truths[frame] = BodySDF(truth.vertices, truth.faces)
+        towards, away = side_errors(prediction, truths[frame])
         print(f"frame {frame:4d}: volume {prediction.volume / truth.volume:.3f} of the truth's; median signed error "
               f"facing the camera {towards:+.1f} mm, facing away {away:+.1f} mm")
     along_ray_offsets(body, avatar, ground_truth)
-    part_direction_errors(avatar, ground_truth, frames, args.resolution)
+    part_direction_errors(avatar, ground_truth, truths, args.resolution)
 
 
 if __name__ == "__main__":
