@@ -52,7 +52,7 @@ from core.body import PHENOTYPE_LABELS, BodyModel, cache_dir
 from core.evaluation import evaluate_avatar
 from core.fit import PRESETS, FitProgress
 from core.pipeline import fit_recording
-from core.pose_fit import PoseFitOptions
+from core.pose_fit import CLOTHING_PARAMS, PoseFitOptions
 from core.pose_init import PoseTrack, fit_recording_poses
 
 SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
@@ -101,7 +101,7 @@ def ground_truth_poses(recording: Path) -> PoseTrack:
     return PoseTrack(poses=truth.pose.astype(np.float32), trans=truth.trans.astype(np.float32),
                      phenotype=truth.phenotype.astype(np.float32), status=np.zeros(count, np.uint8),
                      residual_mm=np.zeros(count, np.float32), frame_indices=np.arange(count),
-                     thickness=np.zeros((count, 24), np.float32))
+                     thickness=np.zeros((count, CLOTHING_PARAMS), np.float32))
 
 
 POSE_NOISE_FRAMES = 5.0  # the noise's temporal correlation: a Gaussian of this σ in frames (the tracker's errors last)

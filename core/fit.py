@@ -188,8 +188,9 @@ class FitData:
 
     ``frames`` selects training frames of ``frameset`` (indices into it); ``poses``
     (F, 24, 3) and ``trans`` (F, 3) are their initial poses (camera frame); ``clothing``
-    (24,) metres the clothing thickness over each joint's body part that the pose tracker
-    estimated (:attr:`core.pose_init.PoseTrack.clothing_thickness_m`; None: none).
+    (V,) metres the clothing thickness at each body vertex that the pose tracker estimated
+    (:func:`core.pose_fit.clothing_offsets_m` of :attr:`core.pose_init.PoseTrack.clothing_m`;
+    None: none).
     """
 
     frameset: FrameSet
@@ -312,10 +313,9 @@ def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
     The paper's off-surface term: points far (``off_margin_m``) from the fitted body, with
     its signed distance ``SDF_body`` as the target. Here the body is the *clothed* body the
     pose tracker fitted: ``SDF_body`` minus the clothing thickness at the nearest body vertex
-    (``data.clothing``, blended by the skinning weights), so that points inside a thick garment
-    but outside the skin (a puffer top, loose trousers) are not taken for free space and the
-    targets inside the body are not too shallow by the garment's thickness, which pulled the
-    surface in. Clothes enclose the body, so outside the body that target is only an upper
+    (``data.clothing``), so that points inside a thick garment but outside the skin (a puffer
+    top, loose trousers) are not taken for free space and the targets inside the body are not
+    too shallow by the garment's thickness, which pulled the surface in. Clothes enclose the body, so outside the body that target is only an upper
     bound of the clothed distance, and it has the wrong sign where clothes fill space away
     from the body (a skirt around the legs is no uniform offset of them). Two
     refinements keep every target sound (on the skirt capture: no wrong signs instead of
@@ -331,7 +331,7 @@ def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
     pool = config.off_pool_per_frame
     points = torch.zeros(len(data.frames), pool, 3)
     sdf = torch.zeros(len(data.frames), pool)
-    clothing = None if data.clothing is None else (data.body.weights.cpu() @ data.clothing.cpu().float()).numpy()
+    clothing = None if data.clothing is None else data.clothing.cpu().numpy()
     for k, (posed, frame) in enumerate(zip(bodies, data.frames)):
         candidates = _around(posed, pool * 4, generator)
         body_sdf = BodySDF(posed, data.body.faces).signed_distance(candidates).numpy().astype(np.float64)

@@ -118,6 +118,8 @@ def training_data(recording: str | Path, config: FitConfig, body_model: BodyMode
 
 def fit_data(frameset: FrameSet, track: PoseTrack, body_model: BodyModel) -> FitData:
     """The frames of ``frameset`` that show a person, with their poses from ``track``."""
+    from core.pose_fit import clothing_offsets_m
+
     keep = np.flatnonzero(frameset.has_person())
     row_of_frame = {int(index): row for row, index in enumerate(track.frame_indices)}
     rows = np.array([row_of_frame[int(index)] for index in frameset.frame_indices[keep]], np.int64)
@@ -127,7 +129,8 @@ def fit_data(frameset: FrameSet, track: PoseTrack, body_model: BodyModel) -> Fit
                    poses=torch.as_tensor(track.poses[rows], dtype=torch.float32, device=device),
                    trans=torch.as_tensor(track.trans[rows], dtype=torch.float32, device=device),
                    body=canonical_body(body_model, phenotype),
-                   clothing=torch.as_tensor(track.clothing_thickness_m, dtype=torch.float32, device=device))
+                   clothing=torch.as_tensor(clothing_offsets_m(body_model, phenotype, track.clothing_m),
+                                            dtype=torch.float32, device=device))
 
 
 def draft_config(config: FitConfig) -> FitConfig:

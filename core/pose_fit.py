@@ -33,6 +33,16 @@ surface towards the camera. Fitted as skin instead, a garment pulled the body on
 surface: on the 300-frame captures the torso under a 3.5 cm quilted top sat 21 mm too close to
 the camera (the arms 28 mm), the legs in loose trousers 26 mm.
 
+On the long limb bones (:data:`TAPERED_JOINTS`) the thickness may also change linearly along the
+bone, one more unknown each (:func:`clothing_basis`): trousers widen from the hips to the shins,
+sleeves towards the cuffs. With one constant per bone the trousers' clothed hips came out 5-6 mm
+too wide at the sides and the thighs 3 mm too thin; seen side-on, the too-wide hips held the
+pelvis 9 mm too far along the camera ray (the avatar's hips grew by as much). With the taper the
+trousers capture's mean joint error fell 9.1 → 8.0 mm and the pelvis's mean offset along the ray
+7.0 → 3.2 mm (skirt 10.2 mm either way, top 8.7 → 8.8). Tapers on every joint, the pelvis's and
+the spine's too, let the skirt's fit trade pose for thickness (10.9 mm), so those keep one
+thickness each.
+
 Terms (Gauss–Newton; the Adam energy :meth:`PoseFitter.energy` has the data terms, with the
 same hidden points, in an older, symmetric form, on the bare body):
 
@@ -386,7 +396,8 @@ class FitResult:
     """Fitted frames: pose (B, 24, 3) and trans (B, 3) in the depth-camera frame, and each
     frame's residual (B,) in mm: mean distance of its observed points to the body surface
     (each capped at 100 mm, so that a few stray points cannot dominate); from the Gauss–Newton
-    tracker also each frame's clothing thickness (B, 24) per joint's body part (metres)."""
+    tracker also each frame's clothing unknowns (B, :data:`CLOTHING_PARAMS`): the thickness over
+    each joint's body part and the tapers of :data:`TAPERED_JOINTS` (metres; see :func:`clothing_basis`)."""
 
     pose: torch.Tensor
     trans: torch.Tensor
@@ -899,13 +910,14 @@ def _with_arm(local: np.ndarray, source: np.ndarray, side: str) -> np.ndarray:
 class FrameState:
     """One frame's pose as the Gauss–Newton tracker holds it (numpy, float64, depth-camera frame):
     root (3, 3) pelvis orientation, local (23, 3) axis-angle of joints 1..23, trans (3,) metres;
-    thickness (24,) metres: the clothing over each joint's body part (the surface the camera sees
-    lies this far out along the body's normals, blended by the skinning weights)."""
+    thickness (:data:`CLOTHING_PARAMS`,) metres: the clothing over each joint's body part and the
+    tapers of :data:`TAPERED_JOINTS` (the surface the camera sees lies :func:`clothing_basis` ×
+    thickness out along the body's normals)."""
 
     root: np.ndarray
     local: np.ndarray
     trans: np.ndarray
-    thickness: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
+    thickness: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(CLOTHING_PARAMS))
 
     @classmethod
     def of(cls, result: FitResult, row: int) -> "FrameState":
@@ -925,9 +937,9 @@ class FrameState:
 class _PosedFrame:
     """The clothed body points of one state with their Jacobians (numpy, depth-camera frame).
 
-    points, normals (M, 3); joints (24, 3); jacobian (M, 3, 99): d point / d (24 world-frame
+    points, normals (M, 3); joints (24, 3); jacobian (M, 3, 107): d point / d (24 world-frame
     rotation increments about each joint, each turning the joint's subtree about the joint, the
-    pelvis translation, the 24 clothing thicknesses); local_jacobian (23, 3, 3): d local
+    pelvis translation, the clothing unknowns); local_jacobian (23, 3, 3): d local
     axis-angle / d world increment of joints 1..23 (first order)."""
 
     points: np.ndarray
@@ -938,22 +950,26 @@ class _PosedFrame:
 
 
 class _Normal:
-    """Accumulates weighted linearised residuals into Gauss–Newton normal equations (99 unknowns)."""
+    """Accumulates weighted linearised residuals into Gauss–Newton normal equations (107 unknowns)."""
 
     def __init__(self) -> None:
         self.hessian = np.zeros((_PARAMS, _PARAMS))
         self.gradient = np.zeros(_PARAMS)
 
     def add(self, jacobian: np.ndarray, residual: np.ndarray, weight: np.ndarray | float) -> None:
-        """Rows jacobian (R, 99), residuals (R,), per-row weights (R,) or one weight."""
+        """Rows jacobian (R, 107), residuals (R,), per-row weights (R,) or one weight."""
         weighted = jacobian * np.broadcast_to(weight, residual.shape)[:, None]
         self.hessian += weighted.T @ jacobian
         self.gradient += weighted.T @ residual
 
 
 _TRANS_COLUMNS = slice(3 * NUM_JOINTS, 3 * NUM_JOINTS + 3)  # unknowns: 24 rotation increments, trans,
-_THICKNESS_COLUMNS = slice(3 * NUM_JOINTS + 3, 4 * NUM_JOINTS + 3)  # then 24 clothing thicknesses
-_PARAMS = 4 * NUM_JOINTS + 3
+TAPERED_JOINTS: tuple[int, ...] = tuple(JOINT_INDEX[f"{side}_{part}"] for side in ("left", "right")
+                                        for part in ("hip", "knee", "shoulder", "elbow"))
+"""Joints whose part's clothing thickness changes along the bone to their one child (see the module doc)."""
+CLOTHING_PARAMS = NUM_JOINTS + len(TAPERED_JOINTS)  # a thickness per joint's part, a taper per tapered joint
+_THICKNESS_COLUMNS = slice(3 * NUM_JOINTS + 3, 3 * NUM_JOINTS + 3 + CLOTHING_PARAMS)  # then the clothing unknowns
+_PARAMS = 3 * NUM_JOINTS + 3 + CLOTHING_PARAMS
 _ARM_CHAINS = {side: [JOINT_INDEX[f"{side}_{part}"] for part in ("shoulder", "elbow", "wrist", "hand")]
                for side in ("left", "right")}  # joints (0..23) of each arm, from the shoulder down
 _ARM_ROWS = np.isin(np.arange(1, NUM_JOINTS), sum(_ARM_CHAINS.values(), [])).astype(np.float64)  # (23,) 1 on arms
@@ -971,6 +987,55 @@ def mirrored_arms(local: np.ndarray, source: np.ndarray, sides: list[str]) -> np
         rows, twin_rows = np.array(_ARM_CHAINS[side]) - 1, np.array(_ARM_CHAINS[twin]) - 1
         result[rows] = source[twin_rows] * np.array([1.0, -1.0, -1.0])
     return result
+
+
+@dataclasses.dataclass(frozen=True)
+class ClothingBasis:
+    """How the clothing unknowns (:data:`CLOTHING_PARAMS`) set the thickness over M body points.
+
+    per_point (M, CLOTHING_PARAMS): metres of thickness at each point per metre of each unknown;
+    bounded (R, CLOTHING_PARAMS): the combinations that :attr:`PoseFitOptions.thickness_bounds_m`
+    bounds, a part's thickness (an untapered joint's) or its values at its two ends (a tapered one's).
+    """
+
+    per_point: np.ndarray
+    bounded: np.ndarray
+
+
+def clothing_basis(weights: np.ndarray, bind_joints: np.ndarray, bind_points: np.ndarray) -> ClothingBasis:
+    """The clothing basis of body points (M, 3) with skinning weights (M, 24), joints (24, 3), all
+    in the bind pose (metres).
+
+    A point's thickness is ``Σ_j w_j t_j`` plus, for each tapered joint ``k``, ``w_k s_k τ_k``:
+    ``s_k`` the point's position along the bone from joint ``k`` to its child (0 at the joint, 1 at
+    the child), less its weighted mean over the part, so that ``t_k`` stays the part's mean
+    thickness; ``τ_k`` the change of the thickness over one bone length.
+    """
+    weights = np.asarray(weights, np.float64)
+    along = np.empty((len(bind_points), len(TAPERED_JOINTS)))
+    for column, joint in enumerate(TAPERED_JOINTS):
+        bone = bind_joints[skeleton.PARENTS.index(joint)] - bind_joints[joint]  # to the joint's one child
+        along[:, column] = (bind_points - bind_joints[joint]) @ bone / (bone @ bone)
+    share = weights[:, TAPERED_JOINTS]
+    along -= (share * along).sum(0) / np.maximum(share.sum(0), 1e-9)
+    bounded = [np.eye(CLOTHING_PARAMS)[joint] for joint in range(NUM_JOINTS) if joint not in TAPERED_JOINTS]
+    for column, joint in enumerate(TAPERED_JOINTS):
+        part = along[weights[:, joint] > 0.5, column]
+        for end in (part.min(), part.max()) if len(part) else (0.0,):
+            row = np.eye(CLOTHING_PARAMS)[joint]
+            row[NUM_JOINTS + column] = end
+            bounded.append(row)
+    return ClothingBasis(np.concatenate([weights, share * along], axis=1), np.stack(bounded))
+
+
+def clothing_offsets_m(body: BodyModel, phenotype: torch.Tensor, clothing: np.ndarray) -> np.ndarray:
+    """(V,) metres: the clothing thickness at each of the body model's vertices for the clothing
+    unknowns (:data:`CLOTHING_PARAMS`,) of a body of ``phenotype`` (6,)."""
+    with torch.no_grad():
+        bind = body.bind_shape(phenotype.reshape(1, -1).to(body.dtype))
+    weights = body.skinning_weights.detach().cpu().double().numpy()
+    basis = clothing_basis(weights, bind.joints[0].cpu().double().numpy(), bind.vertices[0].cpu().double().numpy())
+    return basis.per_point @ np.asarray(clothing, np.float64)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -992,9 +1057,9 @@ class GaussNewtonTracker:
     """Per-frame pose tracking by Gauss–Newton (iteratively reweighted least squares).
 
     Unknowns per frame: a world-frame rotation increment about each of the 24 joints (moving
-    that joint's subtree), the pelvis translation and the clothing thickness of each joint's
-    part, whose Jacobians follow in closed form from linear blend skinning (no autograd):
-    99 × 99 normal equations, a few iterations per frame. The body points are those of the
+    that joint's subtree), the pelvis translation and the clothing unknowns (a thickness per
+    joint's part, a taper per long limb bone: :func:`clothing_basis`), whose Jacobians follow in
+    closed form from linear blend skinning (no autograd): 107 × 107 normal equations, a few iterations per frame. The body points are those of the
     clothed surface (the skinned body offset along its normals by the thickness).
     The phenotype is the fitter's (fixed after the first frame). Terms, each robust
     (Geman–McClure weights recomputed every iteration):
@@ -1024,6 +1089,15 @@ class GaussNewtonTracker:
         self.prior_weights = fitter.prior_weights.detach().cpu().double().numpy()
         self.angle_bounds = fitter.angle_bounds.detach().cpu().double().numpy()
         self._last_posed: tuple[FrameState, _PosedFrame] | None = None
+        self._clothing: tuple[np.ndarray, ClothingBasis] | None = None
+
+    def clothing(self) -> ClothingBasis:
+        """The clothing basis of the fitted points (computed again when the phenotype changes their
+        bind positions, after the first frame's shape fit)."""
+        joints, points, _ = self._bind()
+        if self._clothing is None or not np.array_equal(self._clothing[0], points):
+            self._clothing = (points, clothing_basis(self.weights, joints.detach().cpu().double().numpy(), points))
+        return self._clothing[1]
 
     def _bind(self) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
         """The bind joints (torch, for FK) and bind points and normals (numpy) of the surface
@@ -1062,7 +1136,8 @@ class GaussNewtonTracker:
         blended = normal_parts.sum(0)  # (3, M)
         length = np.maximum(np.sqrt((blended**2).sum(0)), 1e-9)
         normals = blended / length  # (3, M)
-        thickness = self.weights @ state.thickness
+        clothing = self.clothing().per_point
+        thickness = clothing @ state.thickness
         points = point_parts.sum(0) + thickness * normals  # the clothed surface
         # d point / d increment ω about joint k: ω × (lever_k), the lever from joint k to the skinned point
         # summed over k's subtree. The clothing offset t n turns with the blended normal: ω turns U_k, the
@@ -1082,7 +1157,7 @@ class GaussNewtonTracker:
         jacobian = np.empty((count, 3, _PARAMS))
         jacobian[:, :, : 3 * NUM_JOINTS] = turns.transpose(3, 0, 2, 1).reshape(count, 3, -1)
         jacobian[:, :, _TRANS_COLUMNS] = np.eye(3)
-        jacobian[:, :, _THICKNESS_COLUMNS] = normals.T[:, :, None] * self.weights[:, None, :]
+        jacobian[:, :, _THICKNESS_COLUMNS] = normals.T[:, :, None] * clothing[:, None, :]
         parents = list(skeleton.PARENTS[1:])
         local_jacobian = self.rest_world[parents] @ rotations[parents].transpose(0, 2, 1)
         return _PosedFrame(points.T.copy(), normals.T.copy(), joints, jacobian, local_jacobian)
@@ -1258,15 +1333,19 @@ class GaussNewtonTracker:
         normal.add(trans_rows, state.trans - predicted.trans, options.smooth_weight / options.smooth_scale_m**2)
 
     def _thickness_terms(self, normal: _Normal, state: FrameState, previous: FrameState, scale_m: float) -> None:
-        """Adds the clothing thickness's smoothness (to the previous frame's, expected to change by
+        """Adds the clothing unknowns' smoothness (to the previous frame's, expected to change by
         ``scale_m``: a garment keeps its thickness, so the estimate gathers the views of the whole
-        turn) and its bounds."""
+        turn) and the thickness's bounds (on each part, at both ends of a tapered one)."""
         options = self.options
-        rows = np.zeros((NUM_JOINTS, _PARAMS))
-        rows[:, _THICKNESS_COLUMNS] = np.eye(NUM_JOINTS)
+        rows = np.zeros((CLOTHING_PARAMS, _PARAMS))
+        rows[:, _THICKNESS_COLUMNS] = np.eye(CLOTHING_PARAMS)
         normal.add(rows, state.thickness - previous.thickness, options.smooth_weight / scale_m**2)
+        bounded = self.clothing().bounded
+        rows = np.zeros((len(bounded), _PARAMS))
+        rows[:, _THICKNESS_COLUMNS] = bounded
+        values = bounded @ state.thickness
         low, high = options.thickness_bounds_m
-        beyond = np.minimum(state.thickness - low, 0.0) + np.maximum(state.thickness - high, 0.0)
+        beyond = np.minimum(values - low, 0.0) + np.maximum(values - high, 0.0)
         if beyond.any():
             outside = beyond != 0.0
             normal.add(rows[outside], beyond[outside], 100.0 * options.smooth_weight / options.thickness_scale_m**2)
@@ -1446,7 +1525,7 @@ def _gm_cost(squared: torch.Tensor, scale: float) -> torch.Tensor:
 
 
 def _solve(normal: _Normal, damping: float) -> np.ndarray:
-    """Levenberg–Marquardt step (99,) of the accumulated normal equations."""
+    """Levenberg–Marquardt step (107,) of the accumulated normal equations."""
     hessian = normal.hessian + damping * np.diag(np.diag(normal.hessian)) + 1e-9 * np.eye(_PARAMS)
     return -np.linalg.solve(hessian, normal.gradient)
 

@@ -43,14 +43,15 @@ from capture.frames import CaptureError, RGBDFrame
 from core.body import BodyModel
 from core.files import write_atomic
 from core.pointcloud import PointCloud, person_cloud_and_floor
-from core.pose_fit import FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
+from core.pose_fit import CLOTHING_PARAMS, FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
 
-POSES_VERSION = 12  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
+POSES_VERSION = 13  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
 # 5: per-axis joint prior (knee hinges, thigh twist); 6: clothing thickness per body part;
 # 7: lost arms found at 0.6 % stray points; 8: the clothing thickness expected to change 2 mm a frame, not 1 cm;
 # 9: a backward pass, each pose halfway between the two; 10: each frame's points subsampled by its own seed;
-# 11: 2,000 observed points a frame, not 1,000; 12: the stature read as the camera sees the body (its visible top)
+# 11: 2,000 observed points a frame, not 1,000; 12: the stature read as the camera sees the body (its visible top);
+# 13: the clothing thickness of the long limb bones changes along them (core.pose_fit.TAPERED_JOINTS)
 KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
 """Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
 
@@ -80,8 +81,10 @@ class PoseTrack:
         residual_mm: (N,) float32 mean distance of a frame's points to the fitted body (mm,
             each point capped at 100 mm); NaN where the frame was not fitted.
         frame_indices: (N,) int64 recording frame index of each entry.
-        thickness: (N, 24) float32 metres, the clothing over each joint's body part as the
-            tracker estimated it (see :mod:`core.pose_fit`); NaN where the frame was not fitted.
+        thickness: (N, :data:`core.pose_fit.CLOTHING_PARAMS`) float32 metres, the clothing unknowns
+            as the tracker estimated them: the thickness over each joint's body part, then the tapers
+            along the long limb bones (:func:`core.pose_fit.clothing_basis`); NaN where the frame was
+            not fitted.
     """
 
     poses: np.ndarray
@@ -101,11 +104,11 @@ class PoseTrack:
         return self.status == FrameStatus.FITTED
 
     @property
-    def clothing_thickness_m(self) -> np.ndarray:
-        """(24,) float32 metres: the clothing over each joint's body part for the whole clip
-        (the median over the fitted frames; a garment keeps its thickness); zeros when none."""
+    def clothing_m(self) -> np.ndarray:
+        """(CLOTHING_PARAMS,) float32 metres: the clothing unknowns for the whole clip (the median
+        over the fitted frames; a garment keeps its thickness); zeros when none."""
         values = self.thickness[self.valid]
-        return np.median(values, 0).astype(np.float32) if len(values) else np.zeros(NUM_JOINTS, np.float32)
+        return np.median(values, 0).astype(np.float32) if len(values) else np.zeros(CLOTHING_PARAMS, np.float32)
 
     @property
     def mean_residual_mm(self) -> float:
@@ -136,7 +139,7 @@ class PoseTrack:
             raise PoseInitError(f"{path} is not a readable poses file ({error}); delete it to refit.") from error
         count = len(track.poses)
         if (track.poses.shape != (count, NUM_JOINTS, 3) or track.trans.shape != (count, 3)
-                or track.phenotype.shape != (6,) or track.thickness.shape != (count, NUM_JOINTS)):
+                or track.phenotype.shape != (6,) or track.thickness.shape != (count, CLOTHING_PARAMS)):
             raise PoseInitError(f"{path} holds poses of the wrong shapes; delete it to refit.")
         return track
 
@@ -392,7 +395,7 @@ class _Tracker:
         poses = np.zeros((count, NUM_JOINTS, 3), np.float32)
         trans = np.zeros((count, 3), np.float32)
         residual = np.full(count, np.nan, np.float32)
-        thickness = np.full((count, NUM_JOINTS), np.nan, np.float32)
+        thickness = np.full((count, CLOTHING_PARAMS), np.nan, np.float32)
         status = np.full(count, FrameStatus.NO_PERSON, np.uint8)
         for position, fit in self.fits.items():
             poses[position], trans[position] = fit.pose[0].cpu().numpy(), fit.trans[0].cpu().numpy()

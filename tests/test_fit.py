@@ -244,7 +244,7 @@ def test_observed_points_find_from_their_body_vertex_the_root_the_nine_bones_fin
 def test_off_surface_targets_are_those_of_the_clothed_body_the_tracker_fitted(data, body_model):
     """With a 3 cm garment over the whole body, no point within the margin of the garment's
     outside counts as free space, and the targets inside are 3 cm deeper than the skin's."""
-    clothed = replace(data, clothing=torch.full((24,), 0.03))
+    clothed = replace(data, clothing=torch.full((len(data.body.vertices),), 0.03))
     points, sdf = _off_surface_pools(clothed, posed_bodies(clothed, body_model), TINY, torch.Generator().manual_seed(0))
     for k in range(4):
         posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0]

@@ -8,6 +8,7 @@ import torch
 
 import core.frameset
 import core.pipeline
+import core.pose_fit
 import core.pose_init
 from capture.frames import CaptureError
 from capture.recording import record
@@ -15,6 +16,7 @@ from capture.synthetic import SyntheticSource
 from core.fit import PRESETS
 from core.frameset import MIN_PERSON_POINTS, FrameSet, frameset_for_recording
 from core.pipeline import fit_data, training_data
+from core.pose_fit import CLOTHING_PARAMS
 from core.pose_init import FrameStatus, PoseTrack
 
 
@@ -37,11 +39,12 @@ def pose_track(frame_indices: list[int], status: list[int] | None = None) -> Pos
     return PoseTrack(poses, np.zeros((count, 3), np.float32), np.full(6, 0.5, np.float32),
                      np.asarray(status or [FrameStatus.FITTED] * count, np.uint8),
                      np.zeros(count, np.float32), np.asarray(frame_indices, np.int64),
-                     np.zeros((count, 24), np.float32))
+                     np.zeros((count, CLOTHING_PARAMS), np.float32))
 
 
 def test_fit_data_keeps_the_frames_with_a_person_and_their_tracked_poses(monkeypatch):
     monkeypatch.setattr(core.pipeline, "canonical_body", lambda body_model, phenotype: phenotype)
+    monkeypatch.setattr(core.pose_fit, "clothing_offsets_m", lambda body_model, phenotype, clothing: np.zeros(1))
     frameset = synthetic_frameset([300, 0, 300])
     frameset.frame_indices[:] = [2, 4, 6]  # the training frames 2, 4 and 6 of a recording; 4 shows nobody
     data = fit_data(frameset, pose_track(list(range(8))), types.SimpleNamespace(device=torch.device("cpu")))
@@ -52,6 +55,7 @@ def test_fit_data_keeps_the_frames_with_a_person_and_their_tracked_poses(monkeyp
 
 def test_a_three_minute_capture_is_tracked_on_every_frame_and_only_training_frames_preprocessed(monkeypatch):
     monkeypatch.setattr(core.pipeline, "canonical_body", lambda body_model, phenotype: phenotype)
+    monkeypatch.setattr(core.pose_fit, "clothing_offsets_m", lambda body_model, phenotype, clothing: np.zeros(1))
     status = [FrameStatus.FITTED] * 5400
     status[0] = FrameStatus.NO_PERSON  # the person walks into view after the first frame
     monkeypatch.setattr(core.pose_init, "fit_recording_poses",

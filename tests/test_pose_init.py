@@ -16,9 +16,9 @@ from capture.subjects import SUBJECTS, BodySubject
 from capture.synthetic import CameraPlacement, SyntheticSource
 from core.body import PHENOTYPE_LABELS, BodyModel
 from core.pointcloud import PointCloud, SegmentationOptions, occluded_clusters, person_cloud, person_cloud_and_floor
-from core.pose_fit import (CAMERA_UP, GaussNewtonTracker, PoseFitOptions, PoseFitter, apply_step, FrameState,
+from core.pose_fit import (CAMERA_UP, CLOTHING_PARAMS, TAPERED_JOINTS, GaussNewtonTracker, clothing_basis, PoseFitOptions, PoseFitter, apply_step, FrameState,
                            make_observation, midway, upright_facing_camera)
-from core.skeleton import JOINT_INDEX
+from core.skeleton import JOINT_INDEX, NUM_JOINTS
 from core.pose_init import (FrameStatus, PoseInitError, PoseTrack, fit_pose_track, fit_recording_poses,
                             interpolate_invalid, load_cached, poses_path)
 
@@ -100,11 +100,11 @@ def test_the_stature_is_read_as_the_camera_sees_the_body(body, clip):
 
 
 def test_midway_turns_each_rotation_half_way_and_averages_the_rest():
-    first = FrameState(np.eye(3), np.zeros((23, 3)), np.zeros(3), np.zeros(24))
+    first = FrameState(np.eye(3), np.zeros((23, 3)), np.zeros(3), np.zeros(CLOTHING_PARAMS))
     turned = Rotation.from_rotvec([0.0, 0.8, 0.0]).as_matrix()
     local = np.zeros((23, 3))
     local[3] = [0.6, 0.0, 0.0]
-    second = FrameState(turned, local, np.array([0.02, 0.0, 2.0]), np.full(24, 0.01))
+    second = FrameState(turned, local, np.array([0.02, 0.0, 2.0]), np.full(CLOTHING_PARAMS, 0.01))
     half = midway(first, second)
     np.testing.assert_allclose(Rotation.from_matrix(half.root).as_rotvec(), [0.0, 0.4, 0.0], atol=1e-12)
     np.testing.assert_allclose(half.local[3], [0.3, 0.0, 0.0], atol=1e-12)
@@ -113,18 +113,43 @@ def test_midway_turns_each_rotation_half_way_and_averages_the_rest():
     np.testing.assert_allclose(half.thickness, 0.005)
 
 
+def test_a_limb_taper_thickens_the_clothing_along_its_bone_and_keeps_the_part_mean(body):
+    """The taper of the left knee's part (the shin) is zero on the part's weighted mean, so the
+    part's thickness unknown stays its mean; it grows from the knee to the ankle by one unit per
+    unit of taper; the thickness bounds hold at both ends of the part."""
+    bind = body.bind_shape(torch.full((1, 6), 0.5, dtype=body.dtype))
+    weights = body.skinning_weights.double().numpy()
+    vertices, joints = bind.vertices[0].double().numpy(), bind.joints[0].double().numpy()
+    basis = clothing_basis(weights, joints, vertices)
+    knee, ankle = JOINT_INDEX["left_knee"], JOINT_INDEX["left_ankle"]
+    column = NUM_JOINTS + TAPERED_JOINTS.index(knee)
+    taper = basis.per_point[:, column]
+    assert abs(taper.sum()) < 1e-9 * np.abs(taper).sum()
+    shin = weights[:, knee] > 0.5
+    bone = joints[ankle] - joints[knee]
+    along_bone = (vertices[shin] - joints[knee]) @ bone / (bone @ bone)  # 0 at the knee, 1 at the ankle
+    offset = taper[shin] / weights[shin, knee] - along_bone
+    np.testing.assert_allclose(offset, offset.mean(), atol=1e-9)
+    assert np.ptp(along_bone) > 0.5
+    ends = basis.bounded[basis.bounded[:, knee] == 1.0]
+    assert len(ends) == 2 and ends[0, column] < 0.0 < ends[1, column]
+    assert (basis.bounded[:, [NUM_JOINTS + k for k in range(len(TAPERED_JOINTS))]].any(1).sum() == 2 * len(TAPERED_JOINTS))
+
+
 def test_gauss_newton_jacobians_match_finite_differences(body):
     """The closed-form skinning Jacobians (world increments about each joint, pelvis translation,
-    clothing thickness per joint) predict how the clothed body's points move when a step is
+    clothing thickness per joint, taper along a limb bone) predict how the clothed body's points move when a step is
     applied to the state."""
     tracker = GaussNewtonTracker(PoseFitter(body))
     rng = np.random.default_rng(1)
     state = FrameState(Rotation.from_rotvec([0.1, 2.0, 0.3]).as_matrix(), rng.normal(0.0, 0.3, (23, 3)),
-                       np.array([0.1, 0.2, 2.5]), rng.uniform(-0.01, 0.05, 24))
+                       np.array([0.1, 0.2, 2.5]), rng.uniform(-0.01, 0.05, CLOTHING_PARAMS))
     posed = tracker.posed(state)
     step = 1e-3
     spine2_thickness = 75 + JOINT_INDEX["spine2"]
-    for column in (0, 5, 3 * 16 + 2, 3 * 20 + 1, 73, spine2_thickness):  # root, left hip, shoulder, wrist, trans y
+    knee_taper = 75 + NUM_JOINTS + TAPERED_JOINTS.index(JOINT_INDEX["left_knee"])
+    for column in (0, 5, 3 * 16 + 2, 3 * 20 + 1, 73, spine2_thickness, knee_taper):  # root, left hip, shoulder,
+        # wrist, trans y
         increment = np.zeros(posed.jacobian.shape[-1])
         increment[column] = step
         moved = tracker.posed(apply_step(state, increment, posed.local_jacobian))
@@ -371,7 +396,7 @@ def test_a_thick_garment_does_not_pull_the_body_towards_the_camera(body, padded_
 
     offset, track = fit(PoseFitOptions())
     assert abs(offset) < 12.0  # -6 mm
-    assert (np.abs(track.clothing_thickness_m[trunk] - 0.035) < 0.015).all()  # 2.5-3 cm after 6 frames
+    assert (np.abs(track.clothing_m[trunk] - 0.035) < 0.015).all()  # 2.5-3 cm after 6 frames
     assert fit(PoseFitOptions(thickness_bounds_m=(0.0, 0.0)))[0] < -20.0  # -32 mm: fitted skin-tight
 
 
