@@ -39,7 +39,7 @@ sleeves towards the cuffs. With one constant per bone the trousers' clothed hips
 too wide at the sides and the thighs 3 mm too thin; seen side-on, the too-wide hips held the
 pelvis 9 mm too far along the camera ray (the avatar's hips grew by as much). With the taper the
 trousers capture's mean joint error fell 9.1 → 8.0 mm and the pelvis's mean offset along the ray
-7.0 → 3.2 mm (skirt 10.2 mm either way, top 8.7 → 8.8). Tapers on every joint, the pelvis's and
+7.0 → 3.2 mm (skirt 10.2 → 10.3 mm, top 8.7 → 8.6). Tapers on every joint, the pelvis's and
 the spine's too, let the skirt's fit trade pose for thickness (10.9 mm), so those keep one
 thickness each.
 
