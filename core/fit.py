@@ -315,9 +315,10 @@ def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
     pose tracker fitted: ``SDF_body`` minus the clothing thickness at the nearest body vertex
     (``data.clothing``), so that points inside a thick garment but outside the skin (a puffer
     top, loose trousers) are not taken for free space and the targets inside the body are not
-    too shallow by the garment's thickness, which pulled the surface in. Clothes enclose the body, so outside the body that target is only an upper
-    bound of the clothed distance, and it has the wrong sign where clothes fill space away
-    from the body (a skirt around the legs is no uniform offset of them). Two
+    too shallow by the garment's thickness, which pulled the surface in. Clothes enclose the
+    body, so outside the body that target is only an upper bound of the clothed distance, and
+    it has the wrong sign where clothes fill space away from the body (a skirt around the legs
+    is no uniform offset of them). Two
     refinements keep every target sound (on the skirt capture: no wrong signs instead of
     0.3-1.4 % of the samples, and half the mean target error, 1-1.7 cm instead of 2-3 cm):
 
