@@ -1059,8 +1059,9 @@ class GaussNewtonTracker:
     Unknowns per frame: a world-frame rotation increment about each of the 24 joints (moving
     that joint's subtree), the pelvis translation and the clothing unknowns (a thickness per
     joint's part, a taper per long limb bone: :func:`clothing_basis`), whose Jacobians follow in
-    closed form from linear blend skinning (no autograd): 107 × 107 normal equations, a few iterations per frame. The body points are those of the
-    clothed surface (the skinned body offset along its normals by the thickness).
+    closed form from linear blend skinning (no autograd): 107 × 107 normal equations, a few
+    iterations per frame. The body points are those of the clothed surface (the skinned body
+    offset along its normals by the thickness).
     The phenotype is the fitter's (fixed after the first frame). Terms, each robust
     (Geman–McClure weights recomputed every iteration):
 
