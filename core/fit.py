@@ -35,7 +35,6 @@ import scipy.ndimage
 import scipy.sparse
 import scipy.spatial
 import torch
-from scipy.spatial.transform import Rotation
 
 from core.body_sdf import BodySDF
 from core.files import write_atomic
@@ -269,7 +268,7 @@ class _Sampler:
             "frames": frames, "points": self.points[rows], "normals": self.normals[rows],
             "point_weights": self.point_weights[rows], "point_vertex": self.point_vertex[rows],
             "off_points": torch.gather(self.off_points[frames], 1, off_rows[..., None].expand(-1, -1, 3)),
-            "off_sdf": torch.gather(self.off_sdf[frames], 1, off_rows[..., None].expand(-1, -1, 2)),
+            "off_sdf": torch.gather(self.off_sdf[frames], 1, off_rows),
             "eik_points": self.canonical["uniform"][eik],
             "body_points": self.canonical["surface"][body], "body_weights": self.canonical["surface_weights"][body],
         }
@@ -307,10 +306,9 @@ def _nearest_body_vertices(data: FitData, bodies: torch.Tensor) -> torch.Tensor:
 
 def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
                        generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """(F, P, 3) posed-space samples far from each frame's surface and (F, P, 2) the lower and
-    upper bounds of their SDF (metres, camera frame; equal for a pseudo ground-truth target),
-    computed once before the fit from the tracked body of each training frame (``bodies``,
-    :func:`posed_bodies`).
+    """(F, P, 3) posed-space samples far from each frame's surface and (F, P) their pseudo
+    ground-truth SDF (metres, camera frame), computed once before the fit from the tracked
+    body of each training frame (``bodies``, :func:`posed_bodies`).
 
     The paper's off-surface term: points far (``off_margin_m``) from the fitted body, with
     its signed distance ``SDF_body`` as the target. Here the body is the *clothed* body the
@@ -330,33 +328,21 @@ def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
       bounds of the distance to the clothed surface.
 
     Points inside the body keep ``SDF_body``.
-
-    A share of the pool (:data:`OVERHANG_SHARE`) holds free space the camera never sees, under
-    overhangs such as a skirt's hem (:func:`_overhang_samples`), with only a lower bound: 0.
     """
     pool = config.off_pool_per_frame
     points = torch.zeros(len(data.frames), pool, 3)
-    sdf = torch.zeros(len(data.frames), pool, 2)
+    sdf = torch.zeros(len(data.frames), pool)
     clothing = None if data.clothing is None else data.clothing.cpu().numpy()
     for k, (posed, frame) in enumerate(zip(bodies, data.frames)):
-        observed = data.frameset.frame(int(frame))[0]
-        up = Rotation.from_rotvec(data.poses[k, 0].cpu().numpy()).apply([0.0, 1.0, 0.0])  # canonical y
-        body = BodySDF(posed, data.body.faces)
-        nearest = scipy.spatial.cKDTree(posed.numpy())
-
-        def clothed_sdf(candidates: torch.Tensor) -> np.ndarray:
-            distance = body.signed_distance(candidates).numpy().astype(np.float64)
-            return distance if clothing is None else distance - clothing[nearest.query(candidates.numpy())[1]]
-
         candidates = _around(posed, pool * 4, generator)
-        bounds = _off_surface_targets(candidates.numpy(), clothed_sdf(candidates), observed, config.off_margin_m)
-        under, under_bounds = _overhang_samples(posed, observed, up, clothed_sdf, pool * OVERHANG_DRAWS,
-                                                config.off_margin_m, generator)
-        share = min(len(under), int(pool * OVERHANG_SHARE))
-        keep = torch.from_numpy(np.flatnonzero(np.isfinite(bounds[:, 0])))
-        keep = keep[torch.randint(len(keep), (pool - share,), generator=generator)]
-        points[k] = torch.cat([candidates[keep], under[:share]])
-        sdf[k] = torch.from_numpy(np.concatenate([bounds[keep.numpy()], under_bounds[:share]])).float()
+        body_sdf = BodySDF(posed, data.body.faces).signed_distance(candidates).numpy().astype(np.float64)
+        if clothing is not None:
+            body_sdf -= clothing[scipy.spatial.cKDTree(posed.numpy()).query(candidates.numpy())[1]]
+        target = _off_surface_targets(candidates.numpy(), body_sdf, data.frameset.frame(int(frame))[0],
+                                      config.off_margin_m)
+        keep = torch.from_numpy(np.flatnonzero(np.isfinite(target)))
+        keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
+        points[k], sdf[k] = candidates[keep], torch.from_numpy(target[keep.numpy()]).float()
     return points, sdf
 
 
@@ -393,66 +379,19 @@ def _around(vertices: torch.Tensor, count: int, generator: torch.Generator) -> t
 
 def _off_surface_targets(candidates: np.ndarray, body_sdf: np.ndarray, observed: np.ndarray,
                          margin: float) -> np.ndarray:
-    """(P, 2) bounds (metres) of the SDF at one frame's candidate points (P, 3), both the
-    target, NaN where a candidate is not used: near the body, or outside it but not seen free
-    (see :func:`_off_surface_pools`). ``body_sdf`` (P,) the fitted body's SDF there,
-    ``observed`` (M, 3) the frame's observed points (camera frame)."""
+    """(P,) pseudo ground-truth SDF (metres) of one frame's candidate points (P, 3), NaN
+    where a candidate is not used: near the body, or outside it but not seen free (see
+    :func:`_off_surface_pools`). ``body_sdf`` (P,) the fitted body's SDF there, ``observed``
+    (M, 3) the frame's observed points (camera frame)."""
     target = body_sdf.copy()
     free = (target > margin) & _seen_free(observed, candidates, margin)
     observed_distance = scipy.spatial.cKDTree(observed).query(candidates[free])[0]
     target[free] = np.minimum(target[free], observed_distance)
     target[~free & (target > -margin)] = np.nan
-    return np.column_stack([target, target])
-
-
-OVERHANG_SHARE = 0.25  # the share of each frame's off-surface pool drawn under overhangs (_overhang_samples)
-OVERHANG_DRAWS = 16    # candidates tried per pool sample for it
-
-
-def _overhang_samples(posed: torch.Tensor, observed: np.ndarray, up: np.ndarray,
-                      clothed_sdf: Callable[[torch.Tensor], np.ndarray], count: int, margin: float,
-                      generator: torch.Generator) -> tuple[torch.Tensor, np.ndarray]:
-    """(N, 3) points under overhangs (:func:`_under_overhang`; camera frame, ``observed`` (M, 3)
-    the frame's points, ``up`` (3,) the body's up) and more than :data:`OVERHANG_TOLERANCE_M`
-    outside the clothed body (``clothed_sdf``), of ``count`` candidates around the posed body
-    (V, 3), in random order, and (N, 2) their SDF bounds (metres): at least 0, at most ∞.
-
-    Few of the candidates around a body lie under a skirt's hem (0.2 % on the skirt capture),
-    so they get their own share of the pool. The tolerance keeps out the points of a limb the
-    tracker fitted a little thin: on the bench captures 1.4-1.5 % of the points under overhangs were
-    inside the true surface, 0.1-0.5 % with it."""
-    candidates = _around(posed, count, generator)
-    candidates = candidates[torch.from_numpy(_under_overhang(observed, candidates.numpy(), up, margin))]
-    candidates = candidates[torch.from_numpy(clothed_sdf(candidates) > OVERHANG_TOLERANCE_M)]
-    return candidates, np.tile([0.0, np.inf], (len(candidates), 1))
+    return target
 
 
 RAY_CELL = 0.006  # camera rays binned by (x/z, y/z) in cells this wide: 1.2 cm at 2 m, twice a FrameSet's point spacing
-
-
-def _ray_grid(observed: np.ndarray) -> tuple[np.ndarray, np.ndarray, Callable[[np.ndarray], np.ndarray]]:
-    """The observed surface's depth per camera-ray cell, as :func:`_seen_free` describes it:
-    (U, V) depth (m, ``inf`` off the person) with each cell the nearest of its 3 × 3
-    neighbourhood, the cells' first corner, and a function from points (P, 3) to their cells
-    (P, 2) in that grid (which may lie off it)."""
-    def ray_cells(xyz: np.ndarray) -> np.ndarray:
-        return np.floor(xyz[:, :2] / xyz[:, 2:3] / RAY_CELL).astype(np.int64)
-
-    seen = ray_cells(observed)
-    corner = seen.min(0) - 1
-    shape = seen.max(0) - corner + 2
-    depth = np.full(shape, np.inf)
-    np.minimum.at(depth, tuple((seen - corner).T), observed[:, 2])
-    depth = scipy.ndimage.minimum_filter(depth, size=3, mode="constant", cval=np.inf)
-    return depth, corner, lambda points: ray_cells(points) - corner
-
-
-def _surface_depth(depth: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """(P,) the grid's depth at cells (P, 2); ``inf`` off the grid."""
-    on_grid = ((cells >= 0) & (cells < depth.shape)).all(1)
-    surface = np.full(len(cells), np.inf)
-    surface[on_grid] = depth[tuple(cells[on_grid].T)]
-    return surface
 
 
 def _seen_free(observed: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
@@ -464,48 +403,20 @@ def _seen_free(observed: np.ndarray, points: np.ndarray, margin: float) -> np.nd
     nearest depth of its 3 × 3 neighbourhood, which closes the gaps between the subsampled
     points and errs towards "not seen free" at the silhouette.
     """
-    depth, _, cells_of = _ray_grid(observed)
-    return points[:, 2] < _surface_depth(depth, cells_of(points)) - margin
+    def ray_cells(xyz: np.ndarray) -> np.ndarray:
+        return np.floor(xyz[:, :2] / xyz[:, 2:3] / RAY_CELL).astype(np.int64)
 
-
-OVERHANG_TOLERANCE_M = 0.01  # how far behind its hider, below the hider's edge and outside the clothed body
-OVERHANG_REACH_CELLS = 8  # ray cells (~10 cm at 2 m) below a hidden point's to look for its hider's lower edge
-
-
-def _under_overhang(observed: np.ndarray, points: np.ndarray, up: np.ndarray, margin: float) -> np.ndarray:
-    """(P,) bool: each of ``points`` (P, 3, camera frame) is hidden behind the observed surface
-    (M, 3) and lies below the lower edge of what hides it, by more than :data:`OVERHANG_TOLERANCE_M`.
-
-    A camera above a skirt's hem never sees the space under the hem: the skirt's front hides
-    it from every side. Each hidden point's ray cell is followed down the image until the
-    observed depth jumps back by more than ``margin`` (the hider's lower edge, with the legs or
-    nothing behind it), within :data:`OVERHANG_REACH_CELLS`; a point behind that edge, lower
-    than it (along the body's ``up``, (3,)) and in front of what the ray just past the edge
-    sees is taken for free space, as if every overhang had a flat underside at its edge. The
-    fit would otherwise close the hem anywhere below it and web the legs to it. A hand in front
-    of the body is no such overhang: the ray past its edge sees the body in front of the point.
-    """
-    depth, corner, cells_of = _ray_grid(observed)
-    cells = cells_of(points)
-    rows = np.flatnonzero(points[:, 2] > _surface_depth(depth, cells) + OVERHANG_TOLERANCE_M)
-    start = cells[rows]
-    above_depth = _surface_depth(depth, start)
-    found = np.zeros(len(rows), bool)
-    edge_row = np.zeros(len(rows), np.int64)  # the hider's last row, counted down from the start cell
-    beyond_depth = np.zeros(len(rows))  # the observed depth just past the edge
-    for step in range(1, OVERHANG_REACH_CELLS + 1):
-        depth_here = _surface_depth(depth, start + [0, step])
-        edge = ~found & np.isfinite(above_depth) & (depth_here > above_depth + margin)
-        edge_row[edge], beyond_depth[edge] = step - 2, depth_here[edge]  # step − 1: the grid dilated it by a cell
-        found |= edge
-        above_depth = np.where(found, above_depth, depth_here)
-    rows, start, edge_depth, beyond_depth = rows[found], start[found], above_depth[found], beyond_depth[found]
-    ray = (start + np.column_stack([np.zeros(len(rows), np.int64), edge_row[found]]) + corner + 0.5) * RAY_CELL
-    edge_point = np.column_stack([ray * edge_depth[:, None], edge_depth])
-    under = np.zeros(len(points), bool)
-    under[rows] = (((points[rows] - edge_point) @ up < -OVERHANG_TOLERANCE_M)
-                   & (points[rows, 2] > edge_point[:, 2]) & (points[rows, 2] < beyond_depth - OVERHANG_TOLERANCE_M))
-    return under
+    seen = ray_cells(observed)
+    corner = seen.min(0) - 1
+    shape = seen.max(0) - corner + 2
+    depth = np.full(shape, np.inf)
+    np.minimum.at(depth, tuple((seen - corner).T), observed[:, 2])
+    depth = scipy.ndimage.minimum_filter(depth, size=3, mode="constant", cval=np.inf)
+    query = ray_cells(points) - corner
+    on_grid = ((query >= 0) & (query < shape)).all(1)
+    surface = np.full(len(points), np.inf)
+    surface[on_grid] = depth[tuple(query[on_grid].T)]
+    return points[:, 2] < surface - margin
 
 
 def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,

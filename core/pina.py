@@ -12,9 +12,7 @@ eq. 9–12, per frame i):
 * ``sdf``      ``|SDF(x_d)|`` on observed points (on-surface), each weighted by the surface
   area its pixel covers (see :func:`core.fit.surface_area_weights`),
 * ``normal``   ``‖n_obs − n_d‖`` with ``n_d = Σ w_j R_j ∇f_sdf(x_c)`` normalised,
-* ``off``      ``|SDF(x_d) − SDF_body(x_d)|`` on points far from the fitted body, and how far
-  SDF(x_d) falls below 0 on points of free space under overhangs (see
-  :func:`core.fit._overhang_samples`): each point's SDF held between two bounds,
+* ``off``      ``|SDF(x_d) − SDF_body(x_d)|`` on points far from the fitted body,
 * ``eikonal``  ``(‖∇f_sdf(x_c)‖ − 1)²`` in canonical space,
 * ``skinning`` ``‖f_w(v) − w_body(v)‖²`` at the body's canonical surface (early only),
 * ``smooth``   ``‖δ_i − δ_{i+1}‖²`` between consecutive frames' pose corrections,
@@ -138,9 +136,9 @@ class PinaModel(nn.Module):
         observed points and normals (camera frame), ``point_weights`` (B, N) their weights
         (:func:`core.fit.surface_area_weights`), ``point_vertex`` (B, N) long their nearest
         vertex of the tracked body (:meth:`surface_starts`); ``off_points`` (B, M, 3) and
-        ``off_sdf`` (B, M, 2) off-surface samples with the lower and upper bounds of their SDF;
-        ``eik_points`` (K, 3) canonical samples; ``body_points`` (L, 3), ``body_weights`` (L, 24)
-        canonical body surface samples with the body model's weights.
+        ``off_sdf`` (B, M) off-surface samples with their body SDF; ``eik_points`` (K, 3)
+        canonical samples; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
+        surface samples with the body model's weights.
         """
         pose, trans = self.poses(batch["frames"])
         tfs = self.transforms(pose, trans)
@@ -152,7 +150,7 @@ class PinaModel(nn.Module):
         losses = {
             "sdf": _masked_mean(on.sdf.abs(), on.valid, batch["point_weights"]),
             "normal": self._normal_loss(on, batch["normals"], tfs),
-            "off": _masked_mean(_outside(off.sdf, batch["off_sdf"]), off.valid),
+            "off": _masked_mean((off.sdf - batch["off_sdf"]).abs(), off.valid),
         }
         if networks:
             eik_points = torch.cat([batch["eik_points"], on.xc[on.valid].detach()[: len(batch["eik_points"])]])
@@ -215,12 +213,6 @@ class PinaModel(nn.Module):
         if optimise_pose:
             groups.append({"params": [self.pose_delta, self.trans_delta], "lr": pose_lr, "name": "pose"})
         return groups
-
-
-def _outside(values: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
-    """How far each of ``values`` (...) lies outside its interval ``bounds`` (..., 2: lower,
-    upper): ``|value − target|`` where both bounds are the target."""
-    return torch.relu(bounds[..., 0] - values) + torch.relu(values - bounds[..., 1])
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:

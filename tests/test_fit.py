@@ -12,8 +12,8 @@ from capture.synthetic import SyntheticSource, write_synthetic_capture
 from core.avatar import AVATAR_FILE, Avatar, AvatarError
 from core.body import BodyModel
 from core.body_sdf import BodySDF
-from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, _under_overhang,
-                      diffused_weights, fit, posed_bodies, surface_area_weights)
+from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, diffused_weights, fit,
+                      posed_bodies, surface_area_weights)
 from core.frameset import build_frameset
 from core.pina import PinaModel, canonical_body
 from core.pipeline import CANONICAL_MESH, DRAFT_FOLDER, REFINED_POSES, fit_recording, trained_avatar
@@ -208,38 +208,15 @@ def test_free_space_is_in_front_of_the_observed_surface_or_off_the_person():
     assert _seen_free(wall, queries, margin=0.05).tolist() == [True, False, False, True]
 
 
-def test_space_under_an_overhang_is_free_down_to_what_the_rays_below_its_edge_see():
-    """A camera 0.6 m above a skirt's hem: a 'skirt' wall 2 m away whose lower edge is 0.6 m
-    below the camera (y down), 'legs' 2.4 m away below it. Behind the hem and below its edge is
-    free; behind the hem but above its edge (inside the skirt) or behind the legs is not."""
-    def wall(depth: float, low: float, high: float) -> np.ndarray:  # rows of y/z in [low, high), 5 mm apart
-        x, slope = np.meshgrid(np.arange(-0.2, 0.2, 0.005), np.arange(low, high, 0.005 / depth))
-        return np.column_stack([x.ravel(), slope.ravel() * depth, np.full(x.size, depth)])
-
-    observed = np.concatenate([wall(2.0, 0.1, 0.3), wall(2.4, 0.3, 0.45)])
-    queries = np.array([[0.0, 0.64, 2.15],    # 3 cm below the edge, behind it and in front of the legs: free
-                        [0.0, 0.58, 2.05],    # behind the skirt, 2.5 cm above its edge: inside it, maybe
-                        [0.0, 0.725, 2.45],   # below the edge but behind the legs: hidden by them
-                        [0.0, 0.30, 2.10]])   # behind the skirt, no edge within reach below
-    assert not _seen_free(observed, queries, margin=0.05).any()  # all hidden
-    under = _under_overhang(observed, queries, up=np.array([0.0, -1.0, 0.0]), margin=0.05)
-    assert under.tolist() == [True, False, False, False]
-
-
 def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_model):
-    points, bounds = _off_surface_pools(data, posed_bodies(data, body_model), TINY, torch.Generator().manual_seed(0))
-    assert points.shape == (4, TINY.off_pool_per_frame, 3) and bounds.shape == (*points.shape[:2], 2)
-    lower, upper = bounds.unbind(-1)
-    assert (lower <= upper).all()
-    assert (upper[upper <= 0] < -TINY.off_margin_m).all()  # inside the body: far inside it, an exact target
-    assert torch.equal(lower[upper <= 0], upper[upper <= 0])
+    points, sdf = _off_surface_pools(data, posed_bodies(data, body_model), TINY, torch.Generator().manual_seed(0))
+    assert points.shape == (4, TINY.off_pool_per_frame, 3) and sdf.shape == points.shape[:2]
+    assert (sdf[sdf <= 0] < -TINY.off_margin_m).all()  # inside the body: far inside it
     for k in range(4):
         observed = torch.from_numpy(data.frameset.frame(k)[0])
         nearest = torch.cdist(points[k], observed).min(1).values
-        target = (upper[k] > 0) & torch.isfinite(upper[k])
-        assert torch.equal(lower[k][target], upper[k][target])
-        assert (upper[k][target] <= nearest[target] + 1e-5).all()
-        assert (lower[k][torch.isinf(upper[k])] == 0).all()  # free space under an overhang: SDF ≥ 0
+        outside = sdf[k] > 0
+        assert (sdf[k][outside] <= nearest[outside] + 1e-5).all()
 
 
 def test_observed_points_find_from_their_body_vertex_the_root_the_nine_bones_find(data, body_model, tmp_path):
@@ -266,19 +243,15 @@ def test_observed_points_find_from_their_body_vertex_the_root_the_nine_bones_fin
 
 def test_off_surface_targets_are_those_of_the_clothed_body_the_tracker_fitted(data, body_model):
     """With a 3 cm garment over the whole body, no point within the margin of the garment's
-    outside gets an exact target and none inside it a lower bound above zero, and the targets
-    inside are 3 cm deeper than the skin's."""
+    outside counts as free space, and the targets inside are 3 cm deeper than the skin's."""
     clothed = replace(data, clothing=torch.full((len(data.body.vertices),), 0.03))
-    points, bounds = _off_surface_pools(clothed, posed_bodies(clothed, body_model), TINY, torch.Generator().manual_seed(0))
-    lower, upper = bounds.unbind(-1)
+    points, sdf = _off_surface_pools(clothed, posed_bodies(clothed, body_model), TINY, torch.Generator().manual_seed(0))
     for k in range(4):
         posed = body_model.forward(data.poses[k:k + 1], data.trans[k:k + 1], data.body.phenotype).vertices[0]
         skin = BodySDF(posed, data.body.faces).signed_distance(points[k])
-        exact, bounded = (lower[k] == upper[k]) & (upper[k] > 0), lower[k] < upper[k]
-        assert (skin[exact] > TINY.off_margin_m + 0.03 - 1e-4).all()
-        assert (skin[bounded] > 0.03 - 1e-4).all()
-        inside = upper[k] <= 0
-        assert torch.allclose(upper[k][inside], skin[inside] - 0.03, atol=1e-4)
+        outside = sdf[k] > 0
+        assert (skin[outside] > TINY.off_margin_m + 0.03 - 1e-4).all()
+        assert torch.allclose(sdf[k][~outside], skin[~outside] - 0.03, atol=1e-4)
 
 
 def test_depth_drift_counts_the_corrections_along_the_camera_rays_only(data, body_model):
