@@ -16,8 +16,8 @@ from capture.subjects import SUBJECTS, BodySubject
 from capture.synthetic import CameraPlacement, SyntheticSource
 from core.body import PHENOTYPE_LABELS, BodyModel
 from core.pointcloud import PointCloud, SegmentationOptions, occluded_clusters, person_cloud, person_cloud_and_floor
-from core.pose_fit import (CAMERA_UP, CLOTHING_PARAMS, TAPERED_JOINTS, GaussNewtonTracker, clothing_basis, PoseFitOptions, PoseFitter, apply_step, FrameState,
-                           make_observation, midway, upright_facing_camera)
+from core.pose_fit import (CAMERA_UP, CLOTHING_PARAMS, TAPERED_JOINTS, FrameState, GaussNewtonTracker, PoseFitOptions,
+                           PoseFitter, apply_step, clothing_basis, make_observation, midway, upright_facing_camera)
 from core.skeleton import JOINT_INDEX, NUM_JOINTS
 from core.pose_init import (FrameStatus, PoseInitError, PoseTrack, fit_pose_track, fit_recording_poses,
                             interpolate_invalid, load_cached, poses_path)
@@ -133,7 +133,8 @@ def test_a_limb_taper_thickens_the_clothing_along_its_bone_and_keeps_the_part_me
     assert np.ptp(along_bone) > 0.5
     ends = basis.bounded[basis.bounded[:, knee] == 1.0]
     assert len(ends) == 2 and ends[0, column] < 0.0 < ends[1, column]
-    assert (basis.bounded[:, [NUM_JOINTS + k for k in range(len(TAPERED_JOINTS))]].any(1).sum() == 2 * len(TAPERED_JOINTS))
+    taper_columns = [NUM_JOINTS + k for k in range(len(TAPERED_JOINTS))]
+    assert basis.bounded[:, taper_columns].any(1).sum() == 2 * len(TAPERED_JOINTS)
 
 
 def test_gauss_newton_jacobians_match_finite_differences(body):
