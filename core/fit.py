@@ -35,6 +35,7 @@ import scipy.ndimage
 import scipy.sparse
 import scipy.spatial
 import torch
+from scipy.spatial.transform import Rotation
 
 from core.body_sdf import BodySDF
 from core.files import write_atomic
@@ -62,12 +63,14 @@ class LossWeights:
     Depth 3000 (m²; :meth:`core.pina.PinaModel.depth_drift`): a 5 mm drift of the joints along
     the camera rays costs what 0.75 mm of mean |SDF| does. Fast fits on the same poses,
     0 → 3000 → 10000: trousers IoU 0.841 → 0.859 → 0.861 (pose optimisation off: 0.862),
-    top 0.879 → 0.881 → 0.874.
+    top 0.879 → 0.881 → 0.874. Free 4 (:func:`_free_space_pools`): about what the points under
+    a skirt's hem weighed when they were a share of the off-surface pool; 10 scored the same.
     """
 
     sdf: float = 100.0
     normal: float = 1.0
     off: float = 30.0
+    free: float = 4.0
     eikonal: float = 1.0
     skinning: float = 10.0
     smooth: float = 10.0
@@ -103,6 +106,8 @@ class FitConfig:
     points_per_frame: int = 1024     # observed points per frame per step
     off_points_per_frame: int = 128  # 92 % find a root (see _around): what 256 uniform ones did, 15 % faster
     off_pool_per_frame: int = 2048   # precomputed off-surface samples per frame
+    free_points_per_frame: int = 16  # free-space points under hems per frame per step (_free_space_pools)
+    free_pool_per_frame: int = 256
     off_margin_m: float = 0.05       # "far from the surface": |SDF_body| and the gap to the observed one above this
     grazing_cos_min: float = 0.15    # observed points weigh 1/max(|cos|, this) (see surface_area_weights); fast fits,
                                      # IoU / Chamfer, by pixel → 0.3 → 0.15: skirt 0.828-0.837 / 1.04-1.09 cm →
@@ -129,8 +134,8 @@ def _preset(**changes) -> FitConfig:
 
 PRESETS: dict[str, FitConfig] = {
     "tiny": _preset(max_frames=4, pretrain_iterations=2, iterations=2, frames_per_step=2, points_per_frame=64,
-                    off_points_per_frame=32, off_pool_per_frame=128, eikonal_points=64, body_points=64,
-                    pretrain_points=256, checkpoint_every=1),
+                    off_points_per_frame=32, off_pool_per_frame=128, free_pool_per_frame=32, eikonal_points=64,
+                    body_points=64, pretrain_points=256, checkpoint_every=1),
     # fast: 100 + 500 iterations instead of 200 + 600 (bench/fit_bench.py --presets fast, 300-frame captures, on a
     # 2-core machine where the 800 took 3.6 min to fit + 18 s to mesh): fit 2.1-2.7 min, IoU / Chamfer / NC skirt
     # 0.851 / 0.94 / 0.925 -> 0.850 / 0.96 / 0.923, trousers 0.870 / 0.57 / 0.955 -> 0.868 / 0.60 / 0.952, top
@@ -235,6 +240,8 @@ class _Sampler:
         self.count = torch.from_numpy(fs.offsets[data.frames + 1] - fs.offsets[data.frames]).to(device)
         self.off_points, self.off_sdf = _off_surface_pools(data, bodies, config, self.generator)
         self.off_points, self.off_sdf = self.off_points.to(device), self.off_sdf.to(device)
+        free_stream = torch.Generator().manual_seed(config.seed + 1)
+        self.free_points, self.free_real = (t.to(device) for t in _free_space_pools(data, bodies, config, free_stream))
         self.canonical = _canonical_pool(data.body, model, config.pretrain_points * 16, self.generator)
         self.canonical = {k: v.to(device) for k, v in self.canonical.items()}
         self.poses = data.poses.to(device)
@@ -262,6 +269,9 @@ class _Sampler:
                   * self.count[frames, None]).long()
         rows = self.start[frames, None] + offset
         off_rows = self._randint(self.off_points.shape[1], (count, off_points))
+        # the free-space rows reuse the off-surface ones (uniform too): the stream stays as it was without them
+        free_count = min(off_points, max(1, c.free_points_per_frame * c.frames_per_step // count))
+        free_rows = off_rows[:, :free_count] % self.free_points.shape[1]
         eik = self._randint(len(self.canonical["uniform"]), (c.eikonal_points,))
         body = self._randint(len(self.canonical["surface"]), (c.body_points,))
         return {
@@ -269,6 +279,8 @@ class _Sampler:
             "point_weights": self.point_weights[rows], "point_vertex": self.point_vertex[rows],
             "off_points": torch.gather(self.off_points[frames], 1, off_rows[..., None].expand(-1, -1, 3)),
             "off_sdf": torch.gather(self.off_sdf[frames], 1, off_rows),
+            "free_points": torch.gather(self.free_points[frames], 1, free_rows[..., None].expand(-1, -1, 3)),
+            "free_real": torch.gather(self.free_real[frames], 1, free_rows),
             "eik_points": self.canonical["uniform"][eik],
             "body_points": self.canonical["surface"][body], "body_weights": self.canonical["surface_weights"][body],
         }
@@ -346,6 +358,48 @@ def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
     return points, sdf
 
 
+FREE_DRAWS = 64  # candidates per free-space pool sample (skirt capture: 0.8 % qualify, 64-211 a frame; 2.6 s a 100)
+FREE_HEM_M = 0.03  # how far outside the (naked) body an overhang's edge lies: a garment's hem, not a limb
+FREE_CLEARANCE_M = 0.01  # how far outside the clothed body a free-space sample lies
+
+
+def _free_space_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
+                      generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(F, Q, 3) posed-space points of free space no frame sees, under each training frame's
+    garment hems (camera frame), and (F, Q) bool which of them are real (a frame with fewer
+    repeats them; one with none has none): the ``free`` term holds their SDF at or above 0.
+
+    The camera (a metre up, looking down) never sees under a skirt's hem: its front hides that
+    space from every side as the person turns, so no off-surface target (:func:`_off_surface_pools`
+    keeps only what a frame saw free) holds it, and the fit closed the skirt a few centimetres
+    below its hem and webbed the shins to it. Candidates around the body (:func:`_around`) are
+    kept when they lie under an overhang (:func:`_under_overhang`) whose edge is more than
+    :data:`FREE_HEM_M` outside the body (a hem, not a chin, an arm or a hand, which lie on the
+    body) and more than :data:`FREE_CLEARANCE_M` outside the clothed body. Their own pool and
+    random stream leave the off-surface pool and the batches as they were.
+    """
+    pool = config.free_pool_per_frame
+    points = torch.zeros(len(data.frames), pool, 3)
+    real = torch.zeros(len(data.frames), pool, dtype=torch.bool)
+    clothing = None if data.clothing is None else data.clothing.cpu().numpy()
+    for k, (posed, frame) in enumerate(zip(bodies, data.frames)):
+        body = BodySDF(posed, data.body.faces)
+        up = Rotation.from_rotvec(data.poses[k, 0].cpu().numpy()).apply([0.0, 1.0, 0.0])  # canonical y, posed
+        candidates = _around(posed, pool * FREE_DRAWS, generator)
+        under, edges = _under_overhang(data.frameset.frame(int(frame))[0], candidates.numpy(), up,
+                                       config.off_margin_m)
+        candidates, edges = candidates[torch.from_numpy(under)], torch.from_numpy(edges[under]).float()
+        candidates = candidates[body.signed_distance(edges) > FREE_HEM_M]
+        clearance = body.signed_distance(candidates).numpy()
+        if clothing is not None:
+            clearance -= clothing[scipy.spatial.cKDTree(posed.numpy()).query(candidates.numpy())[1]]
+        candidates = candidates[torch.from_numpy(clearance > FREE_CLEARANCE_M)]
+        if len(candidates):
+            points[k] = candidates[torch.arange(pool) % len(candidates)]
+            real[k, :min(pool, len(candidates))] = True
+    return points, real
+
+
 def surface_area_weights(points: torch.Tensor, normals: torch.Tensor, cos_min: float) -> torch.Tensor:
     """(P,) weight of each observed point (P, 3) with normal (P, 3), camera frame: the
     surface area its pixel covers, ``1 / max(|cos θ|, cos_min)`` with θ between the normal
@@ -394,15 +448,11 @@ def _off_surface_targets(candidates: np.ndarray, body_sdf: np.ndarray, observed:
 RAY_CELL = 0.006  # camera rays binned by (x/z, y/z) in cells this wide: 1.2 cm at 2 m, twice a FrameSet's point spacing
 
 
-def _seen_free(observed: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
-    """(P,) bool: each of ``points`` (P, 3) lies at least ``margin`` metres in front of the
-    observed surface ``observed`` (M, 3) along its camera ray, or on a ray that misses the
-    person (camera frame: camera at the origin, z forward).
-
-    The observed depth is kept per ray cell (the nearest point's), then each cell takes the
-    nearest depth of its 3 × 3 neighbourhood, which closes the gaps between the subsampled
-    points and errs towards "not seen free" at the silhouette.
-    """
+def _ray_grid(observed: np.ndarray) -> tuple[np.ndarray, np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+    """The observed surface's depth per camera-ray cell, as :func:`_seen_free` describes it:
+    (U, V) depth (m, ``inf`` off the person) with each cell the nearest of its 3 × 3
+    neighbourhood, the cells' first corner, and a function from points (P, 3) to their cells
+    (P, 2) in that grid (which may lie off it). U runs with x (right), V with y (down)."""
     def ray_cells(xyz: np.ndarray) -> np.ndarray:
         return np.floor(xyz[:, :2] / xyz[:, 2:3] / RAY_CELL).astype(np.int64)
 
@@ -412,11 +462,74 @@ def _seen_free(observed: np.ndarray, points: np.ndarray, margin: float) -> np.nd
     depth = np.full(shape, np.inf)
     np.minimum.at(depth, tuple((seen - corner).T), observed[:, 2])
     depth = scipy.ndimage.minimum_filter(depth, size=3, mode="constant", cval=np.inf)
-    query = ray_cells(points) - corner
-    on_grid = ((query >= 0) & (query < shape)).all(1)
-    surface = np.full(len(points), np.inf)
-    surface[on_grid] = depth[tuple(query[on_grid].T)]
-    return points[:, 2] < surface - margin
+    return depth, corner, lambda points: ray_cells(points) - corner
+
+
+def _surface_depth(depth: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """(P,) the ray grid's depth (:func:`_ray_grid`) at cells (P, 2); ``inf`` off the grid."""
+    on_grid = ((cells >= 0) & (cells < depth.shape)).all(1)
+    surface = np.full(len(cells), np.inf)
+    surface[on_grid] = depth[tuple(cells[on_grid].T)]
+    return surface
+
+
+def _seen_free(observed: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
+    """(P,) bool: each of ``points`` (P, 3) lies at least ``margin`` metres in front of the
+    observed surface ``observed`` (M, 3) along its camera ray, or on a ray that misses the
+    person (camera frame: camera at the origin, z forward).
+
+    The observed depth is kept per ray cell (the nearest point's), then each cell takes the
+    nearest depth of its 3 × 3 neighbourhood, which closes the gaps between the subsampled
+    points and errs towards "not seen free" at the silhouette.
+    """
+    depth, _, cells_of = _ray_grid(observed)
+    return points[:, 2] < _surface_depth(depth, cells_of(points)) - margin
+
+
+OVERHANG_TOLERANCE_M = 0.01  # how far behind its hider and in front of what the ray past the hider's edge sees
+OVERHANG_BELOW_EDGE_M = 0.004  # how far below the hider's edge
+OVERHANG_REACH_CELLS = 8  # ray cells (~10 cm at 2 m) below a hidden point's to look for its hider's lower edge
+
+
+def _under_overhang(observed: np.ndarray, points: np.ndarray, up: np.ndarray,
+                    margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(P,) bool: each of ``points`` (P, 3, camera frame) is hidden behind the observed surface
+    (M, 3) and lies below the lower edge of what hides it; and (P, 3) that edge's point (NaN
+    where not).
+
+    A camera above a skirt's hem never sees the space under the hem: the skirt's front hides
+    it from every side. Each hidden point's ray cell is followed down the image until the
+    observed depth jumps back by more than ``margin`` (the hider's lower edge, with the legs or
+    nothing behind it), within :data:`OVERHANG_REACH_CELLS`; a point behind that edge, lower
+    than it (along the body's ``up``, (3,)) and in front of what the ray just past the edge
+    sees is taken for free space, as if every overhang had a flat underside at its edge. A
+    hand in front of the body is no such overhang: the ray past its edge sees the body in
+    front of the point.
+    """
+    depth, corner, cells_of = _ray_grid(observed)
+    cells = cells_of(points)
+    rows = np.flatnonzero(points[:, 2] > _surface_depth(depth, cells) + OVERHANG_TOLERANCE_M)
+    start = cells[rows]
+    above_depth = _surface_depth(depth, start)
+    found = np.zeros(len(rows), bool)
+    edge_row = np.zeros(len(rows), np.int64)  # the hider's last row, counted down from the start cell
+    beyond_depth = np.zeros(len(rows))  # the observed depth just past the edge
+    for step in range(1, OVERHANG_REACH_CELLS + 1):
+        depth_here = _surface_depth(depth, start + [0, step])
+        edge = ~found & np.isfinite(above_depth) & (depth_here > above_depth + margin)
+        edge_row[edge], beyond_depth[edge] = step - 2, depth_here[edge]  # step − 1: the grid dilated it by a cell
+        found |= edge
+        above_depth = np.where(found, above_depth, depth_here)
+    rows, start, edge_depth, beyond_depth = rows[found], start[found], above_depth[found], beyond_depth[found]
+    ray = (start + np.column_stack([np.zeros(len(rows), np.int64), edge_row[found]]) + corner + 0.5) * RAY_CELL
+    edge_point = np.column_stack([ray * edge_depth[:, None], edge_depth])
+    below = (((points[rows] - edge_point) @ up < -OVERHANG_BELOW_EDGE_M) & (points[rows, 2] > edge_point[:, 2])
+             & (points[rows, 2] < beyond_depth - OVERHANG_TOLERANCE_M))
+    under = np.zeros(len(points), bool)
+    under[rows[below]] = True
+    edges = np.full((len(points), 3), np.nan)
+    edges[rows[below]] = edge_point[below]
+    return under, edges
 
 
 def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,

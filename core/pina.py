@@ -13,6 +13,8 @@ eq. 9–12, per frame i):
   area its pixel covers (see :func:`core.fit.surface_area_weights`),
 * ``normal``   ``‖n_obs − n_d‖`` with ``n_d = Σ w_j R_j ∇f_sdf(x_c)`` normalised,
 * ``off``      ``|SDF(x_d) − SDF_body(x_d)|`` on points far from the fitted body,
+* ``free``     ``max(0, −SDF(x_d))`` on points of free space no frame sees, under garment
+  hems (not in the paper; see :func:`core.fit._free_space_pools`),
 * ``eikonal``  ``(‖∇f_sdf(x_c)‖ − 1)²`` in canonical space,
 * ``skinning`` ``‖f_w(v) − w_body(v)‖²`` at the body's canonical surface (early only),
 * ``smooth``   ``‖δ_i − δ_{i+1}‖²`` between consecutive frames' pose corrections,
@@ -136,7 +138,8 @@ class PinaModel(nn.Module):
         observed points and normals (camera frame), ``point_weights`` (B, N) their weights
         (:func:`core.fit.surface_area_weights`), ``point_vertex`` (B, N) long their nearest
         vertex of the tracked body (:meth:`surface_starts`); ``off_points`` (B, M, 3) and
-        ``off_sdf`` (B, M) off-surface samples with their body SDF; ``eik_points`` (K, 3)
+        ``off_sdf`` (B, M) off-surface samples with their body SDF; ``free_points`` (B, Q, 3)
+        free space under hems, ``free_real`` (B, Q) bool those that are real; ``eik_points`` (K, 3)
         canonical samples; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
         surface samples with the body model's weights.
         """
@@ -146,11 +149,16 @@ class PinaModel(nn.Module):
         condition = pose_condition(pose).detach()
         starts = self.surface_starts(batch["point_vertex"], batch["points"], tfs)
         on = posed_sdf(self.sdf, self.deformer, batch["points"], tfs, condition, with_gradient=True, starts=starts)
-        off = posed_sdf(self.sdf, self.deformer, batch["off_points"], tfs, condition)
+        off_count = batch["off_points"].shape[1]  # one root search for the off-surface and free-space points
+        away = posed_sdf(self.sdf, self.deformer, torch.cat([batch["off_points"], batch["free_points"]], 1), tfs,
+                         condition)
+        off_sdf, free_sdf = away.sdf[:, :off_count], away.sdf[:, off_count:]
+        off_valid, free_valid = away.valid[:, :off_count], away.valid[:, off_count:] & batch["free_real"]
         losses = {
             "sdf": _masked_mean(on.sdf.abs(), on.valid, batch["point_weights"]),
             "normal": self._normal_loss(on, batch["normals"], tfs),
-            "off": _masked_mean((off.sdf - batch["off_sdf"]).abs(), off.valid),
+            "off": _masked_mean((off_sdf - batch["off_sdf"]).abs(), off_valid),
+            "free": _masked_mean(torch.relu(-free_sdf), free_valid),
         }
         if networks:
             eik_points = torch.cat([batch["eik_points"], on.xc[on.valid].detach()[: len(batch["eik_points"])]])

@@ -12,8 +12,8 @@ from capture.synthetic import SyntheticSource, write_synthetic_capture
 from core.avatar import AVATAR_FILE, Avatar, AvatarError
 from core.body import BodyModel
 from core.body_sdf import BodySDF
-from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, diffused_weights, fit,
-                      posed_bodies, surface_area_weights)
+from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, _under_overhang,
+                      diffused_weights, fit, posed_bodies, surface_area_weights)
 from core.frameset import build_frameset
 from core.pina import PinaModel, canonical_body
 from core.pipeline import CANONICAL_MESH, DRAFT_FOLDER, REFINED_POSES, fit_recording, trained_avatar
@@ -206,6 +206,53 @@ def test_free_space_is_in_front_of_the_observed_surface_or_off_the_person():
                         [0.0, 0.0, 2.5],    # behind it: hidden, maybe filled
                         [0.5, 0.0, 2.5]])   # on a ray that misses the patch: seen free
     assert _seen_free(wall, queries, margin=0.05).tolist() == [True, False, False, True]
+
+
+def test_space_under_an_overhang_is_free_down_to_what_the_rays_below_its_edge_see():
+    """A camera 0.6 m above a skirt's hem: a 'skirt' wall 2 m away whose lower edge is 0.6 m
+    below the camera (y down), 'legs' 2.4 m away below it. Behind the hem and below its edge is
+    free; behind the hem but above its edge (inside the skirt) or behind the legs is not."""
+    def wall(depth: float, low: float, high: float) -> np.ndarray:  # rows of y/z in [low, high), 5 mm apart
+        x, slope = np.meshgrid(np.arange(-0.2, 0.2, 0.005), np.arange(low, high, 0.005 / depth))
+        return np.column_stack([x.ravel(), slope.ravel() * depth, np.full(x.size, depth)])
+
+    observed = np.concatenate([wall(2.0, 0.1, 0.3), wall(2.4, 0.3, 0.45)])
+    queries = np.array([[0.0, 0.64, 2.15],    # 3 cm below the edge, behind it and in front of the legs: free
+                        [0.0, 0.58, 2.05],    # behind the skirt, 2.5 cm above its edge: inside it, maybe
+                        [0.0, 0.725, 2.45],   # below the edge but behind the legs: hidden by them
+                        [0.0, 0.30, 2.10]])   # behind the skirt, no edge within reach below
+    assert not _seen_free(observed, queries, margin=0.05).any()  # all hidden
+    under, edges = _under_overhang(observed, queries, up=np.array([0.0, -1.0, 0.0]), margin=0.05)
+    assert under.tolist() == [True, False, False, False]
+    # the hider's edge: the skirt's lowest row, 2 m away, within a ray cell (1.2 cm at 2 m)
+    assert edges[0, 2] == pytest.approx(2.0) and edges[0, 1] == pytest.approx(0.6, abs=0.013)
+    assert np.isnan(edges[1:]).all()
+
+
+def test_free_space_points_leave_the_off_surface_pool_and_batches_as_they_were(data, body_model, monkeypatch):
+    """The free-space pool draws from its own random stream and its batch rows reuse the
+    off-surface ones, so a fit with it samples the very points a fit without it does; a frame
+    with no free space under a hem adds nothing to the ``free`` term."""
+    import core.fit
+    from core.fit import _Sampler
+
+    model = PinaModel(TINY.model, data.body, data.poses, data.trans, body_model.skinning_transforms)
+    with_free = _Sampler(data, model, TINY, body_model, torch.device("cpu"))
+    batch = with_free.batch()
+
+    def nothing(data, bodies, config, generator):
+        return torch.zeros(len(data.frames), config.free_pool_per_frame, 3), torch.zeros(
+            len(data.frames), config.free_pool_per_frame, dtype=torch.bool)
+
+    monkeypatch.setattr(core.fit, "_free_space_pools", nothing)
+    without = _Sampler(data, model, TINY, body_model, torch.device("cpu"))
+    plain = without.batch()
+    for key in ("frames", "points", "off_points", "off_sdf", "eik_points", "body_points"):
+        assert torch.equal(batch[key], plain[key]), key
+    assert batch["free_points"].shape == (TINY.frames_per_step, TINY.free_points_per_frame, 3)
+    assert not plain["free_real"].any()
+    losses = model.loss_dict(plain)
+    assert losses["free"].item() == 0.0 and losses["free"].requires_grad
 
 
 def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_model):
