@@ -347,15 +347,23 @@ def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
     clothing = None if data.clothing is None else data.clothing.cpu().numpy()
     for k, (posed, frame) in enumerate(zip(bodies, data.frames)):
         candidates = _around(posed, pool * 4, generator)
-        body_sdf = BodySDF(posed, data.body.faces).signed_distance(candidates).numpy().astype(np.float64)
-        if clothing is not None:
-            body_sdf -= clothing[scipy.spatial.cKDTree(posed.numpy()).query(candidates.numpy())[1]]
+        body_sdf = _clothed_sdf(BodySDF(posed, data.body.faces), posed, clothing, candidates)
         target = _off_surface_targets(candidates.numpy(), body_sdf, data.frameset.frame(int(frame))[0],
                                       config.off_margin_m)
         keep = torch.from_numpy(np.flatnonzero(np.isfinite(target)))
         keep = keep[torch.randint(len(keep), (pool,), generator=generator)]
         points[k], sdf[k] = candidates[keep], torch.from_numpy(target[keep.numpy()]).float()
     return points, sdf
+
+
+def _clothed_sdf(body: BodySDF, posed: torch.Tensor, clothing: np.ndarray | None, points: torch.Tensor) -> np.ndarray:
+    """(P,) signed distance (metres, float64) of points (P, 3) to the clothed body the pose
+    tracker fitted: the posed body's (``body`` of the vertices ``posed`` (V, 3)) minus the
+    clothing thickness (V,) at the nearest vertex (none: the body's own)."""
+    distance = body.signed_distance(points).numpy().astype(np.float64)
+    if clothing is not None:
+        distance -= clothing[scipy.spatial.cKDTree(posed.numpy()).query(points.numpy())[1]]
+    return distance
 
 
 FREE_DRAWS = 64  # candidates per free-space pool sample (skirt capture: 0.8 % qualify, 64-211 a frame; 2.6 s a 100)
@@ -390,10 +398,7 @@ def _free_space_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
                                        config.off_margin_m)
         candidates, edges = candidates[torch.from_numpy(under)], torch.from_numpy(edges[under]).float()
         candidates = candidates[body.signed_distance(edges) > FREE_HEM_M]
-        clearance = body.signed_distance(candidates).numpy()
-        if clothing is not None:
-            clearance -= clothing[scipy.spatial.cKDTree(posed.numpy()).query(candidates.numpy())[1]]
-        candidates = candidates[torch.from_numpy(clearance > FREE_CLEARANCE_M)]
+        candidates = candidates[torch.from_numpy(_clothed_sdf(body, posed, clothing, candidates) > FREE_CLEARANCE_M)]
         if len(candidates):
             points[k] = candidates[torch.arange(pool) % len(candidates)]
             real[k, :min(pool, len(candidates))] = True
