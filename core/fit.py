@@ -41,6 +41,7 @@ from core.body_sdf import BodySDF
 from core.files import write_atomic
 from core.frameset import FrameSet
 from core.pina import CanonicalBody, ModelConfig, PinaModel
+from core.pointcloud import SegmentationOptions
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -65,12 +66,14 @@ class LossWeights:
     0 → 3000 → 10000: trousers IoU 0.841 → 0.859 → 0.861 (pose optimisation off: 0.862),
     top 0.879 → 0.881 → 0.874. Free 4 (:func:`_free_space_pools`): about what the points under
     a skirt's hem weighed when they were a share of the off-surface pool; 10 scored the same.
+    Sole 30 (:func:`_sole_pool`): the off-surface term's weight, as its targets are the same body SDF.
     """
 
     sdf: float = 100.0
     normal: float = 1.0
     off: float = 30.0
     free: float = 4.0
+    sole: float = 30.0
     eikonal: float = 1.0
     skinning: float = 10.0
     smooth: float = 10.0
@@ -108,6 +111,7 @@ class FitConfig:
     off_pool_per_frame: int = 2048   # precomputed off-surface samples per frame
     free_points_per_frame: int = 16  # free-space points under hems per frame per step (_free_space_pools)
     free_pool_per_frame: int = 256
+    sole_points: int = 128           # canonical samples around the soles per step (_sole_pool)
     off_margin_m: float = 0.05       # "far from the surface": |SDF_body| and the gap to the observed one above this
     grazing_cos_min: float = 0.15    # observed points weigh 1/max(|cos|, this) (see surface_area_weights); fast fits,
                                      # IoU / Chamfer, by pixel → 0.3 → 0.15: skirt 0.828-0.837 / 1.04-1.09 cm →
@@ -244,6 +248,8 @@ class _Sampler:
         self.free_points, self.free_real = (t.to(device) for t in _free_space_pools(data, bodies, config, free_stream))
         self.canonical = _canonical_pool(data.body, model, config.pretrain_points * 16, self.generator)
         self.canonical = {k: v.to(device) for k, v in self.canonical.items()}
+        sole_stream = torch.Generator().manual_seed(config.seed + 2)
+        self.sole_points, self.sole_sdf = (t.to(device) for t in _sole_pool(data, SOLE_POOL, sole_stream))
         self.poses = data.poses.to(device)
         self.num_frames = len(data.frames)
 
@@ -273,6 +279,7 @@ class _Sampler:
         free_count = min(off_points, max(1, c.free_points_per_frame * c.frames_per_step // count))
         free_rows = off_rows[:, :free_count] % self.free_points.shape[1]
         eik = self._randint(len(self.canonical["uniform"]), (c.eikonal_points,))
+        sole_rows = eik[: c.sole_points] % len(self.sole_points)  # like the free-space rows: the stream stays
         body = self._randint(len(self.canonical["surface"]), (c.body_points,))
         return {
             "frames": frames, "points": self.points[rows], "normals": self.normals[rows],
@@ -282,6 +289,7 @@ class _Sampler:
             "free_points": torch.gather(self.free_points[frames], 1, free_rows[..., None].expand(-1, -1, 3)),
             "free_real": torch.gather(self.free_real[frames], 1, free_rows),
             "eik_points": self.canonical["uniform"][eik],
+            "sole_points": self.sole_points[sole_rows], "sole_sdf": self.sole_sdf[sole_rows],
             "body_points": self.canonical["surface"][body], "body_weights": self.canonical["surface_weights"][body],
         }
 
@@ -403,6 +411,34 @@ def _free_space_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
             points[k] = candidates[torch.arange(pool) % len(candidates)]
             real[k, :min(pool, len(candidates))] = True
     return points, real
+
+
+SOLE_BAND_M = SegmentationOptions().floor_tolerance_m  # the soles' height that the segmentation removes with the floor
+SOLE_POOL = 4096  # canonical samples around the soles (_sole_pool)
+SOLE_SPREAD_M = 0.01  # their Gaussian spread about the body's sole vertices
+
+
+def _sole_pool(data: FitData, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(count, 3) canonical points around the soles and (count,) their clothed-body SDF (metres).
+
+    No frame sees the bottom ``SOLE_BAND_M`` of the feet: the person segmentation removes it
+    with the floor (:class:`core.pointcloud.SegmentationOptions`), and the off-surface pools
+    skip points this near the body. Left to itself the SDF there drifted during the fit: the
+    avatar's feet tapered off above the floor (skirt capture, frame 0: 55 cm³ of the truth's
+    154 in the bottom centimetre) and a spike reached 1.3 cm below it. These samples hold the
+    soles to the body's, as pretraining set them: the body's vertices within ``SOLE_BAND_M``
+    of its lowest in the bind pose (feet flat), spread by ``SOLE_SPREAD_M``, with the tracker's
+    clothing (:func:`_clothed_sdf`: shoes) as for the off-surface targets."""
+    body = data.body
+    vertices = body.vertices.cpu()
+    to_bind = torch.linalg.inv(torch.einsum("vj,jrc->vrc", body.weights.cpu(), body.canonical_tfs.cpu()))
+    height = (to_bind[:, 1, :3] * vertices).sum(-1) + to_bind[:, 1, 3]
+    soles = torch.from_numpy(np.flatnonzero((height < height.min() + SOLE_BAND_M).numpy()))
+    rows = soles[torch.randint(len(soles), (count,), generator=generator)]
+    points = vertices[rows] + SOLE_SPREAD_M * torch.randn(count, 3, generator=generator)
+    clothing = None if data.clothing is None else data.clothing.cpu().numpy()
+    sdf = _clothed_sdf(BodySDF(vertices, body.faces.cpu()), vertices, clothing, points)
+    return points, torch.from_numpy(sdf).float()
 
 
 def surface_area_weights(points: torch.Tensor, normals: torch.Tensor, cos_min: float) -> torch.Tensor:

@@ -15,6 +15,8 @@ eq. 9–12, per frame i):
 * ``off``      ``|SDF(x_d) − SDF_body(x_d)|`` on points far from the fitted body,
 * ``free``     ``max(0, −SDF(x_d))`` on points of free space no frame sees, under garment
   hems (not in the paper; see :func:`core.fit._free_space_pools`),
+* ``sole``     ``|f_sdf(x_c) − SDF_body(x_c)|`` on canonical points around the soles, which no
+  frame sees (not in the paper; see :func:`core.fit._sole_pool`),
 * ``eikonal``  ``(‖∇f_sdf(x_c)‖ − 1)²`` in canonical space,
 * ``skinning`` ``‖f_w(v) − w_body(v)‖²`` at the body's canonical surface (early only),
 * ``smooth``   ``‖δ_i − δ_{i+1}‖²`` between consecutive frames' pose corrections,
@@ -140,7 +142,8 @@ class PinaModel(nn.Module):
         vertex of the tracked body (:meth:`surface_starts`); ``off_points`` (B, M, 3) and
         ``off_sdf`` (B, M) off-surface samples with their body SDF; ``free_points`` (B, Q, 3)
         free space under hems, ``free_real`` (B, Q) bool those that are real; ``eik_points`` (K, 3)
-        canonical samples; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
+        canonical samples; ``sole_points`` (S, 3) and ``sole_sdf`` (S,) canonical samples around the
+        soles with their body SDF; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
         surface samples with the body model's weights.
         """
         pose, trans = self.poses(batch["frames"])
@@ -162,11 +165,12 @@ class PinaModel(nn.Module):
         }
         if networks:
             eik_points = torch.cat([batch["eik_points"], on.xc[on.valid].detach()[: len(batch["eik_points"])]])
-            eik_points.requires_grad_(True)
+            canonical = torch.cat([eik_points, batch["sole_points"]]).requires_grad_(True)
             # each frame's pose in turn
-            pose_index = torch.arange(len(eik_points), device=eik_points.device) % len(pose)
-            _, gradient = self.sdf.gradient(eik_points, condition, pose_index=pose_index)
-            losses["eikonal"] = ((gradient.norm(dim=-1) - 1) ** 2).mean()
+            pose_index = torch.arange(len(canonical), device=canonical.device) % len(pose)
+            sdf, gradient = self.sdf.gradient(canonical, condition, pose_index=pose_index)
+            losses["eikonal"] = ((gradient[: len(eik_points)].norm(dim=-1) - 1) ** 2).mean()
+            losses["sole"] = (sdf[len(eik_points):] - batch["sole_sdf"]).abs().mean()
             weights = self.skinning(batch["body_points"])
             losses["skinning"] = ((weights - batch["body_weights"]) ** 2).sum(-1).mean()
         losses["smooth"] = self.smoothness()

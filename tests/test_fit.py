@@ -250,10 +250,30 @@ def test_free_space_points_leave_the_off_surface_pool_and_batches_as_they_were(d
     for key in ("frames", "points", "off_points", "off_sdf", "eik_points", "body_points"):
         assert torch.equal(batch[key], plain[key]), key
     assert batch["free_points"].shape == (TINY.frames_per_step, TINY.free_points_per_frame, 3)
+    assert batch["sole_points"].shape == (min(TINY.sole_points, TINY.eikonal_points), 3)
     assert not plain["free_real"].any()
     losses = model.loss_dict(plain)
     assert losses["free"].item() == 0.0 and losses["free"].requires_grad
 
+
+def test_sole_samples_lie_around_the_bodys_soles_with_its_clothed_sdf(data, body_model):
+    """The sole pool: canonical points around the bottom of the body's feet (the band the
+    segmentation removes with the floor), their targets the clothed body's SDF, on both sides
+    of the surface."""
+    from core.fit import SOLE_BAND_M, SOLE_SPREAD_M, _sole_pool
+
+    vertices = data.body.vertices
+    clothing = 0.005 + 0.01 * torch.rand(len(vertices), generator=torch.Generator().manual_seed(1))  # shoes
+    points, sdf = _sole_pool(replace(data, clothing=clothing), 512, torch.Generator().manual_seed(0))
+    assert points.shape == (512, 3) and sdf.shape == (512,)
+    feet = vertices[data.body.weights[:, [7, 8, 10, 11]].sum(1) > 0.5]  # ankles and feet
+    assert (torch.cdist(points, feet).min(1).values < 5 * SOLE_SPREAD_M).all()
+    assert (points[:, 1] < vertices[:, 1].min() + SOLE_BAND_M + 0.2).all()  # nowhere near the knees
+    assert 0.1 < (sdf < 0).float().mean() < 0.9
+    naked = BodySDF(vertices, data.body.faces).signed_distance(points).numpy()
+    nearest = torch.cdist(points, vertices).argmin(1).numpy()
+    matches = np.abs(sdf.numpy() - (naked - clothing.numpy()[nearest])) < 1e-5
+    assert matches.mean() > 0.99  # (a point halfway between two vertices may take either one's clothing)
 
 def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_model):
     points, sdf = _off_surface_pools(data, posed_bodies(data, body_model), TINY, torch.Generator().manual_seed(0))
