@@ -111,7 +111,7 @@ class FitConfig:
     off_pool_per_frame: int = 2048   # precomputed off-surface samples per frame
     free_points_per_frame: int = 16  # free-space points under hems per frame per step (_free_space_pools)
     free_pool_per_frame: int = 256
-    sole_points: int = 128           # canonical samples around the soles per step (_sole_pool)
+    sole_points: int = 128           # canonical samples around the soles per step, at most eikonal_points (_sole_pool)
     off_margin_m: float = 0.05       # "far from the surface": |SDF_body| and the gap to the observed one above this
     grazing_cos_min: float = 0.15    # observed points weigh 1/max(|cos|, this) (see surface_area_weights); fast fits,
                                      # IoU / Chamfer, by pixel → 0.3 → 0.15: skirt 0.828-0.837 / 1.04-1.09 cm →
@@ -425,7 +425,7 @@ def _sole_pool(data: FitData, count: int, generator: torch.Generator) -> tuple[t
     with the floor (:class:`core.pointcloud.SegmentationOptions`), and the off-surface pools
     skip points this near the body. Left to itself the SDF there drifted during the fit: the
     avatar's feet tapered off above the floor (skirt capture, frame 0: 55 cm³ of the truth's
-    154 in the bottom centimetre) and a spike reached 1.3 cm below it. These samples hold the
+    154 in the bottom centimetre) and a blob under them reached 1.3 cm below it. These samples hold the
     soles to the body's, as pretraining set them: the body's vertices within ``SOLE_BAND_M``
     of its lowest in the bind pose (feet flat), spread by ``SOLE_SPREAD_M``, with the tracker's
     clothing (:func:`_clothed_sdf`: shoes) as for the off-surface targets."""
