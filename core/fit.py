@@ -249,7 +249,7 @@ class _Sampler:
         self.canonical = _canonical_pool(data.body, model, config.pretrain_points * 16, self.generator)
         self.canonical = {k: v.to(device) for k, v in self.canonical.items()}
         sole_stream = torch.Generator().manual_seed(config.seed + 2)
-        self.sole_points, self.sole_sdf = (t.to(device) for t in _sole_pool(data, SOLE_POOL, sole_stream))
+        self.sole_points, self.sole_sdf = (t.to(device) for t in _sole_pool(data, body_model, SOLE_POOL, sole_stream))
         self.poses = data.poses.to(device)
         self.num_frames = len(data.frames)
 
@@ -418,7 +418,7 @@ SOLE_POOL = 4096  # canonical samples around the soles (_sole_pool)
 SOLE_SPREAD_M = 0.01  # their Gaussian spread about the body's sole vertices
 
 
-def _sole_pool(data: FitData, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def _sole_pool(data: FitData, body_model, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """(count, 3) canonical points around the soles and (count,) their clothed-body SDF (metres).
 
     No frame sees the bottom ``SOLE_BAND_M`` of the feet: the person segmentation removes it
@@ -431,8 +431,8 @@ def _sole_pool(data: FitData, count: int, generator: torch.Generator) -> tuple[t
     clothing (:func:`_clothed_sdf`: shoes) as for the off-surface targets."""
     body = data.body
     vertices = body.vertices.cpu()
-    to_bind = torch.linalg.inv(torch.einsum("vj,jrc->vrc", body.weights.cpu(), body.canonical_tfs.cpu()))
-    height = (to_bind[:, 1, :3] * vertices).sum(-1) + to_bind[:, 1, 3]
+    with torch.no_grad():
+        height = body_model.bind_shape(body.phenotype).vertices[0, :, 1].cpu()
     soles = torch.from_numpy(np.flatnonzero((height < height.min() + SOLE_BAND_M).numpy()))
     rows = soles[torch.randint(len(soles), (count,), generator=generator)]
     points = vertices[rows] + SOLE_SPREAD_M * torch.randn(count, 3, generator=generator)

@@ -264,7 +264,7 @@ def test_sole_samples_lie_around_the_bodys_soles_with_its_clothed_sdf(data, body
 
     vertices = data.body.vertices
     clothing = 0.005 + 0.01 * torch.rand(len(vertices), generator=torch.Generator().manual_seed(1))  # shoes
-    points, sdf = _sole_pool(replace(data, clothing=clothing), 512, torch.Generator().manual_seed(0))
+    points, sdf = _sole_pool(replace(data, clothing=clothing), body_model, 512, torch.Generator().manual_seed(0))
     assert points.shape == (512, 3) and sdf.shape == (512,)
     feet = vertices[data.body.weights[:, [7, 8, 10, 11]].sum(1) > 0.5]  # ankles and feet
     assert (torch.cdist(points, feet).min(1).values < 5 * SOLE_SPREAD_M).all()
