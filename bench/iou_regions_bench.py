@@ -23,13 +23,12 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-import trimesh
 from scipy.spatial.transform import Rotation
 
 from capture.synthetic import load_ground_truth
 from core.avatar import Avatar
 from core.body import BodyModel, cache_dir
-from core.evaluation import evaluation_frames
+from core.evaluation import evaluation_frames, frame_meshes
 from core.metrics import occupancy
 from core.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS
 
@@ -92,10 +91,8 @@ def main() -> None:
     print("per frame: IoU, then each part's share of the union lost (%)")
     print(f"{'frame':>5} {'heading':>7} {'IoU':>5}  " + " ".join(f"{name:>7}" for name in names))
     for k in evaluation_frames(avatar, args.frames):
-        pose, trans = avatar.frame_pose(k)
-        predicted = avatar.posed_mesh(pose, trans, args.resolution)
+        predicted, actual = frame_meshes(avatar, truth, k, args.resolution)
         frame = int(avatar.frame_indices[k])
-        actual = trimesh.Trimesh(np.asarray(truth.vertices[frame]), truth.faces, process=False)
         low = np.minimum(predicted.vertices.min(0), actual.vertices.min(0)) - BOX_PADDING_M
         high = np.maximum(predicted.vertices.max(0), actual.vertices.max(0)) + BOX_PADDING_M
         points = rng.uniform(low, high, (args.points, 3))

@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 from capture.synthetic import load_ground_truth
 from core.avatar import Avatar
 from core.body import BodyModel, cache_dir
+from core.evaluation import frame_meshes
 from core.metrics import occupancy
 from core.skeleton import JOINT_INDEX
 
@@ -62,9 +63,7 @@ def slices(avatar: Avatar, truth, frame_wanted: int) -> tuple[Image.Image, int]:
     """The picture of the training frame nearest ``frame_wanted``, and that frame's index."""
     k = int(np.argmin(np.abs(np.asarray(avatar.frame_indices) - frame_wanted)))
     frame = int(avatar.frame_indices[k])
-    pose, trans = avatar.frame_pose(k)
-    avatar_mesh = avatar.posed_mesh(pose, trans, 256)
-    truth_mesh = trimesh.Trimesh(np.asarray(truth.vertices[frame]), truth.faces, process=False)
+    avatar_mesh, truth_mesh = frame_meshes(avatar, truth, k)
     axes = Rotation.from_rotvec(truth.pose[frame, 0]).as_matrix()  # columns: the pelvis's x, y (up), z (forward)
     pelvis = truth.joints[frame][0]
     knees = {side: (truth.joints[frame][JOINT_INDEX[f"{side}_knee"]] - pelvis) @ axes for side in ("left", "right")}

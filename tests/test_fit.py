@@ -275,6 +275,7 @@ def test_sole_samples_lie_around_the_bodys_soles_with_its_clothed_sdf(data, body
     matches = np.abs(sdf.numpy() - (naked - clothing.numpy()[nearest])) < 1e-5
     assert matches.mean() > 0.99  # (a point halfway between two vertices may take either one's clothing)
 
+
 def test_off_surface_targets_are_bounded_by_the_observed_distance(data, body_model):
     points, sdf = _off_surface_pools(data, posed_bodies(data, body_model), TINY, torch.Generator().manual_seed(0))
     assert points.shape == (4, TINY.off_pool_per_frame, 3) and sdf.shape == points.shape[:2]
