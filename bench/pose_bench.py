@@ -9,6 +9,11 @@ timed together. Joint error: distance between fitted and true joints (both ``cor
 joints, depth-camera frame), over all joints and over the joints the camera sees (the
 joint's pixel is on the person and the surface seen there lies less than 15 cm in front of
 the joint). Targets (issue 3): < 30 mm mean, < 20 mm visible, < 0.2 s per frame on 2 cores.
+
+Raised legs: a leg's knee and ankle errors in the frames where its true hip rotates more than
+0.2 rad (the routine's knee raises) and in the others, and its hip's and knee's mean rotation
+there, tracked and true. Under a skirt the tracker keeps the raised leg almost straight
+(README, "Where the skirt still loses").
 """
 
 from __future__ import annotations
@@ -26,17 +31,20 @@ from core.skeleton import JOINT_NAMES
 from core.pose_init import FrameStatus, fit_pose_track
 
 VISIBLE_DEPTH_MARGIN_M = 0.15
+RAISED_HIP_RAD = 0.2  # a leg is raised where its true hip rotation exceeds this
+LEGS = {"left": ("left_hip", "left_knee", "left_ankle"), "right": ("right_hip", "right_knee", "right_ankle")}
 
 
 def render(subject_name: str, motion: str, frames: int):
-    """Frames, calibration and true joints (N, 24, 3) of the benchmark capture (camera frame)."""
+    """Frames, calibration, true joints (N, 24, 3, camera frame), phenotype and true poses (N, 24, 3
+    axis-angle; only the local rotations, joints 1-23, are used) of the benchmark capture."""
     subject = BodySubject(motion=motion, phenotype={"height": 0.65, "weight": 0.6, "gender": 0.3},
                           garments=SUBJECTS[subject_name], num_frames=frames)
     source = SyntheticSource(subject, render_color=False)
     rendered = [source.frame(index) for index in range(frames)]
     world_to_camera = source.ground_truth(0).world_to_camera
     joints = np.stack([subject.body_pose(index).transformed(world_to_camera).joints for index in range(frames)])
-    return rendered, source.calibration, joints, subject.phenotype
+    return rendered, source.calibration, joints, subject.phenotype, subject.poses
 
 
 def visible_joints(true_joints: np.ndarray, frames, calibration) -> np.ndarray:
@@ -53,6 +61,26 @@ def visible_joints(true_joints: np.ndarray, frames, calibration) -> np.ndarray:
     return visible
 
 
+def raised_leg_report(errors: np.ndarray, poses: np.ndarray, true_poses: np.ndarray) -> str:
+    """Knee and ankle error (mm) of each leg in the frames where it is raised and elsewhere, and the
+    mean hip and knee rotation (rad) tracked / true where it is raised."""
+    index = {name: k for k, name in enumerate(JOINT_NAMES)}
+    lines = []
+    for side, (hip, knee, ankle) in LEGS.items():
+        raised = np.linalg.norm(true_poses[:, index[hip]], axis=-1) > RAISED_HIP_RAD
+        if not raised.any():
+            continue
+
+        def bend(joint: str, source: np.ndarray) -> float:
+            return float(np.linalg.norm(source[raised, index[joint]], axis=-1).mean())
+
+        lines.append(f"{side} leg raised in {raised.sum():3d} frames: knee {errors[raised, index[knee]].mean():5.1f} mm "
+                     f"(else {errors[~raised, index[knee]].mean():4.1f}), ankle {errors[raised, index[ankle]].mean():5.1f} "
+                     f"(else {errors[~raised, index[ankle]].mean():4.1f}); hip rotation {bend(hip, poses):.2f} / "
+                     f"{bend(hip, true_poses):.2f} rad, knee {bend(knee, poses):.2f} / {bend(knee, true_poses):.2f}")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300)
@@ -65,7 +93,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     start = time.perf_counter()
-    frames, calibration, true_joints, true_phenotype = render(args.subject, args.motion, args.frames)
+    frames, calibration, true_joints, true_phenotype, true_poses = render(args.subject, args.motion, args.frames)
     print(f"rendered {len(frames)} frames of '{args.subject}' / '{args.motion}' in {time.perf_counter() - start:.1f} s")
     body = BodyModel.load(args.device)
     start = time.perf_counter()
@@ -85,6 +113,7 @@ def main() -> None:
     if args.verbose:
         print("per-frame mean joint error (mm):", np.round(errors.mean(1)).astype(int).tolist())
         print("per-joint mean error (mm):", dict(zip(JOINT_NAMES, np.round(errors.mean(0)).astype(int).tolist())))
+    print(raised_leg_report(errors, track.poses, true_poses))
     print(f"mean residual         {track.mean_residual_mm:6.1f} mm; flagged frames {flagged}")
     print(f"phenotype fitted      {np.round(track.phenotype, 2).tolist()}  true {np.round(true_phenotype, 2).tolist()}")
     print(f"time per frame        {seconds / len(frames):6.3f} s  (clouds + fit, target < 0.2; {seconds:.1f} s total)")
