@@ -27,12 +27,12 @@ import torch
 from capture.subjects import SUBJECTS, BodySubject
 from capture.synthetic import SyntheticSource
 from core.body import BodyModel
-from core.skeleton import JOINT_NAMES
+from core.skeleton import JOINT_INDEX, JOINT_NAMES
 from core.pose_init import FrameStatus, fit_pose_track
 
 VISIBLE_DEPTH_MARGIN_M = 0.15
 RAISED_HIP_RAD = 0.2  # a leg is raised where its true hip rotation exceeds this
-LEGS = {"left": ("left_hip", "left_knee", "left_ankle"), "right": ("right_hip", "right_knee", "right_ankle")}
+LEGS = {side: tuple(JOINT_INDEX[f"{side}_{joint}"] for joint in ("hip", "knee", "ankle")) for side in ("left", "right")}
 
 
 def render(subject_name: str, motion: str, frames: int):
@@ -64,19 +64,18 @@ def visible_joints(true_joints: np.ndarray, frames, calibration) -> np.ndarray:
 def raised_leg_report(errors: np.ndarray, poses: np.ndarray, true_poses: np.ndarray) -> str:
     """Knee and ankle error (mm) of each leg in the frames where it is raised and elsewhere, and the
     mean hip and knee rotation (rad) tracked / true where it is raised."""
-    index = {name: k for k, name in enumerate(JOINT_NAMES)}
     lines = []
     for side, (hip, knee, ankle) in LEGS.items():
-        raised = np.linalg.norm(true_poses[:, index[hip]], axis=-1) > RAISED_HIP_RAD
+        raised = np.linalg.norm(true_poses[:, hip], axis=-1) > RAISED_HIP_RAD
         if not raised.any():
             continue
 
-        def bend(joint: str, source: np.ndarray) -> float:
-            return float(np.linalg.norm(source[raised, index[joint]], axis=-1).mean())
+        def bend(joint: int, source: np.ndarray) -> float:
+            return float(np.linalg.norm(source[raised, joint], axis=-1).mean())
 
-        lines.append(f"{side} leg raised in {raised.sum():3d} frames: knee {errors[raised, index[knee]].mean():5.1f} mm "
-                     f"(else {errors[~raised, index[knee]].mean():4.1f}), ankle {errors[raised, index[ankle]].mean():5.1f} "
-                     f"(else {errors[~raised, index[ankle]].mean():4.1f}); hip rotation {bend(hip, poses):.2f} / "
+        lines.append(f"{side} leg raised in {raised.sum():3d} frames: knee {errors[raised, knee].mean():5.1f} mm "
+                     f"(else {errors[~raised, knee].mean():4.1f}), ankle {errors[raised, ankle].mean():5.1f} "
+                     f"(else {errors[~raised, ankle].mean():4.1f}); hip rotation {bend(hip, poses):.2f} / "
                      f"{bend(hip, true_poses):.2f} rad, knee {bend(knee, poses):.2f} / {bend(knee, true_poses):.2f}")
     return "\n".join(lines)
 
