@@ -155,6 +155,7 @@ class MainWindow(QMainWindow):
         self._recording_info: RecordingInfo | None = None
         self._skeleton: SkeletonTrack | None = None  # the open recording's fitted skeleton
         self._pose_task: PoseTask | None = None
+        self._pose_tasks_waiting: list[PoseTask] = []  # to start, in turn, once the running one has stopped
         self._last_images: FramePacket | None = None  # the frame on screen, to redraw its skeleton
         self._last_cloud_index: int | None = None     # the frame whose cloud is in the viewport
         self._animate: AnimateTask | None = None
@@ -580,8 +581,12 @@ class MainWindow(QMainWindow):
             self.pose_panel.status.setText("Cancelling after the current frames…")
 
     def _start_pose_task(self, task: PoseTask) -> None:
-        if self._pose_task is not None:  # the previous recording's: start once it has stopped
-            self._pose_task.stopped.connect(lambda: self._start_pose_task(task))
+        """Start ``task``, or, while another pose task runs, once that one has stopped
+        (:meth:`_on_pose_stopped`). Not by a connection to the running task's ``stopped``: that
+        signal may already have been sent from its thread, its delivery queued, and a connection
+        made after it never fires, which left a Fit poses click unanswered."""
+        if self._pose_task is not None:
+            self._pose_tasks_waiting.append(task)
             return
         self._pose_task = task
         task.done.connect(self._on_skeleton_done)
@@ -615,6 +620,8 @@ class MainWindow(QMainWindow):
     def _on_pose_stopped(self) -> None:
         if self._reap_sender() is self._pose_task:
             self._pose_task = None
+            if self._pose_tasks_waiting:
+                self._start_pose_task(self._pose_tasks_waiting.pop(0))
 
     def _on_skeleton_toggled(self, _on: bool) -> None:
         self._redraw_skeleton()
@@ -997,6 +1004,7 @@ class MainWindow(QMainWindow):
                 task.stop(timeout_ms=60_000)  # a fit stops at its next iteration, after a checkpoint
         self._fit = self._pose_task = self._animate = self._export = self._recorder = self._stream = None
         self._after_stream_stops = None
+        self._pose_tasks_waiting.clear()
         self.settings.window_geometry = self.saveGeometry()
         self.viewport.close_renderer()
         super().closeEvent(event)
