@@ -9,7 +9,8 @@ mesh — IoU, Chamfer-L2 (cm), normal consistency — plus wall time (split into
 which is cached beside the capture after its first run, the fit with its preprocessing, and
 the canonical mesh), peak memory and the mean joint error of the training frames' poses
 before and after the fit's pose optimisation. With ``--ablation`` the same preset runs again
-with pose optimisation off; ``--true-poses`` starts from the ground-truth poses, to tell the
+with pose optimisation off, and a line after the two says on which metrics on beats off (on the
+means over the seeds, with several); ``--true-poses`` starts from the ground-truth poses, to tell the
 fit's errors from the pose initialisation's, and ``--pose-noise σ`` with it perturbs them by
 temporally smooth noise, a tracker of known accuracy. Fast trousers, seed 0, ``--ablation``, σ
 0 / 0.005 / 0.0075 / 0.01 rad: mean joint error 0 / 5.2 / 7.7 / 10.3 mm (after the fit's pose
@@ -217,6 +218,18 @@ def spread(figures: list[tuple[float, float, float]]) -> str:
             f"NC {mean[2]:.3f} ± {deviation[2]:.3f}  over {len(figures)} seeds")
 
 
+def ablation_verdict(on: np.ndarray, off: np.ndarray, seeds: int) -> str:
+    """One line comparing (IoU, Chamfer-L2 cm, NC) with pose optimisation on and off (means over
+    ``seeds`` seeds): the differences, and the metrics on which on does not beat off (higher IoU
+    and NC, lower Chamfer-L2 are better)."""
+    better = (on[0] > off[0], on[1] < off[1], on[2] > off[2])
+    losing = [name for name, wins in zip(("IoU", "Chamfer-L2", "NC"), better) if not wins]
+    verdict = "on beats off on every metric" if not losing else f"on does not beat off on {', '.join(losing)}"
+    over = f" (means over {seeds} seeds)" if seeds > 1 else ""
+    return (f"pose opt on - off: IoU {on[0] - off[0]:+.3f}  Chamfer-L2 {on[1] - off[1]:+.2f} cm  "
+            f"NC {on[2] - off[2]:+.3f}: {verdict}{over}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--subjects", nargs="+", default=list(SUBJECTS), choices=list(SUBJECTS))
@@ -259,6 +272,7 @@ def main() -> None:
     for subject in args.subjects:
         recording = capture(subject, args.frames, args.work, phenotype)
         for preset in args.presets:
+            means = {}
             for optimise_pose in (True, False) if args.ablation else (True,):
                 label = f"{subject:<9} {preset:<9} pose opt {'on ' if optimise_pose else 'off'}"
                 figures = []
@@ -270,6 +284,10 @@ def main() -> None:
                     print(f"{label}{f'  seed {seed}' if len(args.seeds) > 1 else ''}  {line}", flush=True)
                 if len(figures) > 1:
                     print(f"{label}  mean  {spread(figures)}", flush=True)
+                means[optimise_pose] = np.mean(figures, axis=0)
+            if args.ablation:
+                print(f"{subject:<9} {preset:<9} {ablation_verdict(means[True], means[False], len(args.seeds))}",
+                      flush=True)
 
 
 if __name__ == "__main__":
