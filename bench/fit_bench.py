@@ -18,6 +18,10 @@ optimisation – / 4.1 / 5.7 / 7.3), IoU with pose optimisation 0.926 / 0.915 / 
 without 0.936 / 0.907 / 0.884 / 0.863; the tracker's 9.0 mm poses, which the fit barely
 corrects (8.9), give 0.880. Another draw of the noise moves these by up to ±0.015.
 
+``--true-parts root spine legs`` starts from the tracked poses with those parts' rotations (and,
+with ``root``, the pelvis position) from the truth, to tell which part's tracking error costs
+what (README, "Where the skirt still loses").
+
 The bench subjects have Anny's average build, which the pose tracker starts from; ``--phenotype
 height=0.75 weight=0.65`` renders a capture of another build (cached under its own name) whose
 body the tracker has to find (it reads the stature; a heavier body's girth goes into the clothing
@@ -55,6 +59,7 @@ from core.fit import PRESETS, FitProgress
 from core.pipeline import fit_recording
 from core.pose_fit import CLOTHING_PARAMS, PoseFitOptions
 from core.pose_init import PoseTrack, fit_recording_poses
+from core.skeleton import JOINT_INDEX
 
 SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
 
@@ -103,6 +108,30 @@ def ground_truth_poses(recording: Path) -> PoseTrack:
                      phenotype=truth.phenotype.astype(np.float32), status=np.zeros(count, np.uint8),
                      residual_mm=np.zeros(count, np.float32), frame_indices=np.arange(count),
                      thickness=np.zeros((count, CLOTHING_PARAMS), np.float32))
+
+
+TRUE_PARTS: dict[str, tuple[str, ...]] = {  # --true-parts: body parts whose pose comes from the truth
+    "root": ("pelvis",),  # its orientation, and the pelvis position
+    "spine": ("spine1", "spine2", "spine3"),
+    "legs": tuple(f"{side}_{joint}" for side in ("left", "right") for joint in ("hip", "knee", "ankle", "foot")),
+    "arms": tuple(f"{side}_{joint}" for side in ("left", "right")
+                  for joint in ("collar", "shoulder", "elbow", "wrist", "hand")),
+    "head": ("neck", "head"),
+}
+
+
+def with_true_parts(track: PoseTrack, recording: Path, parts: list[str]) -> PoseTrack:
+    """``track`` with the rotations of the joints of ``parts`` (:data:`TRUE_PARTS`) replaced by the
+    capture's true ones (local rotations, so a true leg hangs from the tracked pelvis unless
+    ``root`` is among them; ``root`` brings the true pelvis position too). The clothing thickness
+    stays the tracker's. Tells which part's tracking error costs the fit what."""
+    truth = load_ground_truth(recording)
+    poses, trans = track.poses.copy(), track.trans.copy()
+    joints = [JOINT_INDEX[name] for part in parts for name in TRUE_PARTS[part]]
+    poses[:, joints] = truth.pose[:, joints]
+    if "root" in parts:
+        trans = truth.trans.astype(np.float32)
+    return replace(track, poses=poses, trans=trans)
 
 
 POSE_NOISE_FRAMES = 5.0  # the noise's temporal correlation: a Gaussian of this σ in frames (the tracker's errors last)
@@ -183,10 +212,11 @@ def seeded(recording: Path, seed: int) -> Path:
 
 def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool,
         device: str, overrides: dict[str, int], seed: int,
-        pose_noise_rad: float = 0.0) -> tuple[str, tuple[float, float, float]]:
+        pose_noise_rad: float = 0.0, true_parts: list[str] | None = None) -> tuple[str, tuple[float, float, float]]:
     """One fit of ``recording``: its figures as a line, and (IoU, Chamfer-L2 cm, NC). ``seed``
     seeds both the pose tracker's point subsample and the fit's sampling (and the noise of
-    ``pose_noise_rad``, :func:`perturbed`, on the true poses)."""
+    ``pose_noise_rad``, :func:`perturbed`, on the true poses); ``true_parts``: the tracked poses
+    with those parts' from the truth (:func:`with_true_parts`)."""
     config = replace(PRESETS[preset], optimise_pose=optimise_pose, seed=seed, **overrides)
     started = time.perf_counter()
     fitted = seeded(recording, seed)
@@ -198,6 +228,8 @@ def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution
     else:
         poses = fit_recording_poses(fitted, device=device, options=PoseFitOptions(seed=seed),
                                     progress=lambda done, total: clock(FitProgress("poses", done, total, {}, 0.0, 0.0)))
+        if true_parts:
+            poses = with_true_parts(poses, recording, true_parts)
     fit_recording(fitted, out, preset=preset, config=config, device=device, resume=False,
                   mesh_resolution=resolution, poses=poses, report=clock)
     clock.lap()
@@ -242,6 +274,9 @@ def main() -> None:
     parser.add_argument("--pose-noise", type=float, default=0.0, metavar="RAD",
                         help="with --true-poses: perturb them by temporally smooth noise of this σ per joint angle "
                              "(0.0075: ~7.7 mm mean joint error; see the module doc)")
+    parser.add_argument("--true-parts", nargs="+", default=[], choices=list(TRUE_PARTS),
+                        help="start from the tracked poses with these parts' rotations from the truth (root: the "
+                             "pelvis orientation and position too; diagnostic)")
     parser.add_argument("--work", type=Path, default=cache_dir() / "bench")
     parser.add_argument("--device", default="cpu", help="cpu or cuda: where poses and the fit run (metrics: CPU)")
     parser.add_argument("--iterations", type=int, help="override the presets' stage-2 iterations (tuning)")
@@ -260,6 +295,8 @@ def main() -> None:
     phenotype = dict(args.phenotype)
     if args.pose_noise and not args.true_poses:
         parser.error("--pose-noise perturbs the true poses: give --true-poses too")
+    if args.true_parts and args.true_poses:
+        parser.error("--true-parts mixes the truth into the tracked poses: leave out --true-poses")
     overrides = {key: value for key, value in (("iterations", args.iterations),
                                                ("pretrain_iterations", args.pretrain_iterations),
                                                ("draft_iterations", args.draft_iterations)) if value is not None}
@@ -267,6 +304,8 @@ def main() -> None:
     tag = phenotype_tag(phenotype) + ("_true" if args.true_poses else "")
     if args.pose_noise:
         tag += f"_noise{args.pose_noise:g}"
+    if args.true_parts:
+        tag += "_true-" + "-".join(args.true_parts)
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
     for subject in args.subjects:
@@ -279,7 +318,7 @@ def main() -> None:
                 for seed in args.seeds:
                     out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{tag}{f'_seed{seed}' if seed else ''}"
                     line, metrics = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses,
-                                        args.device, overrides, seed, args.pose_noise)
+                                        args.device, overrides, seed, args.pose_noise, args.true_parts)
                     figures.append(metrics)
                     print(f"{label}{f'  seed {seed}' if len(args.seeds) > 1 else ''}  {line}", flush=True)
                 if len(figures) > 1:

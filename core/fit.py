@@ -144,6 +144,8 @@ PRESETS: dict[str, FitConfig] = {
     # 2-core machine where the 800 took 3.6 min to fit + 18 s to mesh): fit 2.1-2.7 min, IoU / Chamfer / NC skirt
     # 0.851 / 0.94 / 0.925 -> 0.850 / 0.96 / 0.923, trousers 0.870 / 0.57 / 0.955 -> 0.868 / 0.60 / 0.952, top
     # 0.882 / 0.55 / 0.947 -> 0.871 / 0.60 / 0.946 (100 + 450: 0.847, 0.866, 0.879)
+    # No polish: 100 polish iterations (50 pose updates a frame) gave skirt 0.864 / 0.83 / 0.929 -> 0.866 / 0.82 /
+    # 0.929, trousers 0.899 / 0.44 / 0.956 -> 0.901 / 0.43 / 0.956 for 0.3 min more, within the seeds' spread
     "fast": _preset(max_frames=40, pretrain_iterations=100, iterations=500, frames_per_step=2, points_per_frame=512),
     # standard: a draft first (core.pipeline.refined_data: a fast-schedule fit of 500 iterations, each training
     # frame's pose refitted on its surface), then 600 stage-2 iterations. Without the draft, iterations 300 / 600 /
