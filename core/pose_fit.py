@@ -106,10 +106,14 @@ _DEFAULT_PRIOR_WEIGHT = 0.05
 # joint's weight). Knees are hinges that flex about x (the body's left-right axis) and barely
 # turn about y or z; a thigh (along -y) barely twists about its own axis. Under a skirt, where
 # the thighs are hidden, an unconstrained knee swung 0.3-0.6 rad about y and z and the hip
-# twisted up to 0.9 rad: knee joints 35-103 mm off.
+# twisted up to 0.9 rad: knee joints 35-103 mm off. The spine barely twists about its own axis
+# (y), the lumbar part least; free to, it let the pelvis's heading wander where clothing hides
+# the hips (std 4.1-4.9° against the chest's 0.8-1.0° on the bench captures), and ×10 brought that
+# to 2.1° (skirt; mean joint error 10.3 → 9.6 mm).
 _AXIS_PRIOR_WEIGHTS = {
     "left_knee": (None, 8.0, 8.0), "right_knee": (None, 8.0, 8.0),
     "left_hip": (None, 2.0, None), "right_hip": (None, 2.0, None),
+    "spine1": (None, 40.0, None), "spine2": (None, 40.0, None), "spine3": (None, 40.0, None),
 }
 # Knees do not bend backwards: flexion (x) stays above this (radians; trousers' knees were
 # tracked at -0.1 rad when they bent 0.2-0.5 rad forward).
