@@ -113,7 +113,8 @@ def cmd_poses(args: argparse.Namespace) -> int:
             bar.n = done
             bar.refresh()
 
-        track = fit_recording_poses(args.file, device=args.device, progress=progress, reuse=not args.refit)
+        track = fit_recording_poses(args.file, device=args.device, progress=progress, reuse=not args.refit,
+                                    detect_keypoints=not args.no_keypoints)
     fitted = int(track.valid.sum())
     print(f"{fitted} of {len(track.valid)} frames fitted, mean residual {track.mean_residual_mm:.1f} mm")
     return 0
@@ -372,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     poses.add_argument("file", type=Path)
     poses.add_argument("--device", default="cpu", help="cpu or cuda")
     poses.add_argument("--refit", action="store_true", help="ignore poses saved by an earlier run")
+    poses.add_argument("--no-keypoints", action="store_true",
+                       help="track on depth alone, without the colour frames' 2-D keypoints")
     poses.add_argument("--quiet", action="store_true")
     poses.set_defaults(run=cmd_poses)
 

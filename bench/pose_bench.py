@@ -1,6 +1,14 @@
 """Pose initialisation on a synthetic capture: joint error against the ground truth and time per frame.
 
     .venv/bin/python bench/pose_bench.py [--frames 300] [--subject skirt] [--motion routine] [--device cpu] [--threads 1]
+    .venv/bin/python bench/pose_bench.py --arms [--split tune|validation|all] [--frames 300] [--no-keypoints]
+
+``--arms``: the arm bench (``docs/experiments/arm-tracking.md``): captures of bodies across Anny's
+phenotype range and a scanned body of another model, whose arms start and move away from the
+A-pose (:data:`ARM_CAPTURES`), in a tuning and a validation split; per capture, per split and per
+joint group it prints the mean and 90th percentile joint error, over all joints and over those the
+camera sees (:func:`visible_joints`: a hidden arm's pose is a guess). The tracker uses the colour
+frames' keypoints (:mod:`core.keypoints`) unless ``--no-keypoints``.
 
 The capture: a clothed subject (:data:`capture.subjects.SUBJECTS`) playing the capture
 routine (A-pose, a slow 360° turn while moving arms and legs), rendered with Kinect-like
@@ -20,14 +28,17 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from capture.scan_subject import ScanSubject
 from capture.subjects import SUBJECTS, BodySubject
 from capture.synthetic import SyntheticSource
 from core.body import BodyModel
 from core.skeleton import JOINT_INDEX, JOINT_NAMES
+from core.keypoints import keypoint_source
 from core.pose_init import FrameStatus, fit_pose_track
 
 VISIBLE_DEPTH_MARGIN_M = 0.15
@@ -35,12 +46,38 @@ RAISED_HIP_RAD = 0.2  # a leg is raised where its true hip rotation exceeds this
 LEGS = {side: tuple(JOINT_INDEX[f"{side}_{joint}"] for joint in ("hip", "knee", "ankle")) for side in ("left", "right")}
 
 
-def render(subject_name: str, motion: str, frames: int):
+SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "bodies" / "scan_man_cc-by.obj"
+ARM_CAPTURES: dict[str, tuple[str, str, dict[str, float] | Path, str]] = {
+    # name: (split, arm style of capture.arm_motions, Anny phenotype or a scanned body, garments)
+    "heavy_elbows": ("tune", "elbows_forward", {"weight": 0.85, "height": 0.45, "gender": 0.7}, "trousers"),
+    "slim_hips": ("tune", "hands_on_hips", {"weight": 0.2, "height": 0.8, "gender": 0.2}, "top"),
+    "short_pockets": ("validation", "pockets", {"height": 0.2, "muscle": 0.85, "gender": 0.8}, "body"),
+    "older_crossed": ("validation", "crossed", {"age": 0.9, "weight": 0.6, "gender": 0.35}, "trousers"),
+    "scan_elbows": ("validation", "elbows_forward", SCAN, "body"),
+}
+"""The arm bench: each capture's split, arm style, body (an Anny phenotype, or a scanned body of
+another model: :class:`capture.scan_subject.ScanSubject`) and garments (Anny bodies only). The
+validation split is for measuring only: no setting is tuned on it."""
+JOINT_GROUPS: dict[str, tuple[int, ...]] = {
+    "elbows": (JOINT_INDEX["left_elbow"], JOINT_INDEX["right_elbow"]),
+    "wrists": (JOINT_INDEX["left_wrist"], JOINT_INDEX["right_wrist"]),
+    "shoulders": (JOINT_INDEX["left_shoulder"], JOINT_INDEX["right_shoulder"]),
+    "hips+knees+ankles": tuple(joint for leg in LEGS.values() for joint in leg),
+    "all": tuple(range(len(JOINT_NAMES))),
+}
+
+
+def render(subject_name: str, motion, frames: int, body: dict[str, float] | Path | None = None,
+           color: bool = False):
     """Frames, calibration, true joints (N, 24, 3, camera frame), phenotype and true poses (N, 24, 3
-    axis-angle; only the local rotations, joints 1-23, are used) of the benchmark capture."""
-    subject = BodySubject(motion=motion, phenotype={"height": 0.65, "weight": 0.6, "gender": 0.3},
-                          garments=SUBJECTS[subject_name], num_frames=frames)
-    source = SyntheticSource(subject, render_color=False)
+    axis-angle; only the local rotations, joints 1-23, are used) of a benchmark capture; ``body``:
+    an Anny phenotype (default: the routine's build) or a scanned body's ``.obj``."""
+    if isinstance(body, Path):
+        subject = ScanSubject(body, motion=motion, num_frames=frames)
+    else:
+        subject = BodySubject(motion=motion, phenotype=body or {"height": 0.65, "weight": 0.6, "gender": 0.3},
+                              garments=SUBJECTS[subject_name], num_frames=frames)
+    source = SyntheticSource(subject, render_color=color)
     rendered = [source.frame(index) for index in range(frames)]
     world_to_camera = source.ground_truth(0).world_to_camera
     joints = np.stack([subject.body_pose(index).transformed(world_to_camera).joints for index in range(frames)])
@@ -88,21 +125,27 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--verbose", action="store_true", help="print every frame's mean joint error")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: comparable on a shared machine)")
+    parser.add_argument("--arms", action="store_true", help="run the arm bench (ARM_CAPTURES) instead")
+    parser.add_argument("--split", default="all", choices=("tune", "validation", "all"), help="with --arms")
+    parser.add_argument("--captures", nargs="*", help="with --arms: only these captures")
+    parser.add_argument("--no-keypoints", action="store_true", help="track on depth alone")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.arms:
+        arm_bench(args)
+        return
 
     start = time.perf_counter()
-    frames, calibration, true_joints, true_phenotype, true_poses = render(args.subject, args.motion, args.frames)
+    frames, calibration, true_joints, true_phenotype, true_poses = render(args.subject, args.motion, args.frames,
+                                                                          color=not args.no_keypoints)
     print(f"rendered {len(frames)} frames of '{args.subject}' / '{args.motion}' in {time.perf_counter() - start:.1f} s")
     body = BodyModel.load(args.device)
     start = time.perf_counter()
-    track = fit_pose_track([(frame, calibration) for frame in frames], body=body, device=args.device)
+    track = fit_pose_track([(frame, calibration) for frame in frames], body=body, device=args.device,
+                           keypoints=None if args.no_keypoints else keypoint_source())
     seconds = time.perf_counter() - start
 
-    with torch.no_grad():
-        fitted = body(torch.as_tensor(track.poses, device=body.device), torch.as_tensor(track.trans, device=body.device),
-                      torch.as_tensor(track.phenotype, device=body.device)).joints.cpu().numpy()
-    errors = 1000.0 * np.linalg.norm(fitted - true_joints, axis=-1)
+    errors = joint_errors_mm(body, track, true_joints)
     visible = visible_joints(true_joints, frames, calibration)
     flagged = {status.name: int((track.status == status).sum()) for status in FrameStatus if status != FrameStatus.FITTED}
     print(f"mean joint error      {errors.mean():6.1f} mm  (target < 30)")
@@ -116,6 +159,57 @@ def main() -> None:
     print(f"mean residual         {track.mean_residual_mm:6.1f} mm; flagged frames {flagged}")
     print(f"phenotype fitted      {np.round(track.phenotype, 2).tolist()}  true {np.round(true_phenotype, 2).tolist()}")
     print(f"time per frame        {seconds / len(frames):6.3f} s  (clouds + fit, target < 0.2; {seconds:.1f} s total)")
+
+
+def joint_errors_mm(body: BodyModel, track, true_joints: np.ndarray) -> np.ndarray:
+    """(N, 24) distance (mm) between the tracked and the true joints."""
+    with torch.no_grad():
+        fitted = body(torch.as_tensor(track.poses, device=body.device), torch.as_tensor(track.trans, device=body.device),
+                      torch.as_tensor(track.phenotype, device=body.device)).joints.cpu().numpy()
+    return 1000.0 * np.linalg.norm(fitted - true_joints, axis=-1)
+
+
+def group_table(errors: np.ndarray, seen: np.ndarray | None = None) -> str:
+    """One line: mean / 90th percentile (mm) of each :data:`JOINT_GROUPS` group of the (N, 24)
+    ``errors``, over the joints where ``seen`` (N, 24) bool is True (default all)."""
+    seen = np.ones(errors.shape, bool) if seen is None else seen
+    cells = []
+    for name, joints in JOINT_GROUPS.items():
+        values = errors[:, joints][seen[:, joints]]
+        cells.append(f"{name} {values.mean():5.1f} / {np.percentile(values, 90):5.1f}" if len(values) else f"{name} -")
+    return "  ".join(cells)
+
+
+def arm_bench(args: argparse.Namespace) -> None:
+    """Track every capture of the chosen split; print each one's and each split's groups."""
+    from capture.arm_motions import arm_style_motion
+
+    body = BodyModel.load(args.device)
+    by_split: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    print(f"mean / p90 joint error, mm ({args.frames} frames each; keypoints {'off' if args.no_keypoints else 'on'})")
+    for name, (split, style, body_of, garments) in ARM_CAPTURES.items():
+        if args.split not in ("all", split) or (args.captures and name not in args.captures):
+            continue
+        if isinstance(body_of, Path) and not body_of.exists():
+            print(f"{name:14s} skipped: {body_of} is absent (shared/ not beside the checkout)")
+            continue
+        frames, calibration, true_joints, _, _ = render(garments, arm_style_motion(style, num_frames=args.frames),
+                                                        args.frames, body_of, color=not args.no_keypoints)
+        start = time.perf_counter()
+        track = fit_pose_track([(frame, calibration) for frame in frames], body=body, device=args.device,
+                               keypoints=None if args.no_keypoints else keypoint_source())
+        seconds = time.perf_counter() - start
+        errors = joint_errors_mm(body, track, true_joints)
+        visible = visible_joints(true_joints, frames, calibration)
+        by_split.setdefault(split, []).append((errors, visible))
+        print(f"{name:14s} [{split}] all     {group_table(errors)}  ({seconds / len(frames):.2f} s/frame)")
+        print(f"{'':14s} {'':{len(split) + 2}s} visible {group_table(errors, visible)}")
+        if args.verbose:
+            print("  per-frame wrist error:", np.round(errors[:, JOINT_GROUPS["wrists"]].mean(1)).astype(int).tolist())
+    for split, runs in by_split.items():
+        errors, visible = (np.concatenate(values) for values in zip(*runs))
+        print(f"{'split ' + split:14s} all     {group_table(errors)}")
+        print(f"{'split ' + split:14s} visible {group_table(errors, visible)}")
 
 
 if __name__ == "__main__":

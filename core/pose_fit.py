@@ -71,7 +71,9 @@ same hidden points, in an older, symmetric form, on the bare body):
   normal (robust, so that a real lean costs little more than a few degrees), no body point
   below the floor and the lowest one on it (this pins the height and the legs that a skirt
   hides); without a floor the camera's −y is the initial up direction and no term is added;
-* optional 3-D keypoints (e.g. a 2-D detector lifted by depth), robust, where given.
+* no keypoint term: 3-D keypoints (the colour frames' 2-D detections lifted by depth, where
+  given) tell when an arm is lost and propose the arm pulled onto them, for the first frame and for
+  a lost arm; the depth judges every candidate (``PoseFitOptions.keypoint_lost_m``).
 """
 
 from __future__ import annotations
@@ -176,8 +178,16 @@ class PoseFitOptions:
             the floor (a jump) is barely pulled down (metres).
         tangential_weight: share of the tangential offset in a point's distance.
         learning_rate: Adam step for rotations (radians) and translations (metres).
-        body_to_points_weight, free_space_weight, silhouette_weight, prior_weight, smooth_weight,
-            keypoint_weight: term weights.
+        body_to_points_weight, free_space_weight, silhouette_weight, prior_weight, smooth_weight: term weights.
+        keypoint_lost_m: an arm whose tracked elbow or wrist lies farther than this from its keypoint
+            (:func:`keypoint_distances`) is lost (metres); the arm pulled onto the keypoints then
+            competes with the tracked one and the other candidates, judged by the depth. Keypoints
+            propose, they do not steer: as a term of every frame they pulled well-tracked arms
+            off, since our body's proportions are not the person's (``docs/experiments/arm-tracking.md``).
+        keypoint_pull_weight: the keypoints' weight while an arm is pulled onto them (one keypoint
+            weighs this share of all observed points), at the wide scale ``_PULL_SCALE_M``.
+        keypoint_arm_seen: a pulled arm competes only where the camera sees at least this share of it
+            (:meth:`GaussNewtonTracker.seen_fraction` of its shoulder).
         smooth_scale_rad, smooth_scale_m: expected frame-to-frame change (30 fps).
         thickness_scale_m: expected frame-to-frame change of the clothing thickness (metres);
             the first frame's, from nothing, by ``first_thickness_scale_m``. A garment keeps its
@@ -265,7 +275,9 @@ class PoseFitOptions:
     smooth_weight: float = 0.0005
     smooth_scale_rad: float = 0.05
     smooth_scale_m: float = 0.02
-    keypoint_weight: float = 0.2
+    keypoint_lost_m: float = 0.08
+    keypoint_pull_weight: float = 5.0
+    keypoint_arm_seen: float = 0.5
     thickness_scale_m: float = 0.002
     first_thickness_scale_m: float = 0.05
     thickness_bounds_m: tuple[float, float] = (-0.005, 0.04)
@@ -430,6 +442,22 @@ class _Pairs:
 
 
 _RECENT_FRAMES = 30  # tracked frames whose median residual a new frame's is compared with
+_PULL_SCALE_M = 0.5  # the keypoint term's scale while a candidate is pulled onto the keypoints (metres)
+_PULL_ITERATIONS = 4  # Gauss–Newton iterations of such a pull
+_KEYPOINT_DEPTH_BAND_M = 0.08  # how far behind its lifted keypoint a joint may lie (a wrist behind the hand)
+_FITTED_KEYPOINTS = np.isin(np.arange(NUM_JOINTS), [JOINT_INDEX[f"{side}_{part}"] for side in ("left", "right")
+                                                    for part in ("elbow", "wrist")])
+"""(24,) bool: the keypoints that find and pull arms, the forearms' (depth alone tracks the rest well)."""
+_KEYPOINT_MOVES = frozenset(JOINT_INDEX[f"{side}_{part}"] for side in ("left", "right")
+                            for part in ("collar", "shoulder", "elbow"))
+"""Joints whose rotations the keypoint terms move (a forearm keypoint moves its own arm only)."""
+_SIDE_KEYPOINTS = np.isin(np.arange(NUM_JOINTS), [JOINT_INDEX[f"{side}_{part}"] for side in ("left", "right")
+                                                  for part in ("shoulder", "hip")])
+"""(24,) bool: the keypoints that only tell left from right (:func:`sided_keypoints`)."""
+_MIRRORED_JOINTS = [JOINT_INDEX[name.replace("left", "right") if "left" in name else name.replace("right", "left")]
+                    for name in skeleton.JOINT_NAMES]
+_SIDE_SWAP_MARGIN_M = 0.1  # a swap must bring the side keypoints this much nearer in all
+_HYPOTHESIS_ITERATIONS = 2  # Gauss–Newton iterations of each first-frame arm hypothesis before they are compared
 _SHAPE_STEP = 0.02  # phenotype step of the shape model's finite differences
 _SHAPE_RELINEARISE_EVERY = 50  # shape-fit steps between linearisations
 
@@ -567,8 +595,7 @@ class PoseFitter:
         total = to_body.sum() + options.body_to_points_weight * to_points.sum()
         total = total + options.prior_weight * self._prior(local_pose)
         total = total + options.smooth_weight * self._smoothness(local_pose, root, trans, previous)
-        total = total + self._floor_energy(posed, root)
-        return total + options.keypoint_weight * self._keypoint_term(posed.joints, observations)
+        return total + self._floor_energy(posed, root)
 
     def _floor_energy(self, posed: _Posed, root: torch.Tensor) -> torch.Tensor:
         """Gravity prior and floor contact of a batch (zero without a floor); the same terms and
@@ -628,17 +655,6 @@ class PoseFitter:
         rotation = ((local_pose[1:] - local_pose[:-1]) ** 2).sum() + ((root[1:] - root[:-1]) ** 2).sum()
         translation = ((trans[1:] - trans[:-1]) ** 2).sum()
         return rotation / options.smooth_scale_rad**2 + translation / options.smooth_scale_m**2
-
-    def _keypoint_term(self, joints: torch.Tensor, observations: list[Observation]) -> torch.Tensor:
-        """Robust distance of fitted joints to the given 3-D keypoints (zero where none)."""
-        total = joints.new_zeros(())
-        for index, observation in enumerate(observations):
-            if observation.keypoints is None:
-                continue
-            known = torch.isfinite(observation.keypoints).all(-1)
-            squared = ((joints[index, known] - observation.keypoints[known]) ** 2).sum(-1)
-            total = total + (squared / (squared + self.options.robust_scale_m**2)).sum()
-        return total
 
     # ------------------------------------------------------------------ fitting
     def fit(self, observations: list[Observation], root: torch.Tensor, local_pose: torch.Tensor,
@@ -711,6 +727,7 @@ class PoseFitter:
             torch.cat([skeleton.matrix_to_axis_angle(root)[:, None], local_pose], 1), trans, trans.new_zeros(1)))
         if float(result.residual_mm[0]) > options.bad_start_residual_mm:
             result = self._fit_from_candidates(observation)
+        result = self._best_first_arms(observation, result)
         self._start_local = FrameState.of(result, 0).local
         strays = self._tracker.stray_points(observation, FrameState.of(result, 0))
         self._recent_strays = {side: [count] for side, count in strays.items()}
@@ -719,6 +736,29 @@ class PoseFitter:
         root = skeleton.axis_angle_to_matrix(result.pose[:, 0])
         self.fit([observation], root, result.pose[:, 1:], result.trans, options.shape_iterations, fit_shape=True)
         return self._gauss_newton_first(observation, result)
+
+    def _best_first_arms(self, observation: Observation, result: FitResult) -> FitResult:
+        """The first frame's fit with each arm replaced by the lowest-cost (:meth:`GaussNewtonTracker.cost_mm`)
+        of itself and its hypotheses: :func:`first_arm_hypotheses` (bent elbows, hands at the hips
+        or in front) and, with keypoints, the arm pulled onto them. People do not start in the
+        textbook A-pose; fitted from it alone, a bent forearm stays straight."""
+        tracker = self._tracker
+        best = FrameState.of(result, 0)
+        best_cost = tracker.cost_mm(best, observation)
+        for side in _ARM_CHAINS:
+            locals_ = [_with_arm(best.local, local, side) for local in first_arm_hypotheses(side)]
+            locals_ += [_with_arm(best.local, pulled.local, side) for pulled in self._pulled(observation, best, best, side)]
+            scored = []
+            for local in locals_:
+                start = dataclasses.replace(best, local=local)
+                stepped, _ = tracker.fit_frame(observation, start, None, start=start, iterations=_HYPOTHESIS_ITERATIONS)
+                scored.append((tracker.cost_mm(stepped, observation), stepped))
+            cost, candidate = min(scored, key=lambda entry: entry[0])
+            if cost < best_cost:
+                best, _ = tracker.fit_frame(observation, candidate, None, start=candidate,
+                                            iterations=self.options.first_gauss_newton_iterations // 3)
+                best_cost = tracker.cost_mm(best, observation)
+        return self._result_of(best, tracker.residual_mm(best, observation))
 
     def _gauss_newton_first(self, observation: Observation, anchor: FitResult,
                             start: FitResult | None = None) -> FitResult:
@@ -799,6 +839,7 @@ class PoseFitter:
             history.insert(0, FrameState.of(earlier, -2 if earlier is previous else -1))
         poses, translations, residuals, thicknesses = [], [], [], []
         for observation in observations:
+            observation = sided_keypoints(observation, self._tracker.posed(history[-1]).joints)
             state, residual_mm = self._tracker.fit_frame(observation, history[-1], history[-2] if len(history) > 1 else None)
             if self._residual_jumped(residual_mm):
                 state, residual_mm = self._recover(observation, history[-1], state, residual_mm)
@@ -859,7 +900,7 @@ class PoseFitter:
         recovered = []
         for side in lost:
             starts = []
-            for local in self._arm_candidates(side, best, previous, before):
+            for local in self._arm_candidates(observation, side, best, previous, before):
                 anchors = [None if frame is None else  # the candidate arm held still
                            dataclasses.replace(frame, local=_with_arm(frame.local, local, side))
                            for frame in (previous, before)]
@@ -888,18 +929,61 @@ class PoseFitter:
         lost = [side for side, count in counts.items() if count > np.median(recent[side]) + margin]
         for side, count in counts.items():
             self._recent_strays[side] = (recent[side] + [count])[-_RECENT_FRAMES:]
-        return lost
+        return sorted(set(lost) | set(self._arms_off_keypoints(observation, state)))
 
-    def _arm_candidates(self, side: str, state: FrameState, previous: FrameState,
+    def _arms_off_keypoints(self, observation: Observation, state: FrameState) -> list[str]:
+        """Sides of the arms whose tracked elbow or wrist lies farther than ``keypoint_lost_m``
+        from its keypoint (none without keypoints)."""
+        if observation.keypoints is None:
+            return []
+        distance = keypoint_distances(self._tracker.posed(state).joints, keypoints_of(observation))
+        return [side for side, chain in _ARM_CHAINS.items()
+                if np.nan_to_num(distance[chain[1:3]]).max() > self.options.keypoint_lost_m]
+
+    def _arm_candidates(self, observation: Observation, side: str, state: FrameState, previous: FrameState,
                         before: FrameState | None) -> list[np.ndarray]:
         """Local poses (23, 3) of ``state`` with the ``side`` arm replaced by: its last good pose,
-        its constant-velocity prediction, the first frame's (A-pose) arm and the mirror image of
-        the other arm."""
+        its constant-velocity prediction, the first frame's arm, the mirror image of the other arm
+        and, with keypoints, the arm pulled onto them (:meth:`_pulled`)."""
         sources = [self._good_arms.get(side), self._start_local]
         if before is not None:
             sources.append(previous.local + (previous.local - before.local))
         candidates = [_with_arm(state.local, source, side) for source in sources if source is not None]
-        return candidates + [mirrored_arms(state.local, state.local, [side])]
+        return candidates + [mirrored_arms(state.local, state.local, [side])] + [
+            _with_arm(state.local, pulled.local, side) for pulled in self._pulled(observation, state, previous, side)]
+
+    def _pulled(self, observation: Observation, state: FrameState, previous: FrameState, side: str) -> list[FrameState]:
+        """``state`` moved onto the observation's keypoints (:meth:`GaussNewtonTracker.fit_frame`
+        with ``pull``), as a one-element list; empty without keypoints, or where the ``side`` arm
+        so moved is one the camera does not see (``keypoint_arm_seen``): a detector's guess at a
+        hidden arm must not win for costing the depth nothing."""
+        if observation.keypoints is None or not np.isfinite(keypoints_of(observation)).any():
+            return []
+        pulled, _ = self._tracker.fit_frame(observation, previous, None, start=state,
+                                            iterations=_PULL_ITERATIONS, pull=True)
+        shoulder = JOINT_INDEX[f"{side}_shoulder"] - 1
+        return [pulled] if self._tracker.seen_fractions(pulled, observation)[shoulder] >= self.options.keypoint_arm_seen else []
+
+
+def arm_local(side: str, drop: float, flex: float = 0.0, elbow: float = 0.0, inward: float = 0.0) -> np.ndarray:
+    """(23, 3) local pose, zero but for one arm: its upper arm lowered from the T-pose by ``drop``
+    and raised forwards by ``flex``, its forearm bent forwards by ``elbow`` and towards the
+    body's midline by ``inward`` (radians; the right arm mirrors the left, see :func:`mirrored_arms`)."""
+    shoulder = Rotation.from_rotvec([-flex, 0.0, 0.0]) * Rotation.from_rotvec([0.0, 0.0, -drop])
+    bend = Rotation.from_rotvec([0.0, -elbow, 0.0]) * Rotation.from_rotvec([0.0, 0.0, -inward])
+    mirror = np.array([1.0, 1.0, 1.0]) if side == "left" else np.array([1.0, -1.0, -1.0])
+    local = np.zeros((NUM_JOINTS - 1, 3))
+    local[JOINT_INDEX[f"{side}_shoulder"] - 1] = shoulder.as_rotvec() * mirror
+    local[JOINT_INDEX[f"{side}_elbow"] - 1] = bend.as_rotvec() * mirror
+    return local
+
+
+def first_arm_hypotheses(side: str) -> list[np.ndarray]:
+    """Local poses (23, 3) of one arm (the rest zero) that the first frame's fit also tries: upper
+    arm out (A-pose) or down by the side, forearm straight, bent forwards, or bent in towards the
+    hips or the belly: a coarse grid over how people stand, not any one capture's pose."""
+    return [arm_local(side, drop, flex, elbow, inward) for drop, flex in ((A_POSE_ARM_DROP, 0.0), (1.3, 0.2))
+            for elbow, inward in ((0.0, 0.0), (0.8, 0.0), (1.5, 0.0), (0.6, 1.4), (1.5, 0.6))]
 
 
 def _with_arm(local: np.ndarray, source: np.ndarray, side: str) -> np.ndarray:
@@ -1169,12 +1253,13 @@ class GaussNewtonTracker:
 
     def fit_frame(self, observation: Observation, previous: FrameState, before: FrameState | None,
                   start: FrameState | None = None, iterations: int | None = None,
-                  thickness_scale_m: float | None = None) -> tuple[FrameState, float]:
+                  thickness_scale_m: float | None = None, pull: bool = False) -> tuple[FrameState, float]:
         """One frame's state and residual (mm), smoothed towards ``previous`` (local pose; the arms
         moving on as in ``before`` → ``previous`` where seen, a hidden arm towards the mirror of a
         seen one; clothing thickness, expected to change by ``thickness_scale_m``, default the
         options') and the constant-velocity prediction from ``before`` and ``previous`` (root,
-        trans), starting from ``start`` (default: the prediction)."""
+        trans), starting from ``start`` (default: the prediction). With ``pull`` the arms are pulled
+        onto the observation's keypoints too (:meth:`_keypoint_terms`): a candidate, not a fit."""
         predicted = _predict(previous, before)
         floor = self.fitter.clip_floor(observation)
         state = predicted if start is None else start
@@ -1194,8 +1279,8 @@ class GaussNewtonTracker:
             anchor = dataclasses.replace(previous, local=mirrored_arms(moving, state.local, twinned))
             self._pose_terms(normal, posed, state, anchor, predicted, stiffness)
             self._thickness_terms(normal, state, anchor, thickness_scale_m or self.options.thickness_scale_m)
-            if observation.keypoints is not None:
-                self._keypoint_terms(normal, posed, observation.keypoints.detach().cpu().double().numpy())
+            if pull:
+                self._keypoint_terms(normal, posed, keypoints_of(observation))
             if floor is not None:
                 self._floor_terms(normal, posed, state, floor)
             step = _solve(normal, self.options.damping)
@@ -1284,6 +1369,12 @@ class GaussNewtonTracker:
         options = self.options
         scale = np.where(outside > 0.0, options.outside_scale_m, options.robust_scale_m)
         return _gm_weight(outside, scale) / options.robust_scale_m**2
+
+    def seen_fractions(self, state: FrameState, observation: Observation) -> np.ndarray:
+        """(23,) :meth:`seen_fraction` of each of joints 1..23 for a state posed in an observation."""
+        posed = self.posed(state)
+        ray = _RayLookup.of(posed.points, posed.normals, _ProjectiveView(observation), self.options.occlusion_gap_m)
+        return self.seen_fraction(ray.facing & ray.in_image & ~ray.hidden)
 
     def seen_fraction(self, seen: np.ndarray) -> np.ndarray:
         """(23,) share, 0..1, of each of joints 1..23's body part (its subtree's skinning weight)
@@ -1376,20 +1467,27 @@ class GaussNewtonTracker:
         normal.add(rows, height[touching], options.floor_weight / options.robust_scale_m**2 * weights)
 
     def _keypoint_terms(self, normal: _Normal, posed: _PosedFrame, keypoints: np.ndarray) -> None:
-        """Adds robust joint-to-keypoint offsets for the known (24, 3) keypoints (metres)."""
+        """Adds, for the known (24, 3) keypoints (metres), each joint's robust offset from its
+        keypoint's camera ray and, where it stands in front of the keypoint or more than
+        ``_KEYPOINT_DEPTH_BAND_M`` behind it, its depth offset (the pull of :meth:`fit_frame`;
+        only the arm's own joints move). A 2-D detection fixes the ray; along it the depth seen at
+        the pixel only bounds the joint: a forearm pointing at the camera hides its wrist behind the hand."""
         known = np.flatnonzero(np.isfinite(keypoints).all(1))
-        options = self.options
+        weight, scale = self.options.keypoint_pull_weight, _PULL_SCALE_M
         for joint in known:
             rows = np.zeros((3, _PARAMS))
-            rows[:, _TRANS_COLUMNS] = np.eye(3)
             ancestor = skeleton.PARENTS[joint]
-            while ancestor >= 0:
+            while ancestor in _KEYPOINT_MOVES:  # the arm's own joints: depth holds the torso better
                 rows[:, 3 * ancestor: 3 * ancestor + 3] = -_skew(posed.joints[joint] - posed.joints[ancestor])
                 ancestor = skeleton.PARENTS[ancestor]
             offset = posed.joints[joint] - keypoints[joint]
-            weight = options.keypoint_weight / options.robust_scale_m**2 * _gm_weight(
-                np.linalg.norm(offset), options.robust_scale_m)
-            normal.add(rows, offset, weight)
+            ray = keypoints[joint] / np.linalg.norm(keypoints[joint])
+            across = np.eye(3) - np.outer(ray, ray)
+            normal.add(across @ rows, across @ offset, weight / scale**2 * _gm_weight(np.linalg.norm(across @ offset), scale))
+            along = offset @ ray
+            beyond = min(along, 0.0) + max(along - _KEYPOINT_DEPTH_BAND_M, 0.0)
+            if beyond != 0.0:  # in front of the surface seen at the keypoint's pixel, or far behind it
+                normal.add((ray @ rows)[None], np.array([beyond]), weight / scale**2 * _gm_weight(beyond, scale))
 
     def stray_points(self, observation: Observation, state: FrameState) -> dict[str, int]:
         """Per arm side, the observed points that the camera sees where the fitted body has
@@ -1413,7 +1511,8 @@ class GaussNewtonTracker:
         """A state's misfit (mm) for comparing candidate fits of one frame: the residual of
         :meth:`_residual_mm` plus the body points' mean free-space violation (each capped at
         100 mm): how far they stand in front of the observed surface, or beside the silhouette
-        where the camera saw the scene behind them."""
+        where the camera saw the scene behind them. Depth alone: keypoints propose candidates, the
+        depth judges them (a detector's guess at a hidden arm must not win over what the camera saw)."""
         options = self.options
         posed = self.posed(state)
         view = _ProjectiveView(observation)
@@ -1516,6 +1615,40 @@ class _ProjectiveView:
             self._nearest = (labels, lookup)
         labels, lookup = self._nearest
         return lookup[labels[pixels[:, 1], pixels[:, 0]]]
+
+
+def keypoints_of(observation: Observation) -> np.ndarray:
+    """(24, 3) float64 numpy keypoints of an observation that the fit uses (:data:`_FITTED_KEYPOINTS`;
+    metres, NaN where unknown)."""
+    keypoints = observation.keypoints.detach().cpu().double().numpy().copy()
+    keypoints[~_FITTED_KEYPOINTS] = np.nan
+    return keypoints
+
+
+def sided_keypoints(observation: Observation, joints: np.ndarray) -> Observation:
+    """The observation with its keypoints' left and right swapped where that puts their shoulders
+    and hips (:data:`_SIDE_KEYPOINTS`) clearly nearer the tracked ``joints`` (24, 3): seen from
+    behind or side-on, a 2-D detector mistakes one side for the other. Otherwise unchanged."""
+    if observation.keypoints is None:
+        return observation
+    keypoints = observation.keypoints.detach().cpu().double().numpy()
+    swapped = keypoints[_MIRRORED_JOINTS]
+    same = np.nansum(keypoint_distances(joints, keypoints)[_SIDE_KEYPOINTS])
+    crossed = np.nansum(keypoint_distances(joints, swapped)[_SIDE_KEYPOINTS])
+    if crossed < 0.5 * same and same - crossed > _SIDE_SWAP_MARGIN_M:
+        return dataclasses.replace(observation, keypoints=torch.as_tensor(swapped).to(observation.keypoints))
+    return observation
+
+
+def keypoint_distances(joints: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """(24,) metres from posed joints (24, 3) to their keypoints (24, 3, depth-camera frame; NaN
+    where none is known): the offset across the camera ray, and along it the part in front of the
+    keypoint or more than ``_KEYPOINT_DEPTH_BAND_M`` behind it."""
+    ray = keypoints / np.linalg.norm(keypoints, axis=1, keepdims=True)
+    offset = joints - keypoints
+    along = (offset * ray).sum(1, keepdims=True)
+    beyond = np.minimum(along, 0.0) + np.maximum(along - _KEYPOINT_DEPTH_BAND_M, 0.0)
+    return np.linalg.norm(np.concatenate([offset - along * ray, beyond], 1), axis=1)
 
 
 def _gm_weight(residual: np.ndarray, scale: np.ndarray | float) -> np.ndarray:

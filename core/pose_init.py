@@ -7,9 +7,11 @@ pelvis position in that frame, so that ``BodyModel.forward(pose, trans, phenotyp
 the body where the camera saw it; ``phenotype`` (6,) is shared by all frames.
 
 How (see :mod:`core.pose_fit` for the energy): the first frame with a person is expected to
-show them facing the camera in roughly an A-pose (the capture routine); its root comes from
-the points, the phenotype from the person's stature (the highest point above the floor),
-then root and pose are fitted (optionally the phenotype too, ``PoseFitOptions.shape_iterations``).
+show them facing the camera, upright (the capture routine); its root comes from the points, the
+phenotype from the person's stature (the highest point above the floor), then root and pose are
+fitted from an A-pose and each arm from a few other hypotheses (bent elbows, hands at the hips;
+the keypoints' arm), the lowest cost winning (optionally the phenotype too,
+``PoseFitOptions.shape_iterations``).
 Later frames are tracked one after the other (Gauss–Newton from a constant-velocity
 prediction), handed over in batches of ``batch_frames`` for progress reports; then the clip is
 tracked again backwards from its last frame and each frame's pose taken halfway between the two
@@ -20,9 +22,10 @@ the body half out of view — are flagged and their poses interpolated from vali
 Results are saved next to the recording (``F.mkv`` → ``F.poses.npz``) with the recording's
 size and modification time and reused while those match.
 
-Optional keypoints: ``keypoints=`` takes a callable ``(frame, calibration, cloud) ->
-(24, 3) metres in the depth-camera frame, NaN where unknown, or None`` (e.g. a 2-D detector
-such as mediapipe's pose model lifted by depth); its points join the fit as a robust term.
+Keypoints: ``keypoints=`` takes a callable ``(frame, calibration, cloud) -> (24, 3) metres in the
+depth-camera frame, NaN where unknown, or None``; recordings use the colour frames' 2-D keypoints
+lifted by depth by default (:mod:`core.keypoints`). They join the fit as a robust term and tell
+when an arm is lost.
 """
 
 from __future__ import annotations
@@ -46,12 +49,13 @@ from core.pointcloud import PointCloud, person_cloud_and_floor
 from core.pose_fit import CLOTHING_PARAMS, FitResult, Observation, PoseFitOptions, PoseFitter, make_observation
 from core.skeleton import NUM_JOINTS
 
-POSES_VERSION = 13  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
+POSES_VERSION = 14  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
 # 5: per-axis joint prior (knee hinges, thigh twist); 6: clothing thickness per body part;
 # 7: lost arms found at 0.6 % stray points; 8: the clothing thickness expected to change 2 mm a frame, not 1 cm;
 # 9: a backward pass, each pose halfway between the two; 10: each frame's points subsampled by its own seed;
 # 11: 2,000 observed points a frame, not 1,000; 12: the stature read as the camera sees the body (its visible top);
-# 13: the clothing thickness of the long limb bones changes along them (core.pose_fit.TAPERED_JOINTS)
+# 13: the clothing thickness of the long limb bones changes along them (core.pose_fit.TAPERED_JOINTS);
+# 14: the colour frames' 2-D keypoints and first-frame arm hypotheses
 KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
 """Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
 
@@ -180,12 +184,15 @@ def _file_stamp(path: Path) -> tuple[int, int]:
 def fit_recording_poses(path: str | os.PathLike, *, device: str | torch.device = "cpu", frames: range | None = None,
                         progress: Callable[[int, int], None] | None = None,
                         should_stop: Callable[[], bool] | None = None, reuse: bool = True,
-                        options: PoseFitOptions | None = None, keypoints: KeypointSource | None = None) -> PoseTrack:
+                        options: PoseFitOptions | None = None, keypoints: KeypointSource | None = None,
+                        detect_keypoints: bool = True) -> PoseTrack:
     """Fit (or reuse) the poses of a k4a recording and save them as ``F.poses.npz`` beside it.
 
     ``frames``: which frames (default all); ``progress(done, total)`` after each batch;
     ``should_stop()`` polled between batches: True ends early and returns the frames done so
     far, unsaved. With ``reuse`` current saved poses are loaded instead of refitting.
+    ``keypoints``: the 3-D keypoint source; without one and with ``detect_keypoints``, the colour
+    frames' 2-D keypoints lifted by depth (:func:`core.keypoints.keypoint_source`, where installed).
     Raises :class:`PoseInitError` (a CaptureError) when no frame can be fitted.
     """
     from capture.mkv_reader import MkvReader
@@ -197,6 +204,10 @@ def fit_recording_poses(path: str | os.PathLike, *, device: str | torch.device =
         selected = _checked_frames(frames, reader.frame_count, path)
         if reuse and (cached := load_cached(path, selected)) is not None:
             return cached
+        if keypoints is None and detect_keypoints:
+            from core.keypoints import keypoint_source
+
+            keypoints = keypoint_source()
         track = fit_pose_track(_RecordingFrames(reader, selected), count=len(selected), device=device,
                                progress=progress, should_stop=should_stop, options=options, keypoints=keypoints,
                                name=str(path))

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import open3d as o3d
 import pytest
 import torch
 import trimesh
@@ -10,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from capture.frames import CaptureError
 from capture.mkv_reader import MkvReader
-from capture.subjects import BodySubject, capture_routine_motion, garments_for
+from capture.subjects import BodySubject, _canonical_to_world, capture_routine_motion, garments_for
 from capture.synthetic import SensorNoise, SyntheticSource, load_ground_truth, write_synthetic_capture
 from core.body_sdf import BodySDF
 from core.motion import Motion, load_motion
@@ -185,3 +188,27 @@ def test_bad_input_raises_one_sentence(tmp_path):
         load_ground_truth(tmp_path)
     with pytest.raises(CaptureError, match="does not exist"):
         write_synthetic_capture(tmp_path / "missing" / "clip.mkv", "body")
+
+
+SCAN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bodies" / "scan_man_cc-by.obj"
+
+
+@pytest.mark.skipif(not SCAN.exists(), reason="the scanned body is not at ../shared/data/bodies (shared/ absent)")
+def test_a_scanned_body_is_rigged_with_its_own_skeleton_and_poses_like_ours():
+    from capture.arm_motions import arm_style_motion
+    from capture.scan_subject import ScanSubject
+
+    rest = ScanSubject(SCAN, motion=Motion(np.zeros((1, 24, 3)), np.zeros((1, 3)), 30.0, "rest"))
+    scan = trimesh.load(SCAN, process=False, force="mesh")
+    world = rest.mesh(0).vertices
+    np.testing.assert_allclose(world - world.mean(0), _canonical_to_world(np.asarray(scan.vertices))
+                               - _canonical_to_world(np.asarray(scan.vertices)).mean(0), atol=1e-6)  # T-pose kept
+    joints = rest.body_pose(0).joints
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(world.astype(np.float32), rest.faces.astype(np.uint32))
+    depth = scene.compute_signed_distance(joints.astype(np.float32)).numpy()
+    assert (depth < 0.01).all() and np.median(depth) < -0.02  # in its own limbs (wrists, ankles: at the skin)
+    bent = ScanSubject(SCAN, motion=arm_style_motion("elbows_forward", num_frames=1), num_frames=1)
+    wrist, elbow = J["left_wrist"], J["left_elbow"]
+    forearm = bent.body_pose(0).joints[wrist] - bent.body_pose(0).joints[elbow]
+    assert forearm[1] < -0.05  # the forearm points forwards (world −y, towards the camera)
