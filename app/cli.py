@@ -13,8 +13,9 @@ import warnings
 from pathlib import Path
 from typing import Callable, Sequence
 
+from app import validation as check
 from app.user_errors import user_errors
-from capture.frames import CaptureError
+from capture.frames import CaptureError, plural
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -45,6 +46,8 @@ def describe_recording(reader) -> str:
     lines.append(f"  depth mode   {reader.depth_mode}")
     lines.append(f"  colour mode  {reader.color_mode or 'none'}")
     lines.append(f"  frames       {reader.frame_count} at {reader.fps} fps, {reader.duration_s:.2f} s")
+    if reader.truncation is not None:
+        lines.append(f"  cut short    it {reader.truncation.describe()}; only the whole frames above play")
     serial = reader.tags.get("K4A_DEVICE_SERIAL_NUMBER")
     if serial:
         lines.append(f"  device       serial {serial}")
@@ -86,17 +89,18 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_points(args: argparse.Namespace) -> int:
     """Write the segmented person of one frame as a coloured point cloud with normals."""
     from capture.mkv_reader import MkvReader
+    from core.files import replace_atomic
     from core.pointcloud import person_cloud, save_ply
 
     with MkvReader(args.file) as reader:
         count = reader.frame_count
         if not 0 <= args.frame < count:
-            raise UsageError(f"{reader.path} has {count} frames; --frame must be between 0 and {count - 1}.")
+            raise UsageError(f"{reader.path} has {plural(count, 'frame')}; --frame must be between 0 and {count - 1}.")
         cloud = person_cloud(reader.frame(args.frame), reader.calibration)
     if len(cloud) == 0:
         raise CaptureError(f"No person was found in frame {args.frame} of {args.file}; "
                            "stand 0.5-4 m in front of the camera.")
-    save_ply(cloud, args.out)
+    replace_atomic(args.out, lambda temporary: save_ply(cloud, temporary))
     print(f"wrote {args.out}: {len(cloud)} points with normals and colour")
     return 0
 
@@ -152,6 +156,8 @@ class _FitBar:
     def __call__(self, progress) -> None:
         from tqdm import tqdm
 
+        if progress.message:
+            tqdm.write(f"pina-studio: {progress.message}", file=sys.stderr)
         if self.quiet or progress.stage == "done":
             return self.close()
         if progress.stage != self.stage:
@@ -182,12 +188,59 @@ def cmd_fit(args: argparse.Namespace) -> int:
         config = replace(config, optimise_pose=False)
     bar = _FitBar(args.quiet)
     try:
-        out = fit_recording(args.file, args.out, preset=args.preset, config=config, device=args.device,
-                            resume=not args.restart, report=bar)
+        with StopOnSignals() as stop:
+            out = fit_recording(args.file, args.out, preset=args.preset, config=config, device=args.device,
+                                resume=not args.restart, report=bar, should_stop=stop)
     finally:
         bar.close()
+    if out is None:
+        print(f"pina-studio: interrupted; the fit so far is kept in {args.out}, and the same command "
+              f"resumes it (add --restart to start over).", file=sys.stderr)
+        return stop.exit_code
     print(f"wrote the avatar to {out} (canonical mesh: {out / CANONICAL_MESH})")
     return 0
+
+
+class StopOnSignals:
+    """While active, SIGINT (Ctrl-C) and SIGTERM ask the work to stop (``stop()`` turns
+    True) instead of killing it, so a fit writes its checkpoint at the next iteration; a
+    second signal stops at once (KeyboardInterrupt). ``exit_code`` is the shell's for the
+    signal: 130 for SIGINT, 143 for SIGTERM. Outside the main thread it does nothing."""
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def __call__(self) -> bool:
+        return self.signal is not None
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signal or 2)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = signum
+
+    def __enter__(self) -> "StopOnSignals":
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for name in self.SIGNALS:
+                number = getattr(signal, name)
+                self._previous[number] = signal.signal(number, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for number, handler in self._previous.items():
+            signal.signal(number, handler)
+        self._previous.clear()
 
 
 def _load_avatar(folder: Path, device: str):
@@ -199,15 +252,17 @@ def _load_avatar(folder: Path, device: str):
 
 def cmd_mesh(args: argparse.Namespace) -> int:
     """Write the avatar's canonical mesh, or its posed mesh at one training frame."""
+    from core.files import write_atomic
+
     avatar = _load_avatar(args.avatar, args.device)
     if args.frame is None:
         mesh = avatar.canonical_mesh(args.resolution)
     else:
         if not 0 <= args.frame < len(avatar.frame_indices):
-            raise UsageError(f"{args.avatar} was fitted on {len(avatar.frame_indices)} frames; "
+            raise UsageError(f"{args.avatar} was fitted on {plural(len(avatar.frame_indices), 'frame')}; "
                                f"--frame must be between 0 and {len(avatar.frame_indices) - 1}.")
         mesh = avatar.posed_mesh(*avatar.frame_pose(args.frame), args.resolution)
-    mesh.export(args.out)
+    write_atomic(args.out, lambda file: mesh.export(file, file_type=args.out.suffix.lower().lstrip(".")))
     print(f"wrote {args.out}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
     return 0
 
@@ -227,17 +282,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Write the avatar as a rigged .glb with a clip per --motion, or its canonical mesh as .ply/.obj."""
-    from core.gltf import DEFAULT_MAX_TARGETS, MESH_SUFFIXES, ExportError, check_writable, export_glb, export_mesh
+    from core.gltf import DEFAULT_MAX_TARGETS, ExportError, export_glb, export_mesh
     from core.motion import load_motion
 
-    suffix = args.out.suffix.lower()
-    if suffix not in (".glb", *MESH_SUFFIXES):
-        raise ExportError(f"{args.out}: export writes .glb, .ply or .obj, not {suffix or 'a file without suffix'}.")
+    suffix = args.out.suffix.lower()  # .glb, .ply or .obj: checked by the parser, as is the folder
     if suffix != ".glb" and (args.motion or args.baked):
         raise ExportError(f"{args.out}: a {suffix} file holds only the canonical mesh; write a .glb to include motions.")
     if args.baked and not args.motion:
         raise ExportError("--baked bakes the first --motion into morph targets; give one with --motion.")
-    check_writable(args.out)
     motions = [load_motion(motion) for motion in args.motion]
     avatar = _load_avatar(args.avatar, args.device)
     if suffix != ".glb":
@@ -327,8 +379,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     else:
         cmd_synth(argparse.Namespace(subject=args.subject, motion="routine", seconds=args.seconds, fps=args.fps,
                                      seed=0, clean=False, out=recording, quiet=args.quiet))
-    cmd_fit(argparse.Namespace(file=recording, out=avatar, preset=args.preset, no_pose_opt=False, restart=False,
-                               **common))
+    code = cmd_fit(argparse.Namespace(file=recording, out=avatar, preset=args.preset, no_pose_opt=False,
+                                      restart=False, **common))
+    if code != 0:  # interrupted: the rest needs the avatar
+        return code
     cmd_eval(argparse.Namespace(avatar=avatar, gt=ground_truth_folder(recording), frames=4,
                                 resolution=args.resolution // 2, device=args.device))
     cmd_export(argparse.Namespace(avatar=avatar, motion=["walk_in_place"], baked=False, max_targets=None,
@@ -346,30 +400,30 @@ def cmd_gui(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pina-studio", description=__doc__.split("\n")[0])
+    parser = check.Parser(prog="pina-studio", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     info = sub.add_parser("info", help="describe a k4a .mkv recording")
-    info.add_argument("file", type=Path)
+    info.add_argument("file", type=check.input_file("recording"))
     info.set_defaults(run=cmd_info)
 
     rec = sub.add_parser("record", help="record RGB-D frames to a k4a .mkv")
     rec.add_argument("--source", choices=("synthetic", "kinect"), default="synthetic")
-    rec.add_argument("--seconds", type=_positive_float, default=5.0)
+    rec.add_argument("--seconds", type=check.positive_float, default=5.0)
     rec.add_argument("--fps", type=int, choices=(5, 15, 30), default=30)
-    rec.add_argument("--seed", type=int, default=0, help="noise seed of the synthetic source")
-    rec.add_argument("--out", type=Path, required=True)
+    rec.add_argument("--seed", type=check.integer(0, 2**32 - 1), default=0, help="noise seed of the synthetic source")
+    rec.add_argument("--out", type=check.output_file(".mkv"), required=True)
     rec.add_argument("--quiet", action="store_true", help="no progress bar")
     rec.set_defaults(run=cmd_record)
 
     pts = sub.add_parser("points", help="write one frame's segmented person as a .ply point cloud")
-    pts.add_argument("file", type=Path)
-    pts.add_argument("--frame", type=int, default=0)
-    pts.add_argument("--out", type=Path, required=True)
+    pts.add_argument("file", type=check.input_file("recording"))
+    pts.add_argument("--frame", type=check.integer(0), default=0)
+    pts.add_argument("--out", type=check.output_file(".ply"), required=True)
     pts.set_defaults(run=cmd_points)
 
     poses = sub.add_parser("poses", help="fit the body pose of every frame of a recording (saved beside it)")
-    poses.add_argument("file", type=Path)
+    poses.add_argument("file", type=check.input_file("recording"))
     poses.add_argument("--device", default="cpu", help="cpu or cuda")
     poses.add_argument("--refit", action="store_true", help="ignore poses saved by an earlier run")
     poses.add_argument("--quiet", action="store_true")
@@ -378,89 +432,82 @@ def build_parser() -> argparse.ArgumentParser:
     synth = sub.add_parser("synth", help="write a synthetic capture of a clothed subject and its ground truth")
     synth.add_argument("--subject", default="skirt", help="body, skirt, top, trousers or outfit")
     synth.add_argument("--motion", default="routine", help="routine (the capture routine), a shipped motion (turn, walk_in_place, arm_raises, squat) or a file")
-    synth.add_argument("--seconds", type=_positive_float, default=None, help="length (default: the whole motion)")
+    synth.add_argument("--seconds", type=check.positive_float, default=None, help="length (default: the whole motion)")
     synth.add_argument("--fps", type=int, choices=(5, 15, 30), default=30)
-    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--seed", type=check.integer(0, 2**32 - 1), default=0)
     synth.add_argument("--clean", action="store_true", help="no sensor noise")
-    synth.add_argument("--out", type=Path, required=True)
+    synth.add_argument("--out", type=check.output_file(".mkv"), required=True)
     synth.add_argument("--quiet", action="store_true")
     synth.set_defaults(run=cmd_synth)
 
     fit_cmd = sub.add_parser("fit", help="fit a PINA avatar to a recording")
-    fit_cmd.add_argument("file", type=Path)
+    fit_cmd.add_argument("file", type=check.input_file("recording"))
     fit_cmd.add_argument("--preset", choices=("fast", "standard", "best", "tiny"), default="standard")
-    fit_cmd.add_argument("--out", type=Path, required=True, help="avatar folder")
+    fit_cmd.add_argument("--out", type=check.output_folder, required=True, help="avatar folder")
     fit_cmd.add_argument("--device", default="cpu", help="cpu or cuda")
-    fit_cmd.add_argument("--restart", action="store_true", help="ignore a checkpoint in the avatar folder")
+    fit_cmd.add_argument("--restart", action="store_true", help="start over, ignoring a checkpoint in the avatar folder")
     fit_cmd.add_argument("--no-pose-opt", action="store_true", help="keep the initial poses (ablation)")
     fit_cmd.add_argument("--quiet", action="store_true")
     fit_cmd.set_defaults(run=cmd_fit)
 
     mesh = sub.add_parser("mesh", help="write an avatar's canonical (or posed) mesh")
-    mesh.add_argument("avatar", type=Path)
-    mesh.add_argument("--out", type=Path, required=True, help=".ply, .obj or .glb")
-    mesh.add_argument("--frame", type=int, default=None, help="posed at this training frame instead")
-    mesh.add_argument("--resolution", type=int, default=256)
+    mesh.add_argument("avatar", type=check.input_path("avatar"))
+    mesh.add_argument("--out", type=check.output_file(".ply", ".obj", ".glb"), required=True, help=".ply, .obj or .glb")
+    mesh.add_argument("--frame", type=check.integer(0), default=None, help="posed at this training frame instead")
+    mesh.add_argument("--resolution", type=check.resolution, default=256)
     mesh.add_argument("--device", default="cpu")
     mesh.set_defaults(run=cmd_mesh)
 
     ev = sub.add_parser("eval", help="compare an avatar's posed meshes with a capture's ground truth")
-    ev.add_argument("avatar", type=Path)
-    ev.add_argument("--gt", type=Path, required=True, help="ground-truth folder (or its .mkv)")
-    ev.add_argument("--frames", type=int, default=10)
-    ev.add_argument("--resolution", type=int, default=256)
+    ev.add_argument("avatar", type=check.input_path("avatar"))
+    ev.add_argument("--gt", type=check.input_path("ground truth"), required=True, help="ground-truth folder (or its .mkv)")
+    ev.add_argument("--frames", type=check.integer(1), default=10)
+    ev.add_argument("--resolution", type=check.resolution, default=256)
     ev.add_argument("--device", default="cpu")
     ev.set_defaults(run=cmd_eval)
 
     export = sub.add_parser("export", help="write an avatar as a rigged glTF (.glb) with motion clips")
-    export.add_argument("avatar", type=Path)
-    export.add_argument("--motion", action="append", default=[],
+    export.add_argument("avatar", type=check.input_path("avatar"))
+    export.add_argument("--motion", action="append", default=[], type=check.motion,
                         help="a shipped motion (turn, walk_in_place, arm_raises, squat), .npz or .bvh; repeatable")
     export.add_argument("--baked", action="store_true",
                         help="bake the first motion's pose-dependent shape into morph targets")
-    export.add_argument("--max-targets", type=int, default=None,
+    export.add_argument("--max-targets", type=check.integer(1), default=None,
                         help="most morph targets of a baked motion (frames kept; default 30)")
-    export.add_argument("--resolution", type=int, default=256, help="grid of the canonical mesh")
-    export.add_argument("--out", type=Path, required=True, help=".glb (rigged), or .ply/.obj (canonical mesh)")
+    export.add_argument("--resolution", type=check.resolution, default=256, help="grid of the canonical mesh")
+    export.add_argument("--out", type=check.output_file(".glb", ".ply", ".obj"), required=True, help=".glb (rigged), or .ply/.obj (canonical mesh)")
     export.add_argument("--device", default="cpu")
     export.add_argument("--quiet", action="store_true")
     export.set_defaults(run=cmd_export)
 
     anim = sub.add_parser("animate", help="write an avatar driven by a motion as a mesh sequence")
-    anim.add_argument("avatar", type=Path)
-    anim.add_argument("--motion", required=True, help="a shipped motion (walk_in_place, arm_raises, squat, turn), .bvh or .npz")
+    anim.add_argument("avatar", type=check.input_path("avatar"))
+    anim.add_argument("--motion", type=check.motion, required=True, help="a shipped motion (walk_in_place, arm_raises, squat, turn), .bvh or .npz")
     anim.add_argument("--mode", choices=("fast", "exact"), default="fast",
                       help="fast: skinned canonical mesh; exact: posed SDF per frame (pose-dependent shape)")
-    anim.add_argument("--resolution", type=int, default=128, help="grid cells per axis (canonical or posed)")
+    anim.add_argument("--resolution", type=check.resolution, default=128, help="grid cells per axis (canonical or posed)")
     anim.add_argument("--format", choices=("ply", "obj"), default="ply")
-    anim.add_argument("--fps", type=_positive_float, default=None, help="resample the motion to this frame rate")
-    anim.add_argument("--out", type=Path, required=True, help="folder for frame_0000.ply ...")
+    anim.add_argument("--fps", type=check.positive_float, default=None, help="resample the motion to this frame rate")
+    anim.add_argument("--out", type=check.output_folder, required=True, help="folder for frame_0000.ply ...")
     anim.add_argument("--device", default="cpu")
     anim.add_argument("--quiet", action="store_true")
     anim.set_defaults(run=cmd_animate)
 
     demo = sub.add_parser("demo", help="the main job on the shipped synthetic default: capture → avatar → .glb")
-    demo.add_argument("--out", type=Path, default=Path("demo"))
+    demo.add_argument("--out", type=check.output_folder, default=Path("demo"))
     demo.add_argument("--subject", default="trousers", help="body, skirt, top, trousers or outfit")
-    demo.add_argument("--seconds", type=_positive_float, default=None, help="length of the capture (default: the whole 12 s routine)")
+    demo.add_argument("--seconds", type=check.positive_float, default=None, help="length of the capture (default: the whole 12 s routine)")
     demo.add_argument("--fps", type=int, choices=(5, 15, 30), default=15)
     demo.add_argument("--preset", choices=("tiny", "fast", "standard", "best"), default="fast")
-    demo.add_argument("--resolution", type=int, default=256, help="grid of the exported mesh (evaluation: half)")
+    demo.add_argument("--resolution", type=check.integer(2 * check.MIN_RESOLUTION, check.MAX_RESOLUTION), default=256, help="grid of the exported mesh (evaluation: half)")
     demo.add_argument("--device", default="cpu")
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(run=cmd_demo)
 
     gui = sub.add_parser("gui", help="open the PINA Studio window")
-    gui.add_argument("file", type=Path, nargs="?", help="a k4a .mkv recording to replay")
+    gui.add_argument("file", type=check.input_file("recording"), nargs="?", help="a k4a .mkv recording to replay")
     gui.set_defaults(run=cmd_gui)
     return parser
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError("must be positive")
-    return value
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -22,6 +22,11 @@ class CaptureError(Exception):
     """
 
 
+def plural(count: int, noun: str) -> str:
+    """``1 frame``, ``2 frames``: a count in a message."""
+    return f"{count} {noun}{'' if count == 1 else 's'}"
+
+
 @dataclass
 class RGBDFrame:
     """One capture: the colour and depth images the sensor took together.

@@ -16,9 +16,13 @@ delay); a capture without a depth image is skipped, since every PINA frame needs
 Damaged data in the middle is skipped with a :class:`CorruptFrameWarning`: a depth packet
 of the wrong size drops its capture (the frame index never counts it either, so indices
 stay consistent); an undecodable colour or a wrong-sized IR image leaves that frame with
-``color``/``ir`` set to ``None``. A file cut short replays every complete frame before
-the cut; a file cut inside its header, or one that is not an Azure Kinect recording,
-raises :class:`~capture.frames.CaptureError` with one sentence naming file and problem.
+``color``/``ir`` set to ``None``. A file cut short (its Segment or last Cluster ends past
+the end of the file) replays every complete frame before the cut, everywhere (iteration,
+seeking, ``frame_count``), and says so once with a :class:`TruncatedRecordingWarning`; a
+file cut inside its header, one that holds no whole frame, or one that is not an Azure
+Kinect recording raises :class:`~capture.frames.CaptureError` with one sentence naming
+file and problem. No FFmpeg error escapes: a seek FFmpeg refuses (a cut file has lost its
+Cues) walks from the start instead.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ import numpy as np
 
 from capture import ebml
 from capture.calibration import DEPTH_MODES, Calibration
-from capture.frames import CaptureError, RGBDFrame
+from capture.frames import CaptureError, RGBDFrame, plural
 
 _EBML_MAGIC = ebml.encode_id(ebml.EBML)
 _NOT_TAGS = frozenset({"title", "encoder", "creation_time", "duration"})  # Info fields, not Tags
@@ -48,6 +52,26 @@ _SECTION_NAMES = {ebml.EBML: "EBML header", ebml.SEGMENT: "Segment", ebml.SEEK_H
 
 class CorruptFrameWarning(UserWarning):
     """A frame (or one of its images) in a recording is damaged and was skipped."""
+
+
+class TruncatedRecordingWarning(CorruptFrameWarning):
+    """A recording is cut short; the whole frames before the cut still play."""
+
+
+@dataclass(frozen=True)
+class Truncation:
+    """Where a recording is cut: its size and the size its Segment says (None: unknown),
+    in bytes."""
+
+    file_size: int
+    expected_size: int | None
+
+    def describe(self) -> str:
+        """``ends at byte N of M (K %)`` or ``ends at byte N, inside a Cluster``."""
+        if self.expected_size is None:
+            return f"ends at byte {self.file_size}, inside its frame data"
+        share = 100 * self.file_size // self.expected_size  # floored: 1 byte short is 99 %, not 100 %
+        return f"ends at byte {self.file_size} of {self.expected_size} ({share} %)"
 
 
 @dataclass(frozen=True)
@@ -93,6 +117,7 @@ class MkvReader:
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         _check_is_matroska(self.path)
+        self.truncation = _find_truncation(self.path)
         self._container = _open_container(self.path)
         try:
             self._read_layout()
@@ -168,8 +193,13 @@ class MkvReader:
     @property
     def frame_count(self) -> int:
         """Number of frames (captures with a complete depth image); the first call reads
-        the depth track once to build the index."""
+        the depth track once to build the index. Raises CaptureError when there is none."""
         return len(self._frame_times())
+
+    @property
+    def truncated(self) -> bool:
+        """True when the file is cut short (see :attr:`truncation`)."""
+        return self.truncation is not None
 
     @property
     def duration_s(self) -> float:
@@ -178,16 +208,28 @@ class MkvReader:
         return 0.0 if not times else (times[-1] - times[0]) / 1e6 + 1.0 / self.fps
 
     def _frame_times(self) -> list[int]:
-        """Device times (µs) of every valid depth image, in order."""
+        """Device times (µs) of every valid depth image, in order; CaptureError when none."""
         if self._index is None:
             depth = self._streams["DEPTH"]
             container = _open_container(self.path)
             try:
                 stream = container.streams[depth.index]
-                self._index = [self._device_us(packet) for packet in self._packets(container, [stream])
-                               if packet.size == self._expected_size("DEPTH")]
+                with warnings.catch_warnings():  # the truncation warning below says it once
+                    if self.truncated:
+                        warnings.simplefilter("ignore", CorruptFrameWarning)
+                    self._index = [self._device_us(packet) for packet in self._packets(container, [stream])
+                                   if packet.size == self._expected_size("DEPTH")]
             finally:
                 container.close()
+            if self._index and self.truncation is not None:
+                warnings.warn(f"{self.path} is cut short: it {self.truncation.describe()}; "
+                              f"replay stops after {plural(len(self._index), 'whole frame')}.",
+                              TruncatedRecordingWarning, stacklevel=3)
+        if not self._index:
+            if self.truncation is not None:
+                raise CaptureError(f"{self.path} is cut short: it {self.truncation.describe()} "
+                                   f"and holds no whole frame; record it again.")
+            raise CaptureError(f"{self.path} holds no frames (no complete depth image).")
         return self._index
 
     # ----------------------------------------------------------------- frames
@@ -204,7 +246,7 @@ class MkvReader:
         """The frame at position ``index`` (0-based), by seeking."""
         times = self._frame_times()
         if not 0 <= index < len(times):
-            raise CaptureError(f"{self.path} has {len(times)} frames; there is no frame {index}.")
+            raise CaptureError(f"{self.path} has {plural(len(times), 'frame')}; there is no frame {index}.")
         if self._cursor is None or index != self._cursor_index:
             self._cursor = self._seek(times[index], index)
         frame = next(self._cursor, None)
@@ -229,16 +271,34 @@ class MkvReader:
         seek_us = max(0, target_us - self.start_offset_ns // 1000 - period_us)
         # No stream: FFmpeg seeks its default (first) track in µs, the one k4arecorder's
         # Cues index (track 1), and ours too.
-        self._container.seek(seek_us, backward=True)
+        if not self._seek_container(seek_us):
+            return self._frames_from(self._captures_after(target_us), first_index=index)
         captures = self._captures(self._container)
         first = next(captures, None)
         if first is None or first.times_us["DEPTH"] > target_us:
-            self._container.seek(0, backward=True)
+            if not self._seek_container(0):
+                return self._frames_from(self._captures_after(target_us), first_index=index)
             captures = self._captures(self._container)
         else:
             captures = _chain_one(first, captures)
         skipped = (c for c in captures if c.times_us["DEPTH"] >= target_us)
         return self._frames_from(skipped, first_index=index)
+
+    def _seek_container(self, time_us: int) -> bool:
+        """Seek the replay demuxer to ``time_us`` (block time, µs); False where FFmpeg refuses
+        (a file cut short has lost its Cues), after which the demuxer is unusable."""
+        try:
+            self._container.seek(time_us, backward=True)
+        except av.FFmpegError:
+            return False
+        return True
+
+    def _captures_after(self, target_us: int) -> Iterator[_Capture]:
+        """Captures from device time ``target_us`` on, walked from the start of a reopened file."""
+        self._container.close()
+        self._container = _open_container(self.path)
+        self._streams = _find_image_streams(self._container)  # the old ones closed with their file
+        return (c for c in self._captures(self._container) if c.times_us["DEPTH"] >= target_us)
 
     def _frames(self, container: av.container.InputContainer, first_index: int) -> Iterator[RGBDFrame]:
         return self._frames_from(self._captures(container), first_index)
@@ -281,6 +341,8 @@ class MkvReader:
             except StopIteration:
                 return
             except av.FFmpegError as error:
+                if self.truncated:  # said once, by the truncation warning
+                    return
                 warnings.warn(f"{self.path} ends in damaged data ({error}); replay stops at the last complete frame.",
                               CorruptFrameWarning, stacklevel=3)
                 return
@@ -357,6 +419,32 @@ def open_recording(path: str | os.PathLike) -> MkvReader:
 
 
 # --------------------------------------------------------------------- helpers
+def _find_truncation(path: Path) -> Truncation | None:
+    """Where the file is cut, if its Segment or a top-level element in it (a Cluster, the
+    Cues) ends past the end of the file; None for a whole file, or where the layout cannot
+    be read (damage inside, left to the demuxer)."""
+    file_size = path.stat().st_size
+    with open(path, "rb") as stream:
+        head = ebml.read_element_header(stream)
+        if head is None or head.end is None or head.end > file_size:
+            return None  # cut inside its header: _truncation_message says so
+        stream.seek(head.end)
+        segment = ebml.read_element_header(stream)
+        if segment is None or segment.element_id != ebml.SEGMENT:
+            return None
+        if segment.end is not None and segment.end > file_size:
+            return Truncation(file_size, segment.end)
+        end = file_size if segment.end is None else segment.end
+        while stream.tell() < end:
+            child = ebml.read_element_header(stream)
+            if child is None or child.end is None:
+                return None
+            if child.end > file_size:
+                return Truncation(file_size, None)
+            stream.seek(child.end)
+    return None
+
+
 def _chain_one(first: _Capture, rest: Iterator[_Capture]) -> Iterator[_Capture]:
     yield first
     yield from rest

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import trimesh
 
+from core.files import write_atomic
 from core.fit import FitConfig, FitData, build_model, cpu_compute, save_atomic
 from core.guide import GuideField, PosedGuide
 from core.meshing import extract_mesh, extract_mesh_near
@@ -87,7 +88,8 @@ class Avatar:
         payload = {"meta": meta, "config": asdict(config), "state": {k: v.cpu() for k, v in model.state_dict().items()},
                    "body": body, "frame_indices": torch.from_numpy(data.frameset.frame_indices[data.frames])}
         save_atomic(payload, folder / AVATAR_FILE)
-        (folder / "avatar.json").write_text(json.dumps({**meta, "config": asdict(config)}, indent=2))
+        text = json.dumps({**meta, "config": asdict(config)}, indent=2)
+        write_atomic(folder / "avatar.json", lambda file: file.write(text.encode()))
         return folder / AVATAR_FILE
 
     @staticmethod
@@ -95,24 +97,32 @@ class Avatar:
         """Load an avatar folder (or its ``avatar.pt``); raises AvatarError with one sentence."""
         path = Path(folder)
         path = path / AVATAR_FILE if path.is_dir() else path
-        if not path.exists():
+        if not path.is_file():
             raise AvatarError(f"There is no avatar at {folder}: run `pina-studio fit` first.")
+        damaged = f"{path} is damaged or not a PINA Studio avatar"
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
             meta = payload["meta"]
+            version = meta.get("version")
         except Exception:  # torch raises many types for a damaged file
-            raise AvatarError(f"{path} is damaged or not a PINA Studio avatar; fit it again.") from None
-        if meta.get("version") != FORMAT_VERSION:
+            raise AvatarError(f"{damaged}; run `pina-studio fit` again to rewrite it.") from None
+        if version != FORMAT_VERSION:
             raise AvatarError(f"{path} was written by another version of PINA Studio "
-                              f"(format {meta.get('version')}, this one reads {FORMAT_VERSION}); fit it again.")
-        config = config_from_dict(payload["config"])
-        body = CanonicalBody(**payload["body"])
-        state = payload["state"]
-        data = FitData(frameset=None, frames=np.zeros(0, int), poses=state["base_poses"], trans=state["base_trans"],
-                       body=body)
-        model = build_model(data, config, body_model)
-        model.load_state_dict(state)
-        return Avatar(model.to(device), body_model, config, payload["frame_indices"].numpy(), meta)
+                              f"(format {version}, this one reads {FORMAT_VERSION}); fit it again.")
+        try:
+            config = config_from_dict(payload["config"])
+            body = CanonicalBody(**payload["body"])
+            state = payload["state"]
+            data = FitData(frameset=None, frames=np.zeros(0, int), poses=state["base_poses"],
+                           trans=state["base_trans"], body=body)
+            model = build_model(data, config, body_model)
+            model.load_state_dict(state)
+            frame_indices = payload["frame_indices"].numpy()
+        except KeyError as error:
+            raise AvatarError(f"{damaged} (it has no {error}); run `pina-studio fit` again to rewrite it.") from None
+        except Exception as error:  # a part of the wrong type or shape
+            raise AvatarError(f"{damaged} ({type(error).__name__}); run `pina-studio fit` again to rewrite it.") from None
+        return Avatar(model.to(device), body_model, config, frame_indices, meta)
 
     # ------------------------------------------------------------------ poses
     def frame_pose(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -15,12 +15,46 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
     file gets the usual permissions of a new file (the umask's), which ``tempfile.mkstemp``'s
     owner-only 0600 would not give. Raises the ``OSError`` of a folder that cannot be written.
     """
-    path = Path(path)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
+    def write_file(temporary: Path) -> None:
         with temporary.open("xb") as file:
             write(file)
+
+    replace_atomic(path, write_file)
+
+
+def replace_atomic(path: str | os.PathLike, write_to: Callable[[Path], object]) -> None:
+    """Call ``write_to(temporary)`` for a writer that wants a path (open3d, a library that picks
+    the format by suffix: the temporary name ends with ``path``'s suffix), then rename the
+    temporary file over ``path``; as :func:`write_atomic`, nothing is left half written."""
+    path = Path(path)
+    temporary = path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+    try:
+        write_to(temporary)
         os.replace(temporary, path)
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
+
+
+def write_problem(path: str | os.PathLike) -> str | None:
+    """Why ``path`` cannot be written as a file, as the end of a sentence
+    (``"the folder /x does not exist"``), or None when it can.
+
+    The folder is probed by creating (and removing) a hidden file in it, which also
+    catches read-only file systems and root's folders that ``os.access`` calls writable.
+    """
+    path = Path(path)
+    folder = path.parent
+    if path.is_dir():
+        return f"{path} is a folder; give a file name to write"
+    if not folder.exists():
+        return f"the folder {folder} does not exist"
+    if not folder.is_dir():
+        return f"{folder} is a file, not a folder"
+    probe = folder / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.probe"
+    try:
+        probe.open("xb").close()
+    except OSError:
+        return f"the folder {folder} is not writable"
+    probe.unlink(missing_ok=True)
+    return None

@@ -10,9 +10,11 @@ that yields :class:`FitProgress` after every iteration, so the CLI can draw a pr
 bar, the GUI can plot losses, and either can stop it (``should_stop``) between iterations.
 
 Checkpoints (``checkpoint.pt`` in the output folder) are written atomically every
-``checkpoint_every`` iterations and at the end of each stage; a fit started again on the
-same data resumes from the last one with the same random stream, so an interrupted and a
-straight run end in the same state. A non-finite or exploding loss rolls back to the last
+``checkpoint_every`` iterations, at the end of each stage and when stopped; a fit started
+again on the same data resumes from the last one with the same random stream (its first
+report's ``message`` says from which stage and iteration), so an interrupted and a
+straight run end in the same state. A damaged checkpoint is renamed
+``checkpoint.damaged.pt`` with a :class:`FitWarning`, and the fit starts over. A non-finite or exploding loss rolls back to the last
 good state with half the learning rate, at most ``max_retries`` times; then the fit stops
 with a :class:`FitError` that says so.
 """
@@ -26,6 +28,7 @@ import math
 import os
 import threading
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator
@@ -48,6 +51,10 @@ CHECKPOINT = "checkpoint.pt"
 
 class FitError(Exception):
     """The fit cannot go on; the message says why and what to do (one sentence)."""
+
+
+class FitWarning(UserWarning):
+    """Something the fit worked around (a damaged checkpoint set aside); one sentence."""
 
 
 @dataclass
@@ -634,6 +641,30 @@ def save_atomic(obj: object, path: Path) -> None:
     write_atomic(path, lambda file: torch.save(obj, file))
 
 
+def _load_checkpoint(path: Path, device: torch.device) -> dict | None:
+    """The checkpoint at ``path``, or None when there is none or it is damaged (then it is
+    set aside with a warning, so the fit starts over instead of failing on every rerun)."""
+    if not path.is_file():
+        return None
+    try:
+        saved = torch.load(path, map_location=device, weights_only=False)
+        if not isinstance(saved, dict) or not {"run", "model", "optimizer", "rng"} <= saved.keys():
+            raise ValueError("some of its parts are missing")
+    except Exception as error:  # torch raises many types for a damaged file
+        _set_aside(path, error)
+        return None
+    return saved
+
+
+def _set_aside(path: Path, error: Exception) -> None:
+    """Rename a damaged checkpoint to ``checkpoint.damaged.pt`` and say so."""
+    damaged = path.with_name(f"{path.stem}.damaged{path.suffix}")
+    os.replace(path, damaged)
+    reason = str(error).splitlines()[0][:120] if str(error) else type(error).__name__
+    warnings.warn(f"{path} is damaged ({reason}); it was moved to {damaged.name} and the fit starts over.",
+                  FitWarning, stacklevel=3)
+
+
 @dataclass
 class _RunState:
     stage: str = "pretrain"
@@ -734,17 +765,24 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
     state = _RunState()
     optimizer = _make_optimizer(model, config, state.stage, state.lr_scale)
     checkpoint_path = out / CHECKPOINT
-    if resume and checkpoint_path.exists():
-        saved = torch.load(checkpoint_path, map_location=device, weights_only=False)
-        if saved.get("fingerprint") == fingerprint and saved.get("config") == asdict(config):
+    totals = config.stage_iterations()
+    saved = _load_checkpoint(checkpoint_path, device) if resume else None
+    notice = ""  # said with the first report of a resumed fit
+    if saved is not None and saved.get("fingerprint") == fingerprint and saved.get("config") == asdict(config):
+        try:
             state = _RunState(**saved["run"])
             model.load_state_dict(saved["model"])
             optimizer = _make_optimizer(model, config, state.stage, state.lr_scale)
             if state.stage != "done":  # a finished fit has nothing left to optimise
                 optimizer.load_state_dict(saved["optimizer"])
             sampler.set_state(saved["rng"])
+        except Exception as error:  # loads, but its contents do not fit this model
+            _set_aside(checkpoint_path, error)
+            return (yield from _fit(data, config, body_model, out, device, False, should_stop))
+        if state.stage != "done":
+            notice = (f"resuming the fit from {checkpoint_path}: stage {state.stage}, "
+                      f"iteration {state.iteration} of {totals[state.stage]}")
     good = copy.deepcopy(_checkpoint(model, optimizer, sampler, state, fingerprint, config))
-    totals = config.stage_iterations()
     start = time.perf_counter()
     done_this_run = 0
     running = None
@@ -780,7 +818,8 @@ def _fit(data: FitData, config: FitConfig, body_model, out: Path, device: torch.
         elapsed = time.perf_counter() - start
         remaining = (total - state.iteration) + sum(totals[name] for name in _stages_after(totals, state.stage))
         yield FitProgress(state.stage, state.iteration, total, losses, elapsed,
-                          elapsed / done_this_run * remaining, model=model)
+                          elapsed / done_this_run * remaining, message=notice, model=model)
+        notice = ""
     yield FitProgress("done", 0, 0, {}, time.perf_counter() - start, 0.0)
 
 

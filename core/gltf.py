@@ -36,7 +36,6 @@ reference the tests and ``scripts/gltf_view`` compare against).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -47,7 +46,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from core import skeleton
-from core.files import write_atomic
+from core.files import write_atomic, write_problem
 from core.fit import cpu_compute
 from core.motion import Motion
 from core.rig import Rig, rig_avatar
@@ -420,13 +419,9 @@ def _unique_names(motions: Sequence[Motion]) -> list[str]:
 # ----------------------------------------------------------------------- files
 def check_writable(path: Path) -> None:
     """Raise :class:`ExportError` before any work when ``path`` cannot be written."""
-    folder = path.parent
-    if path.is_dir():
-        raise ExportError(f"{path} is a folder; give a file name to write.")
-    if not folder.is_dir():
-        raise ExportError(f"cannot write {path}: the folder {folder} does not exist.")
-    if not os.access(folder, os.W_OK):
-        raise ExportError(f"cannot write {path}: the folder {folder} is not writable.")
+    problem = write_problem(path)
+    if problem is not None:
+        raise ExportError(f"{problem}." if problem.startswith(str(path)) else f"cannot write {path}: {problem}.")
 
 
 def _write_atomic(path: Path, data: bytes | str) -> None:

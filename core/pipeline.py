@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import shutil
 import time
+import zipfile
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
@@ -162,16 +163,15 @@ def refined_data(recording: str | Path, data: FitData, config: FitConfig, body_m
     draft = draft_config(config)
     fingerprint = f"{data.fingerprint()}-{hashlib.sha256(repr(asdict(draft)).encode()).hexdigest()[:16]}"
     path = out / REFINED_POSES
-    if resume and path.is_file():
-        with np.load(path) as saved:
-            if str(saved["fingerprint"]) == fingerprint:
-                return _with_poses(data, saved["poses"], saved["trans"])
+    if resume and (saved := _saved_poses(path, fingerprint)) is not None:
+        return _with_poses(data, *saved)
     folder = out / DRAFT_FOLDER
     total = draft.pretrain_iterations + draft.iterations
     for progress in fit(data, draft, body_model, folder, device=device, resume=resume, should_stop=should_stop):
         if progress.stage in ("pretrain", "fit"):
             done = progress.iteration + (draft.pretrain_iterations if progress.stage == "fit" else 0)
-            report(FitProgress("draft", done, total, {}, progress.elapsed_s, progress.eta_s, model=progress.model))
+            report(FitProgress("draft", done, total, {}, progress.elapsed_s, progress.eta_s, progress.message,
+                               model=progress.model))
     if should_stop():
         return None
     avatar = trained_avatar(data, draft, body_model, folder, device)
@@ -182,6 +182,20 @@ def refined_data(recording: str | Path, data: FitData, config: FitConfig, body_m
     write_atomic(path, lambda file: np.savez(file, fingerprint=fingerprint, poses=refined[0], trans=refined[1]))
     shutil.rmtree(folder, ignore_errors=True)
     return _with_poses(data, *refined)
+
+
+def _saved_poses(path: Path, fingerprint: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(poses, trans) refined by an earlier run of the same draft, or None (none saved, another
+    draft, or a damaged file, which the refinement then rewrites)."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as saved:
+            if str(saved["fingerprint"]) == fingerprint:
+                return saved["poses"], saved["trans"]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    return None
 
 
 def _with_poses(data: FitData, poses: np.ndarray, trans: np.ndarray) -> FitData:

@@ -13,7 +13,7 @@ import pytest
 
 from capture.calibration import kinect_like_calibration
 from capture.frames import CaptureError
-from capture.mkv_reader import CorruptFrameWarning, MkvReader, open_recording
+from capture.mkv_reader import CorruptFrameWarning, MkvReader, TruncatedRecordingWarning, open_recording
 from capture.mkv_writer import encode_color
 from capture.source import FrameSource
 
@@ -68,9 +68,13 @@ def test_real_recording_cut_inside_a_frame(tmp_path: Path) -> None:
     with open_recording(REAL) as reader:
         full = next(iter(reader))
     with open_recording(depth_cut) as reader:
-        assert reader.frame_count == 0 and list(reader) == []
-    with open_recording(ir_cut) as reader:
+        assert list(reader) == []
+        with pytest.raises(CaptureError, match=r"is cut short: it ends at byte 524671 of 1699264 \(30 %\) "
+                                               r"and holds no whole frame"):
+            reader.frame_count
+    with open_recording(ir_cut) as reader, pytest.warns(TruncatedRecordingWarning, match="stops after 1 whole frame"):
         (frame,) = list(reader)
+        assert reader.frame_count == 1
     np.testing.assert_array_equal(frame.depth, full.depth)
     assert frame.ir is None
 

@@ -302,10 +302,14 @@ def test_our_file_cut_at_any_byte(tmp_path: Path) -> None:
     cut_path.write_bytes(data[:clusters[0]])
     with pytest.raises(CaptureError, match=rf"holds no frames: it ends at byte {clusters[0]}, right after its header"):
         open_recording(cut_path)
-    for cut, complete in ((clusters[0] + 30, 0), (clusters[2] + 5_000, 2), (clusters[3], 3), (len(data) - 3, 4)):
+    cut_path = tmp_path / "no_whole_frame.mkv"
+    cut_path.write_bytes(data[:clusters[0] + 30])
+    with open_recording(cut_path) as reader, pytest.raises(CaptureError, match="holds no whole frame"):
+        reader.frame_count
+    for cut, complete in ((clusters[2] + 5_000, 2), (clusters[3], 3), (len(data) - 3, 4)):
         cut_path = tmp_path / f"cut_{cut}.mkv"
         cut_path.write_bytes(data[:cut])
-        with open_recording(cut_path) as reader:
+        with open_recording(cut_path) as reader, pytest.warns(UserWarning, match="is cut short"):
             replayed = list(reader)
             assert reader.frame_count == complete
         assert len(replayed) == complete

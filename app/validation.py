@@ -1,0 +1,153 @@
+"""Checks of every command's arguments, run by argparse before any work starts.
+
+Each factory returns an argparse ``type=`` callable that turns the text into its value or
+raises ``argparse.ArgumentTypeError`` with the end of a sentence; :class:`Parser` prints
+that as one line and exits with code 2. A new subcommand gets the checks by naming them
+in its ``add_argument`` calls:
+
+* inputs: :func:`input_file` (a recording, a ground truth .mkv), :func:`input_path` (an
+  avatar folder or its ``avatar.pt``, a ground-truth folder), :func:`motion` (a shipped
+  motion's name, or a .bvh/.npz file);
+* outputs: :func:`output_file` (allowed suffixes, a writable folder), :func:`output_folder`
+  (a folder that may not exist yet, under a writable one);
+* numbers: :func:`integer` (a closed range), :func:`positive_float`.
+
+Nothing here imports torch, so a bad argument is answered at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+from typing import Callable, NoReturn
+
+from core.files import write_problem
+
+Check = Callable[[str], object]
+
+MIN_RESOLUTION, MAX_RESOLUTION = 16, 1024  # grid cells per axis: below 16 nothing is left, above 1024 it never ends
+_ZIP_MAGIC = b"PK\x03\x04"
+_MOTION_SUFFIXES = (".bvh", ".npz")
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (``pina-studio fit: error: ...``) and
+    exit code 2, like every other user error; ``--help`` still shows the usage."""
+
+    def error(self, message: str) -> NoReturn:
+        message = message.rstrip(".")
+        self.exit(2, f"{self.prog}: error: {message}.\n")
+
+
+def _named(name: str, check: Check) -> Check:
+    """``check`` with ``__name__`` set, which argparse prints for an unexpected ValueError."""
+    check.__name__ = name
+    return check
+
+
+def _plain(path: Path) -> Path:
+    """``~`` expanded: a shell that did not expand it leaves the literal character."""
+    return path.expanduser()
+
+
+def input_file(what: str = "file") -> Check:
+    """An existing, readable file (not a folder); ``what`` names it in the error."""
+    def check(text: str) -> Path:
+        path = _plain(Path(text))
+        if not path.exists():
+            raise argparse.ArgumentTypeError(f"the {what} {path} does not exist")
+        if path.is_dir():
+            raise argparse.ArgumentTypeError(f"{path} is a folder; give the {what} file inside it")
+        if not os.access(path, os.R_OK):
+            raise argparse.ArgumentTypeError(f"the {what} {path} cannot be read (permission denied)")
+        return path
+    return _named(what, check)
+
+
+def input_path(what: str) -> Check:
+    """An existing file or folder (an avatar, a ground truth)."""
+    def check(text: str) -> Path:
+        path = _plain(Path(text))
+        if not path.exists():
+            raise argparse.ArgumentTypeError(f"the {what} {path} does not exist")
+        return path
+    return _named(what, check)
+
+
+def output_file(*suffixes: str) -> Check:
+    """A file path with one of ``suffixes`` (case-insensitive) in an existing, writable folder."""
+    def check(text: str) -> Path:
+        path = _plain(Path(text))
+        suffix = path.suffix.lower()
+        if suffix not in suffixes:
+            written = ", ".join(suffixes[:-1]) + f" or {suffixes[-1]}" if len(suffixes) > 1 else suffixes[0]
+            raise argparse.ArgumentTypeError(f"{path}: this command writes {written}, "
+                                             f"not {suffix or 'a file without suffix'}")
+        problem = write_problem(path)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem if problem.startswith(str(path))
+                                             else f"cannot write {path}: {problem}")
+        return path
+    return _named("output file", check)
+
+
+def output_folder(text: str) -> Path:
+    """A folder that exists or can be made: not a file, under a writable existing folder."""
+    path = _plain(Path(text))
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} is a file; give a folder to write into")
+    existing = path if path.exists() else next((p for p in path.absolute().parents if p.exists()), Path("/"))
+    if not existing.is_dir():
+        raise argparse.ArgumentTypeError(f"cannot make {path}: {existing} is a file, not a folder")
+    problem = write_problem(existing / "probe")
+    if problem is not None:
+        raise argparse.ArgumentTypeError(f"cannot write into {path}: {problem}")
+    return path
+
+
+def motion(text: str) -> str:
+    """A shipped motion's name (checked when loaded), or an existing .bvh/.npz file; a
+    ``.npz`` must be numpy's zip of arrays (a pickle is never loaded)."""
+    path = _plain(Path(text))
+    if path.suffix.lower() not in _MOTION_SUFFIXES and os.sep not in text:
+        return text
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"the motion file {path} does not exist" if not path.exists()
+                                         else f"the motion {path} is a folder, not a .bvh or .npz file")
+    if path.suffix.lower() == ".npz":
+        with open(path, "rb") as stream:
+            if stream.read(4) != _ZIP_MAGIC:
+                raise argparse.ArgumentTypeError(f"{path} is not a .npz file (numpy's zip of arrays)")
+    return str(path)
+
+
+def integer(low: int, high: int | None = None) -> Check:
+    """A whole number in ``[low, high]`` (no upper bound when ``high`` is None)."""
+    def check(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if value < low or (high is not None and value > high):
+            bounds = f"at least {low}" if high is None else f"between {low} and {high}"
+            raise argparse.ArgumentTypeError(f"must be {bounds}, not {value}")
+        return value
+    return _named("integer", check)
+
+
+def resolution(text: str) -> int:
+    """Grid cells per axis of a mesh, in [MIN_RESOLUTION, MAX_RESOLUTION]."""
+    return integer(MIN_RESOLUTION, MAX_RESOLUTION)(text)
+
+
+def positive_float(text: str) -> float:
+    """A finite number above zero (seconds, frames per second)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, not {text}")
+    return value
