@@ -10,7 +10,8 @@ in its ``add_argument`` calls:
   motion's name, or a .bvh/.npz file);
 * outputs: :func:`output_file` (allowed suffixes, a writable folder), :func:`output_folder`
   (a folder that may not exist yet, under a writable one);
-* numbers: :func:`integer` (a closed range), :func:`positive_float`.
+* numbers: :func:`integer` (a closed range), :func:`positive_float` (:data:`seconds`,
+  :data:`frame_rate`), :func:`resolution`.
 
 Nothing here imports torch, so a bad argument is answered at once.
 """
@@ -142,12 +143,19 @@ def resolution(text: str) -> int:
     return integer(MIN_RESOLUTION, MAX_RESOLUTION)(text)
 
 
-def positive_float(text: str) -> float:
-    """A finite number above zero (seconds, frames per second)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, not {text}")
-    return value
+def positive_float(largest: float) -> Check:
+    """A number above zero and at most ``largest`` (seconds, frames per second): beyond it
+    the work would not end or not fit in memory."""
+    def check(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and 0 < value <= largest):
+            raise argparse.ArgumentTypeError(f"must be above 0 and at most {largest:g}, not {text}")
+        return value
+    return _named("number", check)
+
+
+seconds = positive_float(3600.0)  # a recording's length: at most an hour
+frame_rate = positive_float(240.0)  # frames per second of a resampled motion

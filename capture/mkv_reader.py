@@ -121,6 +121,13 @@ class MkvReader:
         self._container = _open_container(self.path)
         try:
             self._read_layout()
+        except CaptureError:
+            self._container.close()
+            raise
+        except Exception as error:  # a damaged header FFmpeg half understood (no codec, odd fields)
+            self._container.close()
+            raise CaptureError(f"{self.path} has a damaged header that cannot be read "
+                               f"({type(error).__name__}: {error}).") from None
         except BaseException:
             self._container.close()
             raise
@@ -462,8 +469,8 @@ def _check_is_matroska(path: Path) -> None:
 
 
 def _open_container(path: Path) -> av.container.InputContainer:
-    try:
-        container = av.open(str(path))
+    try:  # damaged tag text is replaced, not raised: the tags that matter are checked where used
+        container = av.open(str(path), metadata_errors="replace")
     except av.FFmpegError as error:
         raise CaptureError(_truncation_message(path) or
                            f"{path} is a damaged Matroska file that FFmpeg cannot open ({error.strerror}).") from None

@@ -13,6 +13,7 @@ Poses are in the recording's depth-camera frame (metres); the canonical space is
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
@@ -39,6 +40,21 @@ GUIDE_RESOLUTION = 128  # grid of the canonical mesh that guides posed meshing (
 
 class AvatarError(Exception):
     """An avatar folder that cannot be used (missing, truncated, another version)."""
+
+
+class NoSurfaceError(AvatarError, ValueError):
+    """The avatar's SDF has no surface to mesh (damaged weights, or a fit that has not found
+    one yet); a ValueError too, as :func:`core.meshing.extract_mesh` raises."""
+
+
+@contextlib.contextmanager
+def _meshing() -> typing.Iterator[None]:
+    """Meshing's ValueError (no zero level, non-finite SDF) as a :class:`NoSurfaceError` sentence."""
+    try:
+        yield
+    except ValueError as error:
+        raise NoSurfaceError(f"The avatar has no surface to mesh ({error}); it is damaged or not fitted: "
+                             f"run `pina-studio fit` again.") from None
 
 
 def config_from_dict(values: dict) -> FitConfig:
@@ -160,7 +176,7 @@ class Avatar:
             return self.model.sdf(points, condition)
 
         bounds = (self.model.box_min.cpu().numpy(), self.model.box_max.cpu().numpy())
-        with torch.no_grad(), cpu_compute(self.device, self.config.threads):
+        with torch.no_grad(), cpu_compute(self.device, self.config.threads), _meshing():
             return extract_mesh(sdf, bounds, resolution=resolution, device=self.device, band=1.5)
 
     def posed_mesh(self, pose: torch.Tensor, trans: torch.Tensor, resolution: int = 256,
@@ -185,7 +201,7 @@ class Avatar:
         margin = self.config.model.box_margin_m
         bounds = ((body.min(0).values - margin).cpu().numpy(), (body.max(0).values + margin).cpu().numpy())
         voxel = (bounds[1] - bounds[0]) / resolution
-        with torch.no_grad(), cpu_compute(self.device, self.config.threads):
+        with torch.no_grad(), cpu_compute(self.device, self.config.threads), _meshing():
             self.model.deformer.prepare(self.model.skinning, tfs)
             guide = PosedGuide(self.guide_field(rig), tfs, self.model.deformer, self.model.sdf,
                                self.pose_condition(pose))
