@@ -1,5 +1,6 @@
 """Motions on the 24-joint skeleton: the ``Motion`` container, SMPL-style ``.npz`` files,
-BVH import (see :mod:`core.bvh`) and the motions shipped in ``assets/motions``.
+BVH and glTF import (parsed by :mod:`core.bvh` / :mod:`core.gltf_motion`, retargeted by
+:mod:`core.retarget`) and the motions shipped in ``assets/motions``.
 
 Poses follow :mod:`core.skeleton`: (N, 24, 3) axis-angle, T-pose zero, canonical frame
 (metres, y up, facing +z); ``trans`` (N, 3) is the pelvis position in metres. Files written
@@ -10,21 +11,27 @@ sits a few centimetres from the pelvis: their bodies may stand slightly higher o
 from __future__ import annotations
 
 import dataclasses
+import json
 import warnings
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from core.skeleton import NUM_JOINTS
+from core.bvh import read_bvh
+from core.gltf_motion import read_gltf_motion
+from core.retarget import MotionError, SourceMotion, describe_mapping, joint_mapping, retarget
+from core.skeleton import JOINT_NAMES, NUM_JOINTS
 
 MOTIONS_DIR = Path(__file__).resolve().parents[1] / "assets" / "motions"
 DEFAULT_NPZ_FPS = 30.0
 _SMPLH_POSE_WIDTH = 156  # AMASS SMPL+H: 22 body joints then 30 hand joints
+RETARGETED_SUFFIXES = (".bvh", ".glb", ".gltf")  # files on their own skeleton, retargeted
+MOTION_SUFFIXES = (".npz", *RETARGETED_SUFFIXES)
+JointMap = dict[str, str] | str | Path | None  # source joint name → our joint name, or a JSON file of it
 
-
-class MotionError(ValueError):
-    """A motion file that cannot be read; the message names the file and the problem."""
+__all__ = ["Motion", "MotionError", "load_motion", "load_npz", "load_bvh", "load_joint_map", "motion_mapping",
+           "shipped_motions", "MOTION_SUFFIXES"]
 
 
 @dataclasses.dataclass
@@ -124,20 +131,71 @@ def shipped_motions() -> list[str]:
     return sorted(path.stem for path in MOTIONS_DIR.glob("*.npz"))
 
 
-def load_motion(path_or_name: str | Path, **bvh_options) -> Motion:
-    """A motion from a shipped name, an ``.npz`` or a ``.bvh`` file (``bvh_options`` go to
-    :func:`core.bvh.load_bvh`: ``unit``, ``joint_map``)."""
+def load_motion(path_or_name: str | Path, *, joint_map: JointMap = None, unit: str = "auto",
+                clip: int | str | None = None) -> Motion:
+    """A motion from a shipped name, an ``.npz``, or a ``.bvh``/``.glb``/``.gltf`` retargeted onto
+    our skeleton (``joint_map``: source joint name → our joint name, a dict or a JSON file, over
+    the guessed mapping; ``unit``: ``auto``, ``m``, ``cm``, ``mm`` or ``inch``; ``clip``: a glTF
+    animation's index or name, default the first). Raises :class:`MotionError`."""
     text = str(path_or_name)
     if text in shipped_motions():
         return load_npz(MOTIONS_DIR / f"{text}.npz")
+    path = _motion_path(path_or_name)
+    if path.suffix.lower() == ".npz":
+        return load_npz(path)
+    source = _read_source(path, clip)
+    poses, trans = retarget(source, joint_mapping(source, load_joint_map(joint_map)), unit)
+    return Motion(poses, trans, source.fps, source.name)
+
+
+def load_bvh(path: str | Path, unit: str = "auto", joint_map: JointMap = None) -> Motion:
+    """A BVH file retargeted onto our skeleton (see :func:`load_motion`)."""
+    return load_motion(Path(path), joint_map=joint_map, unit=unit)
+
+
+def motion_mapping(path: str | Path, joint_map: JointMap = None, clip: int | str | None = None) -> str:
+    """How a motion file's skeleton maps onto ours, one ``our_joint ← source joint`` line each
+    (an ``.npz`` is already ours). Raises :class:`MotionError` as :func:`load_motion` would."""
+    path = _motion_path(path)
+    if path.suffix.lower() == ".npz":
+        return "an .npz motion is on our 24-joint skeleton already"
+    source = _read_source(path, clip)
+    mapping = joint_mapping(source, load_joint_map(joint_map))
+    unplaced = [name for name in JOINT_NAMES if name not in mapping]
+    text = f"{len(source.names)} source joints, {source.rotations.shape[0]} frames at {source.fps:g} fps\n"
+    text += describe_mapping(source, mapping)
+    return text + (f"\nfolded into their parents: {', '.join(unplaced)}" if unplaced else "")
+
+
+def load_joint_map(joint_map: JointMap) -> dict[str, str]:
+    """A joint map as a dict: given as one, or read from a JSON file ``{"source name": "our name"}``."""
+    if joint_map is None:
+        return {}
+    if isinstance(joint_map, dict):
+        return dict(joint_map)
+    path = Path(joint_map)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise MotionError(f"{path}: cannot read the joint map ({error.strerror or error})") from error
+    except ValueError as error:
+        raise MotionError(f"{path}: the joint map is not valid JSON ({error})") from error
+    if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
+        raise MotionError(f'{path}: a joint map is one JSON object of names, {{"source joint": "our joint", ...}}')
+    return data
+
+
+def _motion_path(path_or_name: str | Path) -> Path:
     path = Path(path_or_name)
     if not path.is_file():
         raise MotionError(f"{path}: no such motion file or shipped motion (shipped: {', '.join(shipped_motions())})")
-    suffix = path.suffix.lower()
-    if suffix == ".npz":
-        return load_npz(path)
-    if suffix == ".bvh":
-        from core.bvh import load_bvh
+    if path.suffix.lower() not in MOTION_SUFFIXES:
+        raise MotionError(f"{path}: unknown motion format {path.suffix.lower()!r} "
+                          f"(expected {', '.join(MOTION_SUFFIXES)}; convert FBX to .glb or .bvh, e.g. with Blender)")
+    return path
 
-        return load_bvh(path, **bvh_options)
-    raise MotionError(f"{path}: unknown motion format {suffix!r} (expected .npz or .bvh)")
+
+def _read_source(path: Path, clip: int | str | None) -> SourceMotion:
+    if path.suffix.lower() == ".bvh":
+        return read_bvh(path)
+    return read_gltf_motion(path, clip)

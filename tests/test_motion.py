@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.bvh import load_bvh
-from core.motion import Motion, MotionError, load_motion, load_npz, shipped_motions
+from core.motion import load_bvh
+from core.motion import Motion, MotionError, load_motion, load_npz, motion_mapping, shipped_motions
 from core.skeleton import DEFAULT_TPOSE_JOINTS, NUM_JOINTS, PARENTS
 
 MIXAMO_NAMES = (
@@ -119,16 +119,15 @@ def test_bvh_prefixed_names_and_unknown_joints(tmp_path: Path) -> None:
     motion = known_motion()
     names = tuple("mixamorig:" + name for name in MIXAMO_NAMES)
     path = write_bvh(tmp_path / "x.bvh", motion, names=names, extra_joint="mixamorig:Tail")
-    with pytest.warns(UserWarning, match="Tail"):
-        loaded = load_bvh(path)
+    loaded = load_bvh(path)  # the zero-length Tail between the hips and the spine folds into the hips
     assert rotation_error(loaded.poses, motion.poses) < 1e-4
+    assert "spine1          ← mixamorig:Spine\n" in motion_mapping(path)
 
 
-def test_bvh_user_joint_map_extends_the_table(tmp_path: Path) -> None:
+def test_bvh_anonymous_names_are_placed_by_structure(tmp_path: Path) -> None:
     names = tuple(f"J{i}" for i in range(NUM_JOINTS))
     path = write_bvh(tmp_path / "custom.bvh", known_motion(), names=names)
-    with pytest.raises(MotionError, match="no BVH joint name matches"):
-        load_bvh(path)
+    assert rotation_error(load_bvh(path).poses, known_motion().poses) < 1e-4
     from core.skeleton import JOINT_NAMES
     loaded = load_bvh(path, joint_map={f"J{i}": name for i, name in enumerate(JOINT_NAMES)})
     assert rotation_error(loaded.poses, known_motion().poses) < 1e-4
@@ -137,7 +136,6 @@ def test_bvh_user_joint_map_extends_the_table(tmp_path: Path) -> None:
 def test_bvh_missing_core_joints_and_broken_files(tmp_path: Path) -> None:
     good = write_bvh(tmp_path / "good.bvh", known_motion()).read_text()
     cases = {
-        "no_arm.bvh": good.replace("LeftArm", "Thing1").replace("LeftForeArm", "Thing2"),
         "braces.bvh": good.replace("MOTION", "}\nMOTION", 1).replace("{", "", 1),
         "channels.bvh": good.replace("CHANNELS 3", "CHANNELS 4", 1),
         "frames.bvh": good.replace("Frames: 5", "Frames: 6"),
