@@ -125,6 +125,14 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     from capture.synthetic import write_synthetic_capture
 
+    motion = args.motion
+    if getattr(args, "joint_map", None) is not None:
+        from core.motion import RETARGETED_SUFFIXES, load_motion
+
+        if Path(args.motion).suffix.lower() not in RETARGETED_SUFFIXES:
+            raise UsageError(f"--joint-map places the joints of a {', '.join(RETARGETED_SUFFIXES)} motion, "
+                             f"not of {args.motion}.")
+        motion = load_motion(args.motion, joint_map=args.joint_map)
     frames = max(1, round(args.seconds * args.fps)) if args.seconds else None
     with tqdm(unit="frame", desc="rendering", disable=args.quiet) as bar:
         def progress(done: int, total: int) -> None:
@@ -132,7 +140,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
             bar.n = done
             bar.refresh()
 
-        summary = write_synthetic_capture(args.out, subject=args.subject, motion=args.motion, num_frames=frames,
+        summary = write_synthetic_capture(args.out, subject=args.subject, motion=motion, num_frames=frames,
                                           fps=args.fps, seed=args.seed, noise=not args.clean, progress=progress)
     print(f"wrote {summary.path} ({summary.frames} frames, {summary.duration_s:.2f} s) "
           f"and its ground truth in {summary.ground_truth}")
@@ -238,7 +246,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.baked and not args.motion:
         raise ExportError("--baked bakes the first --motion into morph targets; give one with --motion.")
     check_writable(args.out)
-    motions = [load_motion(motion) for motion in args.motion]
+    motions = [load_motion(motion, joint_map=getattr(args, "joint_map", None)) for motion in args.motion]
     avatar = _load_avatar(args.avatar, args.device)
     if suffix != ".glb":
         mesh = avatar.canonical_mesh(args.resolution)
@@ -290,7 +298,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         raise UsageError(f"{out} already exists and is not empty; choose another --out or remove it.")
-    motion = load_motion(args.motion)
+    motion = load_motion(args.motion, joint_map=getattr(args, "joint_map", None))
     if args.fps:
         motion = motion.resample(args.fps)
     avatar = _load_avatar(args.avatar, args.device)
@@ -378,6 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth = sub.add_parser("synth", help="write a synthetic capture of a clothed subject and its ground truth")
     synth.add_argument("--subject", default="skirt", help="body, skirt, top, trousers or outfit")
     synth.add_argument("--motion", default="routine", help="routine (the capture routine), a shipped motion (turn, walk_in_place, arm_raises, squat) or a file")
+    synth.add_argument("--joint-map", type=Path, default=None, help=JOINT_MAP_HELP)
     synth.add_argument("--seconds", type=_positive_float, default=None, help="length (default: the whole motion)")
     synth.add_argument("--fps", type=int, choices=(5, 15, 30), default=30)
     synth.add_argument("--seed", type=int, default=0)
@@ -415,7 +424,8 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser("export", help="write an avatar as a rigged glTF (.glb) with motion clips")
     export.add_argument("avatar", type=Path)
     export.add_argument("--motion", action="append", default=[],
-                        help="a shipped motion (turn, walk_in_place, arm_raises, squat), .npz or .bvh; repeatable")
+                        help="a shipped motion (turn, walk_in_place, arm_raises, squat), .npz, .bvh, .glb or .gltf; repeatable")
+    export.add_argument("--joint-map", type=Path, default=None, help=JOINT_MAP_HELP)
     export.add_argument("--baked", action="store_true",
                         help="bake the first motion's pose-dependent shape into morph targets")
     export.add_argument("--max-targets", type=int, default=None,
@@ -428,7 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     anim = sub.add_parser("animate", help="write an avatar driven by a motion as a mesh sequence")
     anim.add_argument("avatar", type=Path)
-    anim.add_argument("--motion", required=True, help="a shipped motion (walk_in_place, arm_raises, squat, turn), .bvh or .npz")
+    anim.add_argument("--motion", required=True,
+                      help="a shipped motion (walk_in_place, arm_raises, squat, turn), .npz, .bvh, .glb or .gltf")
+    anim.add_argument("--joint-map", type=Path, default=None, help=JOINT_MAP_HELP)
     anim.add_argument("--mode", choices=("fast", "exact"), default="fast",
                       help="fast: skinned canonical mesh; exact: posed SDF per frame (pose-dependent shape)")
     anim.add_argument("--resolution", type=int, default=128, help="grid cells per axis (canonical or posed)")
@@ -454,6 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
     gui.add_argument("file", type=Path, nargs="?", help="a k4a .mkv recording to replay")
     gui.set_defaults(run=cmd_gui)
     return parser
+
+
+JOINT_MAP_HELP = ('JSON {"source joint": "our joint", ...} placing a .bvh/.glb skeleton\'s joints where the '
+                  "guessed mapping is wrong (our joints: pelvis, left_hip, ..., see docs/retargeting.md)")
 
 
 def _positive_float(text: str) -> float:

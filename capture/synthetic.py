@@ -44,6 +44,7 @@ from capture.calibration import Calibration, CameraIntrinsics, kinect_like_calib
 from capture.frames import CaptureError, RGBDFrame
 from capture.subjects import BodyPose, BodySubject, MeshSequence, SubjectMesh, garments_for
 from capture.synthetic_noise import SensorNoise, noisy_color, noisy_depth_mm
+from core.motion import Motion
 
 __all__ = ["Backdrop", "BodyPose", "CameraPlacement", "GroundTruth", "GroundTruthSequence", "MeshSequence",
            "SensorNoise", "SubjectMesh", "SynthSummary", "SyntheticSource", "load_ground_truth",
@@ -487,7 +488,7 @@ def ground_truth_folder(recording: str | os.PathLike) -> Path:
     return path.with_name(f"{path.stem}_gt")
 
 
-def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", motion: str = "turn", *,
+def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", motion: str | Motion = "turn", *,
                             num_frames: int | None = None, fps: int = 30, seed: int = 0, noise: bool = True,
                             phenotype: dict[str, float] | None = None, resolution: int = 256,
                             progress: Callable[[int, int], None] | None = None) -> SynthSummary:
@@ -495,7 +496,7 @@ def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", 
 
     ``subject``: a name of :data:`capture.subjects.SUBJECTS` (``body``, ``skirt``, ``top``,
     ``trousers``, ``outfit``); ``motion``: a shipped motion, ``"routine"`` (turning while
-    moving arms and legs) or a motion file; ``num_frames``: default the motion's length
+    moving arms and legs), a motion file or a :class:`core.motion.Motion`; ``num_frames``: default the motion's length
     (looped when longer); ``noise``: Azure-Kinect-like sensor noise or a clean render;
     ``progress(frames_done, total)`` after each frame. The ground truth goes to
     :func:`ground_truth_folder` (``F_gt/``): ``poses.npz`` (``pose``, ``trans``, ``joints``,
@@ -540,7 +541,8 @@ class _GroundTruthWriter:
         self.timestamps = np.zeros(count, np.int64)
         self.phenotype = first.body.phenotype
         self.world_to_camera = first.world_to_camera
-        self.meta = {"format": GROUND_TRUTH_FORMAT, "subject": subject, "motion": motion,
+        self.meta = {"format": GROUND_TRUTH_FORMAT, "subject": subject,
+                     "motion": motion if isinstance(motion, str) else motion.name,
                      "garments": [g.kind for g in getattr(source.subject, "garments", ())],
                      "frame": "depth camera (metres, x right, y down, z forward)"}
         self.written = 0

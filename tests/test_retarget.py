@@ -115,3 +115,35 @@ def test_unknown_suffix_points_to_blender(tmp_path: Path) -> None:
     path.write_bytes(b"Kaydara FBX Binary")
     with pytest.raises(MotionError, match="convert FBX"):
         load_motion(path)
+
+
+def _snake(tmp_path: Path) -> Path:
+    """A BVH whose skeleton is one chain: no body to find."""
+    path = tmp_path / "snake.bvh"
+    path.write_text("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation "
+                    "Yrotation\nEnd Site\n{\nOFFSET 0 -40 0\n}\n}\nMOTION\nFrames: 1\nFrame Time: 0.04\n0 0 0 0 0 0\n")
+    return path
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pina-studio: error: "), err
+    return err[0]
+
+
+def test_cli_motion_errors_are_one_line_exit_2(tmp_path: Path, capsys) -> None:
+    from app.cli import main
+
+    mixamo_file = tmp_path / "m.bvh"
+    write_layout_bvh(CASES[2], mixamo_file, frames=3)
+    bad_map = tmp_path / "map.json"
+    bad_map.write_text(json.dumps({"NoSuchBone": "left_hip"}))
+    assert main(["animate", str(tmp_path / "avatar"), "--motion", str(_snake(tmp_path)), "--out", str(tmp_path / "o")]) == 2
+    assert "--joint-map" in _one_error_line(capsys)
+    for command in (["animate", str(tmp_path / "avatar"), "--motion", str(mixamo_file), "--out", str(tmp_path / "o")],
+                    ["export", str(tmp_path / "avatar"), "--motion", str(mixamo_file), "--out", str(tmp_path / "a.glb")],
+                    ["synth", "--motion", str(mixamo_file), "--out", str(tmp_path / "s.mkv")]):
+        assert main([*command, "--joint-map", str(bad_map)]) == 2
+        assert "NoSuchBone" in _one_error_line(capsys)
+    assert main(["synth", "--motion", "turn", "--joint-map", str(bad_map), "--out", str(tmp_path / "s.mkv")]) == 2
+    assert "--joint-map places" in _one_error_line(capsys)
