@@ -61,6 +61,9 @@ SHORT_MAX = 32767  # KHR_mesh_quantization's normalized SHORT: f = max(c / 32767
 QUANTIZED_VEC3_STRIDE = 8  # bytes per quantized VEC3 SHORT element: 6 padded to a multiple of 4
 MESH_SUFFIXES = (".ply", ".obj")
 _SKIN_COLOUR = (0.80, 0.66, 0.58, 1.0)  # base colour of the material, linear RGBA
+# The skin's extras name the rest pose (24×3 axis-angle, T-pose zero) so that the file re-imported
+# as a motion (core.gltf_motion) retargets exactly, twist included.
+REST_POSE_EXTRA = "pina_rest_pose"
 
 Progress = Callable[[float, str], None]
 
@@ -279,7 +282,8 @@ def _build_glb(avatar, rig: Rig, clips: Sequence[Motion], baked: Motion | None,
     inverse_bind = np.linalg.inv(world_transforms(rest_local_transforms(avatar)[None])[0])
     gltf.skins.append(pygltflib.Skin(
         name="skeleton", joints=[_joint_node(j) for j in range(skeleton.NUM_JOINTS)], skeleton=_joint_node(0),
-        inverseBindMatrices=builder.accessor(_column_major(inverse_bind))))
+        inverseBindMatrices=builder.accessor(_column_major(inverse_bind)),
+        extras={REST_POSE_EXTRA: skeleton.canonical_pose().tolist()}))
     gltf.scenes.append(pygltflib.Scene(name="avatar", nodes=[0, _joint_node(0)]))
     gltf.scene = 0
     for name, motion in zip(_unique_names(clips), clips):

@@ -45,7 +45,17 @@ def read_gltf_motion(path: str | Path, clip: int | str | None = None) -> SourceM
         names=[gltf.nodes[n].name or f"node{n}" for n in nodes], parents=parents, is_end=[False] * len(nodes),
         rest_rotations=_rotation_part(rest_world), rest_positions=rest_world[:, :3, 3],
         rotations=_rotation_part(world), positions=world[..., :3, 3], fps=float(fps),
-        name=animation.name or path.stem, path=str(path))
+        name=animation.name or path.stem, path=str(path), rest_pose=_declared_rest_pose(gltf))
+
+
+def _declared_rest_pose(gltf: pygltflib.GLTF2) -> np.ndarray | None:
+    """The rest pose (24, 3) our export declares in its skin's extras (``core.gltf.REST_POSE_EXTRA``)."""
+    extras = gltf.skins[0].extras or {}
+    pose = extras.get("pina_rest_pose") if isinstance(extras, dict) else None
+    try:
+        return None if pose is None else np.asarray(pose, dtype=np.float64).reshape(24, 3)
+    except ValueError:
+        return None
 
 
 def clip_names(path: str | Path) -> list[str]:

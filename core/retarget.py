@@ -68,6 +68,9 @@ class SourceMotion:
     fps: float
     name: str
     path: str
+    rest_pose: np.ndarray | None = None  # (24, 3) axis-angle: the rest as a pose of ours, when the file says
+
+
 
 
 # ----------------------------------------------------------------------- structure
@@ -391,6 +394,7 @@ def retarget(source: SourceMotion, mapping: dict[str, int], unit: str = "auto") 
     theirs_ref = ref_positions @ axes.T
     theirs = source.positions @ axes.T
     count = len(source.rotations)
+    known = _known_rest(source, mapping, ref_rotations is source.rest_rotations)
     world = np.zeros((count, NUM_JOINTS, 3, 3))
     alignment = np.zeros((NUM_JOINTS, 3, 3))
     for joint, name in enumerate(JOINT_NAMES):
@@ -400,8 +404,8 @@ def retarget(source: SourceMotion, mapping: dict[str, int], unit: str = "auto") 
             alignment[joint] = alignment[parent]
             continue
         s = mapping[name]
-        alignment[joint] = _rest_alignment(joint, ours, theirs_ref, mapping,
-                                           alignment[parent] if parent >= 0 else np.eye(3))
+        alignment[joint] = known[joint] if known is not None else _rest_alignment(
+            joint, ours, theirs_ref, mapping, alignment[parent] if parent >= 0 else np.eye(3))
         delta = axes @ source.rotations[:, s] @ ref_rotations[s].T @ axes.T
         world[:, joint] = delta @ alignment[joint]
         child = _next_mapped(joint, mapping)
@@ -413,6 +417,19 @@ def retarget(source: SourceMotion, mapping: dict[str, int], unit: str = "auto") 
     local[:, 1:] = np.swapaxes(world[:, list(PARENTS[1:])], -1, -2) @ world[:, 1:]
     poses = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_rotvec().reshape(count, NUM_JOINTS, 3)
     return poses, theirs[:, mapping["pelvis"]] * scale
+
+
+def _known_rest(source: SourceMotion, mapping: dict[str, int], rest_is_reference: bool) -> np.ndarray | None:
+    """(24, 3, 3) world rotations of the rest pose a file of our skeleton declares (our glTF
+    export's Da-pose), when every joint is mapped by its own name; else None."""
+    if source.rest_pose is None or not rest_is_reference or \
+            any(source.names[mapping.get(name, -1)] != name if name in mapping else True for name in JOINT_NAMES):
+        return None
+    local = Rotation.from_rotvec(np.asarray(source.rest_pose, dtype=np.float64).reshape(NUM_JOINTS, 3)).as_matrix()
+    world = local.copy()
+    for joint in range(1, NUM_JOINTS):
+        world[joint] = world[PARENTS[joint]] @ local[joint]
+    return world
 
 
 def _next_mapped(joint: int, mapping: dict[str, int]) -> int | None:
@@ -428,7 +445,9 @@ def _rest_alignment(joint: int, ours: np.ndarray, theirs: np.ndarray, mapping: d
     """The rotation taking our T-pose bones of ``joint`` onto the source's reference bones (our axes).
 
     The bone to its segment child is matched exactly; bones to other children (a pelvis's hips,
-    a chest's clavicles) fix the twist. A joint without mapped children keeps its parent's."""
+    a chest's clavicles) fix the twist. A joint with one bone turns it by the smallest rotation
+    after its parent's alignment (so a foot keeps the leg's twist); one without mapped children
+    keeps its parent's."""
     primary = _next_mapped(joint, mapping)
     others = [_first_mapped_below(c, mapping) for c, p in enumerate(PARENTS) if p == joint and c != SEGMENT_CHILD.get(joint)]
     children = [c for c in [primary, *others] if c is not None]
@@ -440,7 +459,7 @@ def _rest_alignment(joint: int, ours: np.ndarray, theirs: np.ndarray, mapping: d
     ours_dirs = np.array([a / np.linalg.norm(a) for a, _ in pairs])
     their_dirs = np.array([b / np.linalg.norm(b) for _, b in pairs])
     if len(pairs) == 1:
-        return _swing(ours_dirs[:1], their_dirs[:1])[0]
+        return _swing(ours_dirs[:1] @ parent_alignment.T, their_dirs[:1])[0] @ parent_alignment
     weights = np.ones(len(pairs))
     weights[0] = 100.0
     rotation, _ = Rotation.align_vectors(their_dirs, ours_dirs, weights=weights)

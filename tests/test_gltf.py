@@ -430,3 +430,21 @@ def test_blender_check_refuses_bad_input_in_one_sentence(blender_compare, export
     assert result.returncode == 2 and not (tmp_path / "out").exists()
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith("blender_check.py: ") and line.endswith(".")
+
+
+def test_an_exported_clip_reimports_as_the_same_motion(avatar, rig, motions, tmp_path):
+    """Our own .glb, read back as a motion (core.gltf_motion + core.retarget), gives the clip's
+    joint rotations (the body's bones point where our T-pose skeleton's do: Anny's average build)."""
+    from scipy.spatial.transform import Rotation
+
+    from core.gltf_motion import clip_names
+
+    path = export_glb(avatar, tmp_path / "clips.glb", motions, rig=rig)
+    assert clip_names(path) == [motion.name for motion in motions]
+    for motion in motions:
+        loaded = load_motion(path, clip=motion.name)
+        assert loaded.num_frames == motion.num_frames and loaded.fps == pytest.approx(motion.fps, rel=1e-4)
+        relative = Rotation.from_rotvec(loaded.poses.reshape(-1, 3)).inv() * Rotation.from_rotvec(motion.poses.reshape(-1, 3))
+        assert np.degrees(relative.magnitude()).max() < 1.0
+        shift = loaded.trans - motion.trans  # the root node carries the bind pelvis on top of the translation
+        np.testing.assert_allclose(shift, np.broadcast_to(shift[:1], shift.shape), atol=1e-5)
