@@ -179,6 +179,7 @@ class MainWindow(QMainWindow):
         self._motion_names.done.connect(self._on_motion_names)
         self._motion_names.stopped.connect(self._reap_sender)
         self._motion_names.start()
+        self._mapping_task: CallTask | None = None
 
     # ------------------------------------------------------------------ construction
     def _build_views(self) -> None:
@@ -241,6 +242,7 @@ class MainWindow(QMainWindow):
         self.pose_panel.show_toggled.connect(self._on_skeleton_toggled)
         self.viewport.cloud_rendered.connect(self._on_cloud_rendered)
         self.animate_panel.animate_requested.connect(self.start_animation)
+        self.animate_panel.mapping_requested.connect(self.show_motion_mapping)
         self.animate_panel.cancel_requested.connect(self.cancel_animation)
         self.animate_panel.play_requested.connect(self.play_animation)
         self.animate_panel.seek_requested.connect(self.seek_animation)
@@ -823,7 +825,7 @@ class MainWindow(QMainWindow):
         self.animate_panel.show_clip(None)
         panel = self.animate_panel
         self._animate = AnimateTask(folder, motion, mode=panel.mode(), resolution=panel.resolution.value(),
-                                    device=self.settings.device)
+                                    device=self.settings.device, joint_map=panel.joint_map())
         self._animate.started.connect(self._on_animation_started)
         self._animate.progressed.connect(self._on_animation_frames)
         self._animate.errored.connect(self._on_animation_error)
@@ -832,6 +834,27 @@ class MainWindow(QMainWindow):
         panel.work.set_running(True)
         panel.work.show_progress(0.0, "Loading the avatar and the motion…")
         self._animate.start()
+
+    def show_motion_mapping(self) -> None:
+        """Show (computed in the background) how the chosen motion file's skeleton maps onto ours,
+        or the sentence saying why it does not."""
+        motion, joint_map = self.animate_panel.motion(), self.animate_panel.joint_map()
+        if motion is None or Path(motion).suffix.lower() not in (".bvh", ".glb", ".gltf"):
+            self.animate_panel.show_mapping("")
+            return
+        if self._mapping_task is not None:
+            self._mapping_task.stop()
+        self.animate_panel.show_mapping("reading the motion's skeleton…")
+        self._mapping_task = CallTask(lambda _cancelled: _motion_mapping(motion, joint_map),
+                                      heavy_imports=("core.motion",))
+        self._mapping_task.done.connect(self._on_motion_mapping)
+        self._mapping_task.errored.connect(self._on_motion_mapping)
+        self._mapping_task.stopped.connect(self._reap_sender)
+        self._mapping_task.start()
+
+    def _on_motion_mapping(self, text: str) -> None:
+        if self.sender() is self._mapping_task:
+            self.animate_panel.show_mapping(text)
 
     def cancel_animation(self) -> None:
         """Stop computing frames; those computed so far stay playable."""
@@ -999,7 +1022,7 @@ class MainWindow(QMainWindow):
         self._countdown_timer.stop()
         self._clip_timer.stop()
         for task in (self._fit, self._pose_task, self._animate, self._export, self._recorder, self._stream,
-                     self._clouds, self._motion_names):
+                     self._clouds, self._motion_names, self._mapping_task):
             if task is not None:
                 task.stop(timeout_ms=60_000)  # a fit stops at its next iteration, after a checkpoint
         self._fit = self._pose_task = self._animate = self._export = self._recorder = self._stream = None
@@ -1008,6 +1031,13 @@ class MainWindow(QMainWindow):
         self.settings.window_geometry = self.saveGeometry()
         self.viewport.close_renderer()
         super().closeEvent(event)
+
+
+def _motion_mapping(motion: str, joint_map: Path | None) -> str:
+    """A motion file's mapping onto our skeleton (:func:`core.motion.motion_mapping`), for a CallTask."""
+    from core.motion import motion_mapping
+
+    return motion_mapping(motion, joint_map)
 
 
 def _shipped_motions(_cancelled: Callable[[], bool]) -> list[str]:

@@ -638,9 +638,10 @@ class AnimateTask(Task):
     started = Signal(object)
     progressed = Signal()
 
-    def __init__(self, avatar_folder: Path, motion: str, *, mode: str, resolution: int, device: str = "cpu") -> None:
+    def __init__(self, avatar_folder: Path, motion: str, *, mode: str, resolution: int, device: str = "cpu",
+                 joint_map: Path | None = None) -> None:
         super().__init__()
-        self.avatar_folder, self.motion = Path(avatar_folder), motion
+        self.avatar_folder, self.motion, self.joint_map = Path(avatar_folder), motion, joint_map
         self._mode, self._resolution, self._device = mode, resolution, device
         self.mailbox = ProgressMailbox()
 
@@ -648,7 +649,7 @@ class AnimateTask(Task):
         from core.animate import animate
         from core.motion import load_motion
 
-        motion = load_motion(self.motion)
+        motion = load_motion(self.motion, joint_map=self.joint_map)
         avatar = load_avatar(self.avatar_folder, self._device)
         self.started.emit((motion.name or Path(self.motion).stem, motion.fps, motion.num_frames))
         count = 0

@@ -194,3 +194,26 @@ def test_export_writes_a_valid_glb_and_a_mesh(window, qtbot, fitted_recording, t
         window.start_export(tmp_path / "no-such-folder" / "avatar.ply")
     assert "no-such-folder" in shown.args[0] and "Unexpected" not in shown.args[0]
     assert window.banner.isVisible()
+
+
+def test_a_bvh_motion_file_shows_its_mapping_and_a_joint_map_changes_it(window, qtbot, tmp_path):
+    import json
+
+    from mocap_layouts import CASES, write_layout_bvh
+
+    motion = tmp_path / "mixamo.bvh"
+    write_layout_bvh(CASES[2], motion, frames=3)
+    panel = window.animate_panel
+    qtbot.waitUntil(lambda: panel.motion_box.findText("squat") >= 0, timeout=TIMEOUT_MS)
+    panel.set_motion_file(motion)
+    qtbot.waitUntil(lambda: "left_shoulder   ← mixamorig:LeftArm" in panel.mapping_view.toPlainText(),
+                    timeout=TIMEOUT_MS)
+    assert "left_collar     ← mixamorig:LeftShoulder" in panel.mapping_view.toPlainText()
+    joint_map = tmp_path / "map.json"
+    joint_map.write_text(json.dumps({"mixamorig:Spine1": "spine1"}))
+    panel.set_joint_map(joint_map)
+    qtbot.waitUntil(lambda: "spine1          ← mixamorig:Spine1" in panel.mapping_view.toPlainText(),
+                    timeout=TIMEOUT_MS)
+    joint_map.write_text(json.dumps({"NoSuchBone": "spine1"}))
+    panel.set_joint_map(joint_map)
+    qtbot.waitUntil(lambda: "NoSuchBone" in panel.mapping_view.toPlainText(), timeout=TIMEOUT_MS)

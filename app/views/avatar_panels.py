@@ -11,13 +11,14 @@ from pathlib import Path
 
 from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QFileDialog, QFormLayout, QHBoxLayout, QLabel, QLineEdit,
-                               QListWidget, QListWidgetItem, QProgressBar, QPushButton, QSlider, QSpinBox,
-                               QToolButton, QVBoxLayout, QWidget)
+                               QListWidget, QListWidgetItem, QPlainTextEdit, QProgressBar, QPushButton, QSlider,
+                               QSpinBox, QToolButton, QVBoxLayout, QWidget)
 
 from app.models import EXPORT_KINDS, AnimationClip
 
 MOTION_FILE_ITEM = "Motion file…"
-MOTION_FILES = "Motions (*.npz *.bvh);;All files (*)"
+MOTION_FILES = "Motions (*.npz *.bvh *.glb *.gltf);;All files (*)"
+JOINT_MAP_FILES = "Joint maps (*.json);;All files (*)"
 _BAR_STEPS = 1000
 
 
@@ -83,6 +84,7 @@ class AnimatePanel(QWidget):
 
     animate_requested = Signal()
     cancel_requested = Signal()
+    mapping_requested = Signal()  # a motion file or joint map was chosen: show its skeleton's mapping
     play_requested = Signal(bool)
     seek_requested = Signal(int)
 
@@ -99,9 +101,17 @@ class AnimatePanel(QWidget):
         self.slider = QSlider(Qt.Orientation.Horizontal)
         self.counter = QLabel("no animation")
         self._motion_file: Path | None = None
+        self._joint_map: Path | None = None
+        self.joint_map_button = QPushButton("Joint map…")
+        self.joint_map_button.setToolTip('A JSON file {"source joint": "our joint"} fixing the guessed mapping')
+        self.mapping_view = QPlainTextEdit(readOnly=True)
+        self.mapping_view.setMaximumHeight(140)
+        self.mapping_view.setPlaceholderText("a .bvh or .glb motion's skeleton mapping shows here")
         form = QFormLayout()
         form.addRow("Avatar", self.avatar)
         form.addRow("Motion", self.motion_box)
+        form.addRow("", self.joint_map_button)
+        form.addRow("Mapping", self.mapping_view)
         form.addRow("Mode", self.mode_box)
         form.addRow("Mesh", self.resolution)
         player = QHBoxLayout()
@@ -114,6 +124,7 @@ class AnimatePanel(QWidget):
         layout.addWidget(self.counter)
         layout.addStretch(1)
         self.motion_box.activated.connect(self._on_motion_chosen)
+        self.joint_map_button.clicked.connect(self._choose_joint_map)
         self.work.start_button.clicked.connect(self.animate_requested)
         self.work.cancel_button.clicked.connect(self.cancel_requested)
         self.play_button.toggled.connect(self.play_requested)
@@ -133,11 +144,30 @@ class AnimatePanel(QWidget):
         return self.motion_box.currentText() or None
 
     def set_motion_file(self, path: Path) -> None:
-        """Choose a motion file (the file dialog's answer, or a test's)."""
+        """Choose a motion file (the file dialog's answer, or a test's); asks for its mapping."""
         self._motion_file = Path(path)
         self.motion_box.setItemText(self.motion_box.count() - 1, MOTION_FILE_ITEM)
         self.motion_box.insertItem(self.motion_box.count() - 1, str(path))
         self.motion_box.setCurrentIndex(self.motion_box.count() - 2)
+        self.mapping_requested.emit()
+
+    def joint_map(self) -> Path | None:
+        """The joint map file chosen for motion files (None: the guess alone)."""
+        return self._joint_map
+
+    def set_joint_map(self, path: Path | None) -> None:
+        """Choose a joint map file (the file dialog's answer, or a test's); asks for the mapping again."""
+        self._joint_map = None if path is None else Path(path)
+        self.joint_map_button.setText("Joint map…" if path is None else f"Joint map: {Path(path).name}")
+        self.mapping_requested.emit()
+
+    def show_mapping(self, text: str) -> None:
+        self.mapping_view.setPlainText(text)
+
+    def _choose_joint_map(self) -> None:
+        path, _ = QFileDialog.getOpenFileName(self, "Open a joint map", str(Path.home()), JOINT_MAP_FILES)
+        if path:
+            self.set_joint_map(Path(path))
 
     def _on_motion_chosen(self, index: int) -> None:
         if self.motion_box.itemText(index) != MOTION_FILE_ITEM:
