@@ -30,7 +30,7 @@ Check = Callable[[str], object]
 
 MIN_RESOLUTION, MAX_RESOLUTION = 16, 1024  # grid cells per axis: below 16 nothing is left, above 1024 it never ends
 _ZIP_MAGIC = b"PK\x03\x04"
-_MOTION_SUFFIXES = (".bvh", ".npz")
+_MOTION_SUFFIXES = (".bvh", ".npz", ".glb", ".gltf")
 
 
 class Parser(argparse.ArgumentParser):
@@ -109,14 +109,14 @@ def output_folder(text: str) -> Path:
 
 
 def motion(text: str) -> str:
-    """A shipped motion's name (checked when loaded), or an existing .bvh/.npz file; a
+    """A shipped motion's name (checked when loaded), or an existing .bvh/.npz/.glb/.gltf file; a
     ``.npz`` must be numpy's zip of arrays (a pickle is never loaded)."""
     path = _plain(Path(text))
     if path.suffix.lower() not in _MOTION_SUFFIXES and os.sep not in text:
         return text
     if not path.is_file():
         raise argparse.ArgumentTypeError(f"the motion file {path} does not exist" if not path.exists()
-                                         else f"the motion {path} is a folder, not a .bvh or .npz file")
+                                         else f"the motion {path} is a folder, not a motion file")
     if path.suffix.lower() == ".npz":
         with open(path, "rb") as stream:
             if stream.read(4) != _ZIP_MAGIC:
