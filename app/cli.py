@@ -386,15 +386,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"reusing {recording}")
     else:
         cmd_synth(argparse.Namespace(subject=args.subject, motion="routine", seconds=args.seconds, fps=args.fps,
-                                     seed=0, clean=False, out=recording, quiet=args.quiet))
+                                     seed=0, clean=False, out=recording, quiet=args.quiet, joint_map=None))
     code = cmd_fit(argparse.Namespace(file=recording, out=avatar, preset=args.preset, no_pose_opt=False,
                                       restart=False, **common))
     if code != 0:  # interrupted: the rest needs the avatar
         return code
     cmd_eval(argparse.Namespace(avatar=avatar, gt=ground_truth_folder(recording), frames=4,
                                 resolution=args.resolution // 2, device=args.device))
-    cmd_export(argparse.Namespace(avatar=avatar, motion=["walk_in_place"], baked=False, max_targets=None,
-                                  resolution=args.resolution, out=out / "avatar.glb", **common))
+    cmd_export(argparse.Namespace(avatar=avatar, motion=["walk_in_place"], joint_map=None, baked=False,
+                                  max_targets=None, resolution=args.resolution, out=out / "avatar.glb", **common))
     print(f"done: open {out / 'avatar.glb'} in Blender or a glTF viewer, or run `pina-studio gui {recording}`")
     return 0
 

@@ -138,6 +138,7 @@ def test_cli_motion_errors_are_one_line_exit_2(tmp_path: Path, capsys) -> None:
     write_layout_bvh(CASES[2], mixamo_file, frames=3)
     bad_map = tmp_path / "map.json"
     bad_map.write_text(json.dumps({"NoSuchBone": "left_hip"}))
+    (tmp_path / "avatar").mkdir()  # the motion is read, and refused, before the avatar
     assert main(["animate", str(tmp_path / "avatar"), "--motion", str(_snake(tmp_path)), "--out", str(tmp_path / "o")]) == 2
     assert "--joint-map" in _one_error_line(capsys)
     for command in (["animate", str(tmp_path / "avatar"), "--motion", str(mixamo_file), "--out", str(tmp_path / "o")],
