@@ -36,7 +36,6 @@ reference the tests and ``scripts/gltf_view`` compare against).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -47,7 +46,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from core import skeleton
-from core.files import write_atomic
+from core.files import write_atomic, write_problem
 from core.fit import cpu_compute
 from core.motion import Motion
 from core.rig import Rig, rig_avatar
@@ -61,6 +60,9 @@ SHORT_MAX = 32767  # KHR_mesh_quantization's normalized SHORT: f = max(c / 32767
 QUANTIZED_VEC3_STRIDE = 8  # bytes per quantized VEC3 SHORT element: 6 padded to a multiple of 4
 MESH_SUFFIXES = (".ply", ".obj")
 _SKIN_COLOUR = (0.80, 0.66, 0.58, 1.0)  # base colour of the material, linear RGBA
+# The skin's extras name the rest pose (24×3 axis-angle, T-pose zero) so that the file re-imported
+# as a motion (core.gltf_motion) retargets exactly, twist included.
+REST_POSE_EXTRA = "pina_rest_pose"
 
 Progress = Callable[[float, str], None]
 
@@ -279,7 +281,8 @@ def _build_glb(avatar, rig: Rig, clips: Sequence[Motion], baked: Motion | None,
     inverse_bind = np.linalg.inv(world_transforms(rest_local_transforms(avatar)[None])[0])
     gltf.skins.append(pygltflib.Skin(
         name="skeleton", joints=[_joint_node(j) for j in range(skeleton.NUM_JOINTS)], skeleton=_joint_node(0),
-        inverseBindMatrices=builder.accessor(_column_major(inverse_bind))))
+        inverseBindMatrices=builder.accessor(_column_major(inverse_bind)),
+        extras={REST_POSE_EXTRA: skeleton.canonical_pose().tolist()}))
     gltf.scenes.append(pygltflib.Scene(name="avatar", nodes=[0, _joint_node(0)]))
     gltf.scene = 0
     for name, motion in zip(_unique_names(clips), clips):
@@ -420,13 +423,9 @@ def _unique_names(motions: Sequence[Motion]) -> list[str]:
 # ----------------------------------------------------------------------- files
 def check_writable(path: Path) -> None:
     """Raise :class:`ExportError` before any work when ``path`` cannot be written."""
-    folder = path.parent
-    if path.is_dir():
-        raise ExportError(f"{path} is a folder; give a file name to write.")
-    if not folder.is_dir():
-        raise ExportError(f"cannot write {path}: the folder {folder} does not exist.")
-    if not os.access(folder, os.W_OK):
-        raise ExportError(f"cannot write {path}: the folder {folder} is not writable.")
+    problem = write_problem(path)
+    if problem is not None:
+        raise ExportError(f"{problem}." if problem.startswith(str(path)) else f"cannot write {path}: {problem}.")
 
 
 def _write_atomic(path: Path, data: bytes | str) -> None:
