@@ -532,7 +532,10 @@ JOINT_MAP_HELP = ('JSON {"source joint": "our joint", ...} placing a .bvh/.glb s
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: run one subcommand; user errors → one line on stderr, exit code 2;
     warnings (a pose far from every fitted one, BVH joints skipped) → one line each."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:  # argparse has printed the help (0) or the argument's one-line error (2)
+        return stop.code if isinstance(stop.code, int) else EXIT_USER_ERROR
     run: Callable[[argparse.Namespace], int] = args.run
     with warnings.catch_warnings():
         warnings.showwarning = _print_warning

@@ -27,6 +27,10 @@ height=0.75 weight=0.65`` renders a capture of another build (cached under its o
 body the tracker has to find (it reads the stature; a heavier body's girth goes into the clothing
 thickness).
 
+``--arm-style elbows_forward`` (or another style of :mod:`capture.arm_motions`) plays the routine
+with arms that start and move away from the A-pose, as the arm bench of ``bench/pose_bench.py
+--arms`` does (``docs/experiments/arm-tracking.md``).
+
 With ``--seeds 0 1 2`` each fit runs once per seed of the pose tracker's point subsample and
 of the fit's sampling (poses cached per seed) and the mean and spread over the seeds are
 printed: single runs differ by up to 0.02 IoU with the seed alone (fast, trousers:
@@ -51,6 +55,7 @@ import numpy as np
 import torch
 from scipy.ndimage import gaussian_filter1d
 
+from capture.arm_motions import ARM_STYLES, arm_style_motion
 from capture.synthetic import load_ground_truth, write_synthetic_capture
 from core.avatar import Avatar
 from core.body import PHENOTYPE_LABELS, BodyModel, cache_dir
@@ -83,13 +88,17 @@ def phenotype_tag(phenotype: dict[str, float]) -> str:
     return "".join(f"_{name}{value:g}" for name, value in sorted(phenotype.items()))
 
 
-def capture(subject: str, frames: int, folder: Path, phenotype: dict[str, float] | None = None) -> Path:
+def capture(subject: str, frames: int, folder: Path, phenotype: dict[str, float] | None = None,
+            arm_style: str | None = None) -> Path:
     """The cached benchmark capture of ``subject`` (rendered on first use), with Anny's average
-    body or ``phenotype`` (``{"height": 0.75}``, see :func:`phenotype_item`)."""
-    path = folder / f"{subject}_{frames}{phenotype_tag(phenotype or {})}.mkv"
+    body or ``phenotype`` (``{"height": 0.75}``, see :func:`phenotype_item`), playing the routine
+    or, with ``arm_style``, the routine with those arms (:mod:`capture.arm_motions`)."""
+    tag = phenotype_tag(phenotype or {}) + (f"_arms-{arm_style}" if arm_style else "")
+    path = folder / f"{subject}_{frames}{tag}.mkv"
     if not path.exists():
         started = time.perf_counter()
-        write_synthetic_capture(path, subject=subject, motion="routine", num_frames=frames, fps=30, seed=0,
+        motion = arm_style_motion(arm_style, num_frames=frames) if arm_style else "routine"
+        write_synthetic_capture(path, subject=subject, motion=motion, num_frames=frames, fps=30, seed=0,
                                 phenotype=phenotype or None)
         print(f"  rendered {path.name} in {time.perf_counter() - started:.0f} s")
     return path
@@ -288,6 +297,8 @@ def main() -> None:
                         help="seeds of the pose tracker's point subsample and the fit's sampling; with several, "
                              "each fit is repeated per seed and the mean and spread printed (single runs differ "
                              "by up to 0.02 IoU with the seed alone)")
+    parser.add_argument("--arm-style", choices=list(ARM_STYLES), default=None,
+                        help="the routine with these arms (capture.arm_motions; the arm bench's styles)")
     parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="a subject of another build than Anny's average (e.g. height=0.75 weight=0.65): its "
                              "own capture and avatars; the pose tracker has to find its body")
@@ -309,7 +320,7 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
     for subject in args.subjects:
-        recording = capture(subject, args.frames, args.work, phenotype)
+        recording = capture(subject, args.frames, args.work, phenotype, args.arm_style)
         for preset in args.presets:
             means = {}
             for optimise_pose in (True, False) if args.ablation else (True,):

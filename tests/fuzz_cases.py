@@ -250,8 +250,6 @@ def run_case(case: Case) -> Outcome:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err), warnings.catch_warnings():
             warnings.simplefilter("default")
             code = main(case.argv)
-    except SystemExit as stop:  # argparse: 2 for a bad argument
-        code = stop.code if isinstance(stop.code, int) else 2
     except BaseException:  # noqa: BLE001 - every escape is the failure being looked for
         failure = "exception: " + traceback.format_exc(limit=-3).strip().splitlines()[-1]
     seconds = time.perf_counter() - start

@@ -336,7 +336,8 @@ def test_cli_errors_are_one_sentence_with_exit_code_2(avatar_dir, tmp_path, caps
         out = tmp_path / "out.ply"
     assert main(["export", str(avatar), *extra, "--resolution", "24", "--out", str(out), "--quiet"]) == 2
     error = capsys.readouterr().err.strip().splitlines()
-    assert len(error) == 1 and error[0].startswith("pina-studio: error:")
+    # a bad argument is named by the parser before any work ("pina-studio export: error: argument --out: ...")
+    assert len(error) == 1 and error[0].startswith(("pina-studio: error:", "pina-studio export: error: argument "))
     assert not out.exists()
 
 

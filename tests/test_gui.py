@@ -412,9 +412,11 @@ def test_window_renders_under_xvfb_with_xcb(xvfb_display, synthetic_recording, t
     assert float(line.split()[1]) > 50.0
 
 
-def test_gui_subcommand_is_on_the_cli():
+def test_gui_subcommand_is_on_the_cli(tmp_path):
     from app.cli import build_parser, cmd_gui
 
-    args = build_parser().parse_args(["gui", "take.mkv"])
-    assert args.run is cmd_gui and args.file == Path("take.mkv")
+    take = tmp_path / "take.mkv"
+    take.write_bytes(b"")  # the parser checks that the recording exists; the window reads it
+    args = build_parser().parse_args(["gui", str(take)])
+    assert args.run is cmd_gui and args.file == take
     assert build_parser().parse_args(["gui"]).file is None

@@ -186,9 +186,7 @@ def test_bad_arguments_are_one_line_and_exit_2_before_any_work(command, syntheti
     names = {"avatar": avatar_dir, "recording": synthetic, "tmp": tmp_path}
     argv = [part.format(**names) for part in command]
     before = sorted(p.name for p in tmp_path.iterdir())
-    with pytest.raises(SystemExit) as stop:
-        main(argv)
-    assert stop.value.code == 2
+    assert main(argv) == 2
     line = one_error_line(capsys)
     assert line.startswith(f"pina-studio {argv[0]}: error: argument ")
     if argv[0] in ("poses", "fit") and "{tmp}" == command[1]:
