@@ -140,13 +140,7 @@ def main() -> None:
                                                                           color=not args.no_keypoints)
     print(f"rendered {len(frames)} frames of '{args.subject}' / '{args.motion}' in {time.perf_counter() - start:.1f} s")
     body = BodyModel.load(args.device)
-    start = time.perf_counter()
-    track = fit_pose_track([(frame, calibration) for frame in frames], body=body, device=args.device,
-                           keypoints=None if args.no_keypoints else keypoint_source())
-    seconds = time.perf_counter() - start
-
-    errors = joint_errors_mm(body, track, true_joints)
-    visible = visible_joints(true_joints, frames, calibration)
+    track, seconds, errors, visible = track_and_score(frames, calibration, true_joints, body, args)
     flagged = {status.name: int((track.status == status).sum()) for status in FrameStatus if status != FrameStatus.FITTED}
     print(f"mean joint error      {errors.mean():6.1f} mm  (target < 30)")
     print(f"visible joint error   {errors[visible].mean():6.1f} mm  (target < 20; {visible.mean():.0%} of joints visible)")
@@ -159,6 +153,16 @@ def main() -> None:
     print(f"mean residual         {track.mean_residual_mm:6.1f} mm; flagged frames {flagged}")
     print(f"phenotype fitted      {np.round(track.phenotype, 2).tolist()}  true {np.round(true_phenotype, 2).tolist()}")
     print(f"time per frame        {seconds / len(frames):6.3f} s  (clouds + fit, target < 0.2; {seconds:.1f} s total)")
+
+
+def track_and_score(frames, calibration, true_joints: np.ndarray, body: BodyModel, args: argparse.Namespace):
+    """Track the frames (keypoints unless ``--no-keypoints``): the track, the seconds it took, the
+    (N, 24) joint errors (mm) and which joints the camera sees (:func:`visible_joints`)."""
+    start = time.perf_counter()
+    track = fit_pose_track([(frame, calibration) for frame in frames], body=body, device=args.device,
+                           keypoints=None if args.no_keypoints else keypoint_source())
+    seconds = time.perf_counter() - start
+    return track, seconds, joint_errors_mm(body, track, true_joints), visible_joints(true_joints, frames, calibration)
 
 
 def joint_errors_mm(body: BodyModel, track, true_joints: np.ndarray) -> np.ndarray:
@@ -195,12 +199,7 @@ def arm_bench(args: argparse.Namespace) -> None:
             continue
         frames, calibration, true_joints, _, _ = render(garments, arm_style_motion(style, num_frames=args.frames),
                                                         args.frames, body_of, color=not args.no_keypoints)
-        start = time.perf_counter()
-        track = fit_pose_track([(frame, calibration) for frame in frames], body=body, device=args.device,
-                               keypoints=None if args.no_keypoints else keypoint_source())
-        seconds = time.perf_counter() - start
-        errors = joint_errors_mm(body, track, true_joints)
-        visible = visible_joints(true_joints, frames, calibration)
+        _, seconds, errors, visible = track_and_score(frames, calibration, true_joints, body, args)
         by_split.setdefault(split, []).append((errors, visible))
         print(f"{name:14s} [{split}] all     {group_table(errors)}  ({seconds / len(frames):.2f} s/frame)")
         print(f"{'':14s} {'':{len(split) + 2}s} visible {group_table(errors, visible)}")

@@ -28,8 +28,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from capture.frames import CaptureError
-from capture.subjects import (WORLD_FROM_CANONICAL, BodyPose, SubjectMesh, _body_model, _canonical_to_world,
-                              _colors, _resolved_motion, _smoothed, _sparse_weights, _Template)
+from capture.subjects import (BodyPose, SubjectMesh, _body_model, _canonical_to_world, _colors, _resolved_motion,
+                              _smoothed, _sparse_weights, _Template)
 from core import skeleton
 from core.motion import Motion
 from core.skeleton import NUM_JOINTS
@@ -166,11 +166,8 @@ class ScanSubject:
 
     def body_pose(self, index: int) -> BodyPose:
         """Frame ``index``'s ground-truth pose in the world frame (the scan's own skeleton)."""
-        canonical = BodyPose(self.poses[index].copy(), self.trans[index].copy(), self.joints[index].copy(),
-                             self.phenotype.copy())
-        world = np.eye(4)
-        world[:3, :3] = WORLD_FROM_CANONICAL
-        return canonical.transformed(world)
+        return BodyPose(self.poses[index].copy(), self.trans[index].copy(), self.joints[index].copy(),
+                        self.phenotype.copy()).in_world()
 
     def mesh(self, index: int) -> SubjectMesh:
         """Frame ``index``'s mesh in the world frame, with its ground-truth body pose."""

@@ -89,6 +89,12 @@ class BodyPose:
         return BodyPose(pose, rotation @ self.trans + translation, self.joints @ rotation.T + translation,
                         self.phenotype.copy())
 
+    def in_world(self) -> BodyPose:
+        """This pose, given in the canonical frame, in the synthetic world frame (:data:`WORLD_FROM_CANONICAL`)."""
+        world = np.eye(4)
+        world[:3, :3] = WORLD_FROM_CANONICAL
+        return self.transformed(world)
+
 
 @dataclass
 class SubjectMesh:
@@ -778,11 +784,8 @@ class BodySubject:
 
     def body_pose(self, index: int) -> BodyPose:
         """Frame ``index``'s ground-truth body pose in the world frame."""
-        canonical = BodyPose(self.poses[index].copy(), self.trans[index].copy(), self.joints[index].copy(),
-                             self.phenotype.copy())
-        world = np.eye(4)
-        world[:3, :3] = WORLD_FROM_CANONICAL
-        return canonical.transformed(world)
+        return BodyPose(self.poses[index].copy(), self.trans[index].copy(), self.joints[index].copy(),
+                        self.phenotype.copy()).in_world()
 
     def pose_template(self, pose: np.ndarray, transforms: np.ndarray, joints: np.ndarray,
                       turn_rate: float = 0.0, deform: bool = True) -> np.ndarray:
