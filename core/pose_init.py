@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from threadpoolctl import threadpool_limits
 
 from capture.calibration import Calibration
-from capture.frames import CaptureError, RGBDFrame
+from capture.frames import CaptureError, RGBDFrame, plural
 from core.body import BodyModel
 from core.files import write_atomic
 from core.pointcloud import PointCloud, person_cloud_and_floor
@@ -250,7 +250,7 @@ class _RecordingFrames(Sequence):
 def _checked_frames(frames: range | None, frame_count: int, path: Path) -> range:
     selected = range(frame_count) if frames is None else frames
     if len(selected) == 0 or selected.start < 0 or selected[-1] >= frame_count:
-        raise PoseInitError(f"{path} has {frame_count} frames; frames {selected.start}..{selected.stop - 1} "
+        raise PoseInitError(f"{path} has {plural(frame_count, 'frame')}; frames {selected.start}..{selected.stop - 1} "
                             f"are not a non-empty range inside it.")
     return selected
 

@@ -218,6 +218,33 @@ def test_corrupt_mkv_shows_the_readers_sentence(window, qtbot, tmp_path):
     assert window.source_kind is SourceKind.NONE and window.source_panel.current.text() == "No source."
 
 
+def test_a_cut_recording_replays_its_whole_frames_or_says_why_it_cannot(window, qtbot, tmp_path, synthetic_recording):
+    """The likeliest accident, a recording killed before it finished, through the window: cut late it
+    opens with the frames it still holds; cut early the reader's one sentence shows in the banner."""
+    import warnings
+
+    from capture.frames import CaptureError
+    from capture.mkv_reader import MkvReader
+
+    data = synthetic_recording.read_bytes()
+    late, early = tmp_path / "late.mkv", tmp_path / "early.mkv"
+    late.write_bytes(data[: int(0.7 * len(data))])
+    early.write_bytes(data[: int(0.05 * len(data))])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        whole_frames = MkvReader(late).frame_count
+    assert 0 < whole_frames < RECORDING_FRAMES
+    with qtbot.waitSignal(window.recording_opened, timeout=SIGNAL_TIMEOUT_MS) as opened:
+        window.open_recording(late)
+    assert opened.args[0].frame_count == whole_frames and window.source_kind is SourceKind.RECORDING
+    with pytest.raises(CaptureError) as expected:
+        MkvReader(early).frame_count
+    with qtbot.waitSignal(window.error_shown, timeout=SIGNAL_TIMEOUT_MS) as shown:
+        window.open_recording(early)
+    assert shown.args[0] == str(expected.value) and "cut short" in shown.args[0]
+    assert window.banner.isVisible()
+
+
 def test_dropping_a_recording_replays_it(window, qtbot, synthetic_recording):
     from PySide6.QtCore import QMimeData, QPointF, Qt, QUrl
     from PySide6.QtGui import QDropEvent
