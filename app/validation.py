@@ -24,7 +24,7 @@ import os
 from pathlib import Path
 from typing import Callable, NoReturn
 
-from core.files import write_problem
+from core.files import folder_problem, write_problem
 
 Check = Callable[[str], object]
 
@@ -88,8 +88,7 @@ def output_file(*suffixes: str) -> Check:
                                              f"not {suffix or 'a file without suffix'}")
         problem = write_problem(path)
         if problem is not None:
-            raise argparse.ArgumentTypeError(problem if problem.startswith(str(path))
-                                             else f"cannot write {path}: {problem}")
+            raise argparse.ArgumentTypeError(problem)
         return path
     return _named("output file", check)
 
@@ -102,7 +101,7 @@ def output_folder(text: str) -> Path:
     existing = path if path.exists() else next((p for p in path.absolute().parents if p.exists()), Path("/"))
     if not existing.is_dir():
         raise argparse.ArgumentTypeError(f"cannot make {path}: {existing} is a file, not a folder")
-    problem = write_problem(existing / "probe")
+    problem = folder_problem(existing)
     if problem is not None:
         raise argparse.ArgumentTypeError(f"cannot write into {path}: {problem}")
     return path

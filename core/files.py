@@ -37,21 +37,27 @@ def replace_atomic(path: str | os.PathLike, write_to: Callable[[Path], object]) 
 
 
 def write_problem(path: str | os.PathLike) -> str | None:
-    """Why ``path`` cannot be written as a file, as the end of a sentence
-    (``"the folder /x does not exist"``), or None when it can.
+    """Why ``path`` cannot be written as a file, as a sentence without its full stop
+    (``"cannot write /x/y.glb: the folder /x does not exist"``), or None when it can."""
+    path = Path(path)
+    if path.is_dir():
+        return f"{path} is a folder; give a file name to write"
+    problem = folder_problem(path.parent)
+    return None if problem is None else f"cannot write {path}: {problem}"
+
+
+def folder_problem(folder: str | os.PathLike) -> str | None:
+    """Why no file can be written in ``folder`` (``"the folder /x is not writable"``), or None.
 
     The folder is probed by creating (and removing) a hidden file in it, which also
     catches read-only file systems and root's folders that ``os.access`` calls writable.
     """
-    path = Path(path)
-    folder = path.parent
-    if path.is_dir():
-        return f"{path} is a folder; give a file name to write"
+    folder = Path(folder)
     if not folder.exists():
         return f"the folder {folder} does not exist"
     if not folder.is_dir():
         return f"{folder} is a file, not a folder"
-    probe = folder / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.probe"
+    probe = folder / f".pina-studio.{os.getpid()}.{secrets.token_hex(4)}.probe"
     try:
         probe.open("xb").close()
     except OSError:

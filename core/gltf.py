@@ -48,6 +48,7 @@ from scipy.spatial.transform import Rotation
 from core import skeleton
 from core.files import write_atomic, write_problem
 from core.fit import cpu_compute
+from core.gltf_read import read_accessor
 from core.motion import Motion
 from core.rig import Rig, rig_avatar
 
@@ -425,7 +426,7 @@ def check_writable(path: Path) -> None:
     """Raise :class:`ExportError` before any work when ``path`` cannot be written."""
     problem = write_problem(path)
     if problem is not None:
-        raise ExportError(f"{problem}." if problem.startswith(str(path)) else f"cannot write {path}: {problem}.")
+        raise ExportError(f"{problem}.")
 
 
 def _write_atomic(path: Path, data: bytes | str) -> None:
@@ -511,39 +512,3 @@ def _world_matrices(gltf: pygltflib.GLTF2, local: dict[int, np.ndarray]) -> dict
         world[index] = parent @ local[index]
         stack.extend((child, world[index]) for child in gltf.nodes[index].children)
     return world
-
-
-def read_accessor(gltf: pygltflib.GLTF2, index: int) -> np.ndarray:
-    """An accessor's data of a loaded ``.glb`` as (count,) or (count, width): the component and
-    element types :func:`export_glb` writes, tightly packed or strided, dense or sparse (files of
-    earlier versions have sparse FLOAT morph targets); a normalized SHORT accessor dequantised to
-    float64 ``max(c / 32767, -1)`` as ``KHR_mesh_quantization`` specifies."""
-    accessor = gltf.accessors[index]
-    dtype = {component: dtype for dtype, component in _GlbBuilder._COMPONENT_TYPES.items()}[accessor.componentType]
-    width = {pygltflib.SCALAR: 1, pygltflib.VEC3: 3, pygltflib.VEC4: 4, pygltflib.MAT4: 16}[accessor.type]
-    if accessor.bufferView is None:
-        data = np.zeros((accessor.count, width), dtype)
-    else:
-        data = _elements(gltf, accessor, dtype, width)
-    if accessor.sparse is not None:
-        sparse = accessor.sparse
-        rows = _elements(gltf, sparse.indices, np.dtype(np.uint32), 1, sparse.count)[:, 0]
-        data[rows] = _elements(gltf, sparse.values, dtype, width, sparse.count)
-    if accessor.normalized:
-        if data.dtype != np.int16:
-            raise ExportError(f"accessor {index}: reading normalized {data.dtype} is not supported.")
-        data = np.maximum(data / SHORT_MAX, -1.0)
-    return data[:, 0] if width == 1 else data
-
-
-def _elements(gltf: pygltflib.GLTF2, reference, dtype: np.dtype, width: int, count: int | None = None) -> np.ndarray:
-    """(count, width) writable components where ``reference`` (an accessor, or a sparse part with
-    ``count`` given) points, honouring its buffer view's byte stride."""
-    count = reference.count if count is None else count
-    view = gltf.bufferViews[reference.bufferView]
-    element = dtype.itemsize * width
-    stride = view.byteStride or element
-    offset = (view.byteOffset or 0) + (reference.byteOffset or 0)
-    data = np.frombuffer(gltf.binary_blob(), dtype=np.uint8, count=stride * (count - 1) + element, offset=offset)
-    rows = np.lib.stride_tricks.as_strided(data, (count, element), (stride, 1), writeable=False)
-    return np.ascontiguousarray(rows).view(dtype).reshape(count, width)

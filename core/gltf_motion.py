@@ -17,11 +17,16 @@ import numpy as np
 import pygltflib
 from scipy.spatial.transform import Rotation, Slerp
 
+from core.gltf_read import read_accessor
 from core.retarget import MotionError, SourceMotion
 
-_DTYPES = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
-_WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
-_NORMALIZED_MAX = {np.int8: 127.0, np.uint8: 255.0, np.int16: 32767.0, np.uint16: 65535.0}
+
+def _read_accessor(gltf: pygltflib.GLTF2, index: int) -> np.ndarray:
+    """An accessor's data as float64 (:func:`core.gltf_read.read_accessor`)."""
+    try:
+        return read_accessor(gltf, index).astype(np.float64)
+    except (KeyError, IndexError, ValueError) as error:  # a component type or layout the file gets wrong
+        raise MotionError(f"accessor {index} cannot be read ({error})") from error
 
 
 def read_gltf_motion(path: str | Path, clip: int | str | None = None) -> SourceMotion:
@@ -186,28 +191,3 @@ def _rotation_part(matrices: np.ndarray) -> np.ndarray:
         u[flip, :, -1] *= -1
         rotation = u @ vt
     return rotation
-
-
-def _read_accessor(gltf: pygltflib.GLTF2, index: int) -> np.ndarray:
-    """Any dense accessor as float64 (count, width) (or (count,)), normalised integers scaled as
-    the glTF specification says. Sparse accessors (never used for animation data by common
-    exporters) are refused."""
-    accessor = gltf.accessors[index]
-    if accessor.sparse is not None:
-        raise MotionError(f"accessor {index}: sparse animation data is not supported")
-    dtype = np.dtype(_DTYPES[accessor.componentType])
-    width = _WIDTHS[accessor.type]
-    if accessor.bufferView is None:
-        data = np.zeros((accessor.count, width))
-    else:
-        view = gltf.bufferViews[accessor.bufferView]
-        element = dtype.itemsize * width
-        stride = view.byteStride or element
-        offset = (view.byteOffset or 0) + (accessor.byteOffset or 0)
-        raw = np.frombuffer(gltf.binary_blob(), dtype=np.uint8, count=stride * (accessor.count - 1) + element,
-                            offset=offset)
-        rows = np.lib.stride_tricks.as_strided(raw, (accessor.count, element), (stride, 1), writeable=False)
-        data = np.ascontiguousarray(rows).view(dtype).reshape(accessor.count, width).astype(np.float64)
-        if accessor.normalized:
-            data = np.maximum(data / _NORMALIZED_MAX[dtype.type], -1.0)
-    return data[:, 0] if width == 1 else data
