@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from capture.synthetic import SyntheticSource, write_synthetic_capture
+from capture.synthetic import write_synthetic_capture
 from core.avatar import AVATAR_FILE, Avatar, AvatarError
 from core.body import BodyModel
 from core.body_sdf import BodySDF
-from core.fit import (CHECKPOINT, PRESETS, FitData, FitError, _off_surface_pools, _seen_free, _under_overhang,
+from core.fit import (CHECKPOINT, PRESETS, FitError, _off_surface_pools, _seen_free, _under_overhang,
                       diffused_weights, fit, posed_bodies, surface_area_weights)
-from core.frameset import build_frameset
-from core.pina import PinaModel, canonical_body
+from core.pina import PinaModel
 from core.pipeline import CANONICAL_MESH, DRAFT_FOLDER, REFINED_POSES, fit_recording, trained_avatar
 from core.pose_init import PoseTrack, poses_path
+from fit_fixtures import true_pose_fit_data
 
 TINY = PRESETS["tiny"]
 
@@ -30,13 +30,7 @@ def body_model():
 @pytest.fixture(scope="module")
 def data(body_model):
     """Four synthetic frames with their true body poses (no pose fit: fast and exact)."""
-    with SyntheticSource(num_frames=4, seed=3) as source:
-        frameset = build_frameset(source, source.calibration, max_points=800)
-        truths = [source.ground_truth(i).body for i in range(len(source))]
-    poses = torch.tensor(np.stack([t.pose for t in truths]), dtype=torch.float32)
-    trans = torch.tensor(np.stack([t.trans for t in truths]), dtype=torch.float32)
-    phenotype = torch.tensor(truths[0].phenotype, dtype=torch.float32)
-    return FitData(frameset, np.arange(4), poses, trans, canonical_body(body_model, phenotype))
+    return true_pose_fit_data(body_model, num_frames=4, max_points=800)
 
 
 def run(data, body_model, out, config=TINY, **kwargs):

@@ -14,6 +14,7 @@ import torch
 from app.cli import StopOnSignals, main
 from capture.frames import CaptureError
 from capture.mkv_reader import MkvReader, TruncatedRecordingWarning
+from fit_fixtures import true_pose_fit_data
 from fuzz_cases import REAL_RECORDING, make_avatar
 
 needs_real = pytest.mark.skipif(not REAL_RECORDING.exists(), reason="the real Azure Kinect recording is absent")
@@ -84,20 +85,10 @@ def test_a_capture_cut_in_half_warns_and_plays_its_whole_frames(synthetic, tmp_p
 # ----------------------------------------------------------------- 3: checkpoints and avatars
 @pytest.fixture(scope="module")
 def fit_data():
-    from capture.synthetic import SyntheticSource
     from core.body import BodyModel
-    from core.fit import FitData
-    from core.frameset import build_frameset
-    from core.pina import canonical_body
 
     body_model = BodyModel.load()
-    with SyntheticSource(num_frames=2, seed=3) as source:
-        frameset = build_frameset(source, source.calibration, max_points=400)
-        truths = [source.ground_truth(i).body for i in range(len(source))]
-    poses = torch.tensor(np.stack([t.pose for t in truths]), dtype=torch.float32)
-    trans = torch.tensor(np.stack([t.trans for t in truths]), dtype=torch.float32)
-    phenotype = torch.tensor(truths[0].phenotype, dtype=torch.float32)
-    return FitData(frameset, np.arange(2), poses, trans, canonical_body(body_model, phenotype)), body_model
+    return true_pose_fit_data(body_model, num_frames=2, max_points=400), body_model
 
 
 def test_a_damaged_checkpoint_is_set_aside_and_the_fit_starts_over(fit_data, tmp_path):
