@@ -16,6 +16,9 @@ first frame's soles on y = 0 and its body comes from its own phenotype, while th
 skeleton is its fitted body's. Each frame, the avatar's mesh is translated so that its
 pelvis joint lands on the ground-truth body's pelvis joint (no rotation, no scaling).
 
+Each run writes its figures to ``bench/results/animate_bench-<tag>.json`` (:mod:`result_file`;
+``--tag``, ``--no-results``).
+
 Example: ``python bench/animate_bench.py --avatar /tmp/fitdbg/av_gt --subject skirt``
 """
 
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -35,6 +39,7 @@ from core.metrics import average, evaluate
 from core.motion import load_motion
 from core.rig import rig_avatar
 from fit_bench import phenotype_item
+from result_file import add_arguments, write_result
 
 HELD_OUT = ("arm_raises", "squat", "walk_in_place")
 
@@ -64,12 +69,13 @@ def exact_seconds(avatar: Avatar, rig, motion_name: str, resolution: int, count:
 
 
 def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, frames: int,
-             phenotype: dict[str, float] | None = None) -> None:
+             phenotype: dict[str, float] | None = None) -> dict[str, dict[str, float]]:
     """IoU / Chamfer / NC against the ground-truth subject (Anny's average body or ``phenotype``,
-    as the capture the avatar was fitted from) for each held-out motion."""
+    as the capture the avatar was fitted from) for each held-out motion, printed; returns them
+    by motion (and ``"all"``)."""
     from capture.subjects import BodySubject, garments_for
 
-    all_metrics = []
+    all_metrics, by_motion = [], {}
     for name in HELD_OUT:
         truth = BodySubject(name, phenotype or None, garments=garments_for(subject))
         motion = truth.motion
@@ -85,10 +91,20 @@ def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, fram
                 gt = truth.canonical_vertices(k)
                 metrics.append(evaluate((vertices, frame.faces), (gt, truth.template.faces)))
         mean = average(metrics)
+        by_motion[name] = figures(mean, len(metrics))
         all_metrics += metrics
         print(f"  {name:<14} {mode} {resolution}³, {len(metrics)} frames: {mean.summary()}")
     mean = average(all_metrics)
     print(f"  all held-out   {mode}: {mean.summary()}   (targets: IoU ≥ 0.93, Chamfer ≤ 0.8 cm, NC ≥ 0.90)")
+    by_motion["all"] = figures(mean, len(all_metrics))
+    return by_motion
+
+
+def figures(metrics, frames: int) -> dict[str, float]:
+    """A mean of :func:`core.metrics.evaluate` results by name, for the result file."""
+    return {"iou": round(metrics.iou, 4), "chamfer_l2_cm": round(metrics.chamfer_l2_cm, 3),
+            "nc": round(metrics.normal_consistency, 4), "volume_ratio": round(metrics.volume_ratio, 4),
+            "frames": frames}
 
 
 def motion_subset(motion, indices: list[int]):
@@ -110,6 +126,7 @@ def main() -> None:
     parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="the subject's build, as the fit benchmark's --phenotype rendered its capture")
     parser.add_argument("--threads", type=int, default=1)
+    add_arguments(parser)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     avatar = Avatar.load(args.avatar, BodyModel.load())
@@ -123,15 +140,21 @@ def main() -> None:
           "(once per rig)")
     fps = fast_fps(avatar, rig, "walk_in_place")
     print(f"fast:  {fps:.1f} frames/s ({rig.num_vertices} vertices, normals included)")
+    results: dict = {"avatar": Path(args.avatar).name, "subject": args.subject, "rig_resolution": args.rig_resolution,
+                     "rig_vertices": rig.num_vertices, "fast_fps": round(fps, 2), "exact_s_per_frame": {}}
     for resolution in args.exact_resolutions:
         seconds, evaluations = exact_seconds(avatar, rig, "walk_in_place", resolution, args.exact_frames)
         print(f"exact: {seconds:.2f} s/frame at {resolution}³ ({evaluations} posed SDF points per frame)")
+        results["exact_s_per_frame"][str(resolution)] = round(seconds, 3)
     if args.subject:
         print(f"animation protocol, subject {args.subject!r}, held-out motions {', '.join(HELD_OUT)} "
               "(pelvis-aligned):")
+        results["protocol_resolution"] = args.protocol_resolution
         for mode in ("fast", "exact"):
-            protocol(avatar, rig, args.subject, mode, args.protocol_resolution, args.protocol_frames,
-                     dict(args.phenotype))
+            results[f"protocol_{mode}"] = protocol(avatar, rig, args.subject, mode, args.protocol_resolution,
+                                                   args.protocol_frames, dict(args.phenotype))
+    if not args.no_results:
+        write_result("animate_bench", args.tag or f"{Path(args.avatar).name}", results)
 
 
 if __name__ == "__main__":

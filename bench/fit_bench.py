@@ -36,6 +36,9 @@ of the fit's sampling (poses cached per seed) and the mean and spread over the s
 printed: single runs differ by up to 0.02 IoU with the seed alone (fast, trousers:
 0.869-0.886), so compare configurations on means.
 
+Each run writes every fit's figures to ``bench/results/fit_bench-<tag>.json`` (:mod:`result_file`;
+``--tag``, ``--no-results``); ``bench/results_table.py`` makes the README's table from such files.
+
 Targets on the 2-core CPU (issue 4): standard IoU >= 0.90, Chamfer-L2 <= 1.0 cm,
 NC >= 0.93 in under 15 minutes; fast under 3 minutes with IoU >= 0.85; pose optimisation
 on beats off on every metric.
@@ -65,6 +68,7 @@ from core.pipeline import fit_recording
 from core.pose_fit import CLOTHING_PARAMS, PoseFitOptions
 from core.pose_init import PoseTrack, fit_recording_poses
 from core.skeleton import JOINT_INDEX
+from result_file import add_arguments, write_result
 
 SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
 
@@ -199,6 +203,13 @@ class StageClock:
             self.seconds[self._stage] = self.seconds.get(self._stage, 0.0) + now - self._since
         self._since = now
 
+    def minutes(self) -> dict[str, float]:
+        """Minutes of pose tracking, of the fit (the draft and its pose refinement included) and of the draft."""
+        draft_s = sum(self.seconds.get(stage, 0.0) for stage in ("draft", "refine"))
+        fit_s = draft_s + sum(self.seconds.get(stage, 0.0) for stage in ("preprocess", "pretrain", "fit", "polish"))
+        return {"poses_min": round(self.seconds.get("poses", 0.0) / 60, 2), "fit_min": round(fit_s / 60, 2),
+                "draft_min": round(draft_s / 60, 2), "mesh_s": round(self.seconds.get("mesh", 0.0), 1)}
+
     def summary(self) -> str:
         """Pose tracking, preprocessing + the draft with its pose refinement + the fit's stages, canonical meshing."""
         draft_s = sum(self.seconds.get(stage, 0.0) for stage in ("draft", "refine"))
@@ -221,8 +232,10 @@ def seeded(recording: Path, seed: int) -> Path:
 
 def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution: int, true_poses: bool,
         device: str, overrides: dict[str, int], seed: int,
-        pose_noise_rad: float = 0.0, true_parts: list[str] | None = None) -> tuple[str, tuple[float, float, float]]:
-    """One fit of ``recording``: its figures as a line, and (IoU, Chamfer-L2 cm, NC). ``seed``
+        pose_noise_rad: float = 0.0,
+        true_parts: list[str] | None = None) -> tuple[str, tuple[float, float, float], dict[str, float]]:
+    """One fit of ``recording``: its figures as a line, (IoU, Chamfer-L2 cm, NC) and every figure
+    by name (for the result file). ``seed``
     seeds both the pose tracker's point subsample and the fit's sampling (and the noise of
     ``pose_noise_rad``, :func:`perturbed`, on the true poses); ``true_parts``: the tracked poses
     with those parts' from the truth (:func:`with_true_parts`)."""
@@ -249,7 +262,11 @@ def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution
     start_mm, optimised_mm = joint_error_mm(avatar, body, recording)
     line = (f"{metrics.summary()}  wall {wall / 60:5.1f} min ({clock.summary()})  peak RSS {peak_rss_gib():.1f} GiB  "
             f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm")
-    return line, (metrics.iou, metrics.chamfer_l2_cm, metrics.normal_consistency)
+    record = {"iou": round(metrics.iou, 4), "chamfer_l2_cm": round(metrics.chamfer_l2_cm, 3),
+              "nc": round(metrics.normal_consistency, 4), "volume_ratio": round(metrics.volume_ratio, 4),
+              "wall_min": round(wall / 60, 2), **clock.minutes(), "peak_rss_gib": round(peak_rss_gib(), 2),
+              "joint_error_start_mm": round(float(start_mm), 2), "joint_error_fit_mm": round(float(optimised_mm), 2)}
+    return line, (metrics.iou, metrics.chamfer_l2_cm, metrics.normal_consistency), record
 
 
 def spread(figures: list[tuple[float, float, float]]) -> str:
@@ -302,6 +319,7 @@ def main() -> None:
     parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="a subject of another build than Anny's average (e.g. height=0.75 weight=0.65): its "
                              "own capture and avatars; the pose tracker has to find its body")
+    add_arguments(parser)
     args = parser.parse_args()
     phenotype = dict(args.phenotype)
     if args.pose_noise and not args.true_poses:
@@ -318,6 +336,7 @@ def main() -> None:
     if args.true_parts:
         tag += "_true-" + "-".join(args.true_parts)
     args.work.mkdir(parents=True, exist_ok=True)
+    runs: list[dict] = []
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
     for subject in args.subjects:
         recording = capture(subject, args.frames, args.work, phenotype, args.arm_style)
@@ -328,9 +347,13 @@ def main() -> None:
                 figures = []
                 for seed in args.seeds:
                     out = args.work / f"avatar_{subject}_{preset}_{int(optimise_pose)}{tag}{f'_seed{seed}' if seed else ''}"
-                    line, metrics = run(recording, preset, optimise_pose, out, args.resolution, args.true_poses,
-                                        args.device, overrides, seed, args.pose_noise, args.true_parts)
+                    line, metrics, record = run(recording, preset, optimise_pose, out, args.resolution,
+                                                args.true_poses, args.device, overrides, seed, args.pose_noise,
+                                                args.true_parts)
                     figures.append(metrics)
+                    runs.append({"subject": subject, "preset": preset, "pose_opt": optimise_pose, "seed": seed,
+                                 "frames": args.frames, "resolution": args.resolution, "variant": tag.lstrip("_"),
+                                 **overrides, **record})
                     print(f"{label}{f'  seed {seed}' if len(args.seeds) > 1 else ''}  {line}", flush=True)
                 if len(figures) > 1:
                     print(f"{label}  mean  {spread(figures)}", flush=True)
@@ -338,6 +361,10 @@ def main() -> None:
             if args.ablation:
                 print(f"{subject:<9} {preset:<9} {ablation_verdict(means[True], means[False], len(args.seeds))}",
                       flush=True)
+    if runs and not args.no_results:
+        seeds = "" if args.seeds == [0] else "-seeds" + "-".join(str(seed) for seed in args.seeds)
+        default_tag = "-".join([*args.presets, *args.subjects]) + tag + ("-ablation" if args.ablation else "") + seeds
+        write_result("fit_bench", args.tag or default_tag, runs)
 
 
 if __name__ == "__main__":

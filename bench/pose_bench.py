@@ -3,6 +3,9 @@
     .venv/bin/python bench/pose_bench.py [--frames 300] [--subject skirt] [--motion routine] [--device cpu] [--threads 1]
     .venv/bin/python bench/pose_bench.py --arms [--split tune|validation|all] [--frames 300] [--no-keypoints]
 
+Each run (not ``--arms``) writes its figures to ``bench/results/pose_bench-<tag>.json``
+(:mod:`result_file`; ``--tag``, ``--no-results``).
+
 ``--arms``: the arm bench (``docs/experiments/arm-tracking.md``): captures of bodies across Anny's
 phenotype range and a scanned body of another model, whose arms start and move away from the
 A-pose (:data:`ARM_CAPTURES`), in a tuning and a validation split; per capture, per split and per
@@ -40,6 +43,7 @@ from core.body import BodyModel
 from core.skeleton import JOINT_INDEX, JOINT_NAMES
 from core.keypoints import keypoint_source
 from core.pose_init import FrameStatus, fit_pose_track
+from result_file import add_arguments, write_result
 
 VISIBLE_DEPTH_MARGIN_M = 0.15
 RAISED_HIP_RAD = 0.2  # a leg is raised where its true hip rotation exceeds this
@@ -129,6 +133,7 @@ def main() -> None:
     parser.add_argument("--split", default="all", choices=("tune", "validation", "all"), help="with --arms")
     parser.add_argument("--captures", nargs="*", help="with --arms: only these captures")
     parser.add_argument("--no-keypoints", action="store_true", help="track on depth alone")
+    add_arguments(parser)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.arms:
@@ -153,6 +158,19 @@ def main() -> None:
     print(f"mean residual         {track.mean_residual_mm:6.1f} mm; flagged frames {flagged}")
     print(f"phenotype fitted      {np.round(track.phenotype, 2).tolist()}  true {np.round(true_phenotype, 2).tolist()}")
     print(f"time per frame        {seconds / len(frames):6.3f} s  (clouds + fit, target < 0.2; {seconds:.1f} s total)")
+    if not args.no_results:
+        tag = args.tag or f"{args.subject}-{args.motion}-{args.frames}{'-depth' if args.no_keypoints else ''}"
+        write_result("pose_bench", tag, {
+            "subject": args.subject, "motion": args.motion, "frames": len(frames), "device": args.device,
+            "threads": args.threads, "keypoints": not args.no_keypoints,
+            "mean_joint_error_mm": round(float(errors.mean()), 2),
+            "visible_joint_error_mm": round(float(errors[visible].mean()), 2),
+            "visible_share": round(float(visible.mean()), 3),
+            "median_joint_error_mm": round(float(np.median(errors)), 2),
+            "p95_joint_error_mm": round(float(np.percentile(errors, 95)), 2),
+            "worst_frame_mean_mm": round(float(errors.mean(1).max()), 2),
+            "flagged_frames": flagged, "seconds_per_frame": round(seconds / len(frames), 4),
+            "seconds_total": round(seconds, 1)})
 
 
 def track_and_score(frames, calibration, true_joints: np.ndarray, body: BodyModel, args: argparse.Namespace):
