@@ -158,9 +158,8 @@ class Avatar:
         The network learnt its pose-dependent shape inside that range only; beyond it the
         conditioning MLP extrapolates with nothing to hold it (a squat animated from a capture
         of standing and marching blew the skirt up). Clamped, a far pose keeps the shape of
-        the nearest trained value of each entry, and the training poses are unchanged.
-        Held-out motions, exact 128³ (``bench/animate_bench.py``): skirt IoU 0.718 → 0.762
-        (squat 0.567 → 0.652), thick top 0.849 → 0.895 (squat 0.788 → 0.899).
+        the nearest trained value of each entry, and the training poses are unchanged. Figures
+        on held-out motions: ``docs/experiments/defaults.md#pose-condition-clamp``.
         """
         trained = pose_condition(self.model.poses()[0].detach())
         condition = pose_condition(pose.to(self.device))

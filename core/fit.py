@@ -61,19 +61,10 @@ class FitWarning(UserWarning):
 class LossWeights:
     """λ of each named loss term (SDF terms are in metres, hence the large weights).
 
-    Eikonal 1.0 rather than the 0.1 of related code, whose SDFs are in unit-sphere units:
-    next to λ_sdf = 100 on metres, 0.1 let the field flatten around the surface (median
-    ‖∇f‖ 0.17 just inside it), where ``f ≈ 0`` fits noisy observations cheaply, and the
-    surface went blobby. GT-pose ``fast`` fit of the skirt capture: IoU 0.76 → 0.83,
-    Chamfer 1.6 → 1.2 cm; 3.0 gave the same as 1.0. Off-surface 30: its targets are sound
-    (see :func:`_off_surface_pools`), so they may carve free space harder than at 10: IoU
-    0.86 → 0.88, Chamfer 0.94 → 0.77 cm, NC 0.914 → 0.933 on that fit; 100 the same as 30.
-    Depth 3000 (m²; :meth:`core.pina.PinaModel.depth_drift`): a 5 mm drift of the joints along
-    the camera rays costs what 0.75 mm of mean |SDF| does. Fast fits on the same poses,
-    0 → 3000 → 10000: trousers IoU 0.841 → 0.859 → 0.861 (pose optimisation off: 0.862),
-    top 0.879 → 0.881 → 0.874. Free 4 (:func:`_free_space_pools`): about what the points under
-    a skirt's hem weighed when they were a share of the off-surface pool; 10 scored the same.
-    Sole 30 (:func:`_sole_pool`): the off-surface term's weight, as its targets are the same body SDF.
+    Eikonal 1.0, not the 0.1 of unit-sphere code, or the field flattens around the surface; off and
+    sole 30, as their body-SDF targets are sound; depth 3000 (m², :meth:`core.pina.PinaModel.depth_drift`):
+    a 5 mm joint drift along the camera rays costs what 0.75 mm of mean |SDF| does. Figures:
+    ``docs/experiments/defaults.md#lossweights``.
     """
 
     sdf: float = 100.0
@@ -89,7 +80,8 @@ class LossWeights:
 
 @dataclass
 class FitConfig:
-    """Everything that decides a fit's result (presets: :data:`PRESETS`)."""
+    """Everything that decides a fit's result (presets: :data:`PRESETS`; the figures behind the
+    defaults: ``docs/experiments/defaults.md#fitconfig``)."""
 
     model: ModelConfig = field(default_factory=ModelConfig)
     weights: LossWeights = field(default_factory=LossWeights)
@@ -97,14 +89,8 @@ class FitConfig:
     pretrain_iterations: int = 300
     iterations: int = 2000
     lr: float = 1e-3
-    pose_lr: float = 5e-4            # 1e-4 barely moved the poses (joint error 25.5 → 24.6 mm on the skirt capture);
-                                     # 1e-3: arms 61 → 49 mm, fast fit IoU 0.798 → 0.805, Chamfer 1.39 → 1.29 cm,
-                                     # NC 0.895 → 0.902; 3e-3 worse (joints 27.0 mm). From the two-pass tracker's
-                                     # 9 mm poses 1e-3 overshoots: fast top, two tracks, 1e-3 → 5e-4: IoU 0.879 →
-                                     # 0.887 and 0.866 → 0.881 (pose optimisation off: 0.885, 0.878), joints 8.5 →
-                                     # 8.4 and 8.9 → 8.7 mm; trousers 0.883 → 0.884
+    pose_lr: float = 5e-4            # pose corrections' rate: 1e-4 barely moves them, 1e-3 overshoots tracked poses
     lr_decay: float = 0.1            # stage 2's learning rates decay exponentially to this fraction at its end
-                                     # (GT-pose fast skirt fit: IoU 0.83 → 0.86, Chamfer 1.2 → 0.94 cm; 0.03 the same)
     optimise_pose: bool = True
     polish_iterations: int = 0       # > 0: a third stage that optimises the per-frame pose corrections alone, the
                                      # networks frozen (see _make_optimizer); skipped without optimise_pose
@@ -120,9 +106,7 @@ class FitConfig:
     free_pool_per_frame: int = 256
     sole_points: int = 128           # canonical samples around the soles per step, at most eikonal_points (_sole_pool)
     off_margin_m: float = 0.05       # "far from the surface": |SDF_body| and the gap to the observed one above this
-    grazing_cos_min: float = 0.15    # observed points weigh 1/max(|cos|, this) (see surface_area_weights); fast fits,
-                                     # IoU / Chamfer, by pixel → 0.3 → 0.15: skirt 0.828-0.837 / 1.04-1.09 cm →
-                                     # 0.846 / 0.98 → 0.843 / 1.00, trousers 0.722 / 1.28 → 0.737 / 1.21 → 0.749 / 1.17
+    grazing_cos_min: float = 0.15    # observed points weigh 1/max(|cos|, this): the area a pixel covers, capped
     eikonal_points: int = 1024
     body_points: int = 1024          # canonical body samples for the skinning regulariser
     pretrain_points: int = 4096
@@ -147,34 +131,15 @@ PRESETS: dict[str, FitConfig] = {
     "tiny": _preset(max_frames=4, pretrain_iterations=2, iterations=2, frames_per_step=2, points_per_frame=64,
                     off_points_per_frame=32, off_pool_per_frame=128, free_pool_per_frame=32, eikonal_points=64,
                     body_points=64, pretrain_points=256, checkpoint_every=1),
-    # fast: 100 + 500 iterations instead of 200 + 600 (bench/fit_bench.py --presets fast, 300-frame captures, on a
-    # 2-core machine where the 800 took 3.6 min to fit + 18 s to mesh): fit 2.1-2.7 min, IoU / Chamfer / NC skirt
-    # 0.851 / 0.94 / 0.925 -> 0.850 / 0.96 / 0.923, trousers 0.870 / 0.57 / 0.955 -> 0.868 / 0.60 / 0.952, top
-    # 0.882 / 0.55 / 0.947 -> 0.871 / 0.60 / 0.946 (100 + 450: 0.847, 0.866, 0.879)
-    # No polish: 100 polish iterations (50 pose updates a frame) gave skirt 0.864 / 0.83 / 0.929 -> 0.866 / 0.82 /
-    # 0.929, trousers 0.899 / 0.44 / 0.956 -> 0.901 / 0.43 / 0.956 for 0.3 min more, within the seeds' spread
+    # fast: a first look in 2-3 minutes on 2 cores; no polish, which gained within the seeds' spread here
+    # (docs/experiments/defaults.md#presets-fast)
     "fast": _preset(max_frames=40, pretrain_iterations=100, iterations=500, frames_per_step=2, points_per_frame=512),
     # standard: a draft first (core.pipeline.refined_data: a fast-schedule fit of 500 iterations, each training
-    # frame's pose refitted on its surface), then 600 stage-2 iterations. Without the draft, iterations 300 / 600 /
-    # 800 / 1600 (bench/fit_bench.py, seed 0, the same poses, two fits side by side), IoU / Chamfer cm / NC: skirt
-    # 0.861 / 0.90 / 0.927, 0.862 / 0.87 / 0.930, 0.864 / 0.86 / 0.931, 0.866 / 0.83 / 0.933; trousers -, 0.886 /
-    # 0.50 / 0.956, 0.880 / 0.53 / 0.956, 0.885 / 0.50 / 0.958; top 0.886 / 0.52 / 0.949, 0.890 / 0.49 / 0.951,
-    # 0.885 / 0.52 / 0.952, 0.877 / 0.55 / 0.953: limited by the tracked poses (true poses: fast trousers 0.926),
-    # not by iterations (600 is 800 within the seeds' spread of ±0.008). With the draft and 600 iterations:
-    # trousers 0.879 / 0.53 / 0.955 (800, no draft) -> 0.893 / 0.46 / 0.958, top 0.881 / 0.54 / 0.950 -> 0.896 /
-    # 0.47 / 0.954, skirt 0.865 / 0.85 / 0.932 -> 0.879 / 0.77 / 0.935 (seed 1, trousers: 0.873 / 0.60 / 0.950 ->
-    # 0.881 / 0.54 / 0.953); fit 10.6 min (3.4 the draft), 12.8-13.1
-    # with two side by side (800 without a draft: 7.6-8.8)
-    # With the SDF's pose conditioning through 4 dims (core.networks.SDFConfig.pose_embed_dim), the draft's
-    # too: trousers 0.898 / 0.44 / 0.960, top 0.903 / 0.45 / 0.953, skirt 0.883 / 0.74 / 0.936 (fits 8.1-10.5
-    # min beside two other jobs)
-    # The polish (200 iterations of 20 frames, the networks frozen): trousers 0.898 / 0.44 / 0.960 -> 0.900 /
-    # 0.43 / 0.960, top 0.903 / 0.45 / 0.953 -> 0.904 / 0.44 / 0.954, skirt 0.883 / 0.74 / 0.936 -> 0.885 / 0.74 /
-    # 0.936 (the same draft and stage 2, bit for bit); wall 8.8-10.0 min beside another job
+    # frame's pose refitted on its surface), then 600 stage-2 iterations and a 200-iteration polish: the tracked
+    # poses, not the iterations, limit the fit (docs/experiments/defaults.md#presets-standard)
     "standard": _preset(iterations=600, draft_iterations=500, polish_iterations=200),
-    # best: standard's draft too (its 0.014-0.015 IoU on every bench subject comes from the poses, which more
-    # iterations do not fix), and a polish of 40 updates a frame as standard's; best itself is unmeasured on 2
-    # cores (hours)
+    # best: standard's draft (its gain comes from the poses, which more iterations do not fix) and a polish of
+    # 40 updates a frame as standard's; unmeasured on 2 cores (hours)
     "best": _preset(max_frames=300, pretrain_iterations=1000, iterations=8000, points_per_frame=2048,
                     draft_iterations=500, polish_iterations=600),
 }
@@ -586,9 +551,8 @@ def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
                     generator: torch.Generator) -> dict[str, torch.Tensor]:
     """Canonical-space samples for pretraining and regularisers: near-surface and uniform
     points with the body's SDF and diffused skinning weights (:func:`diffused_weights`);
-    surface points with the body's own weights. (Pretraining on the clothed body of the pose
-    tracker instead, as the off-surface targets are, was worse: fast top 0.879 -> 0.868 IoU,
-    trousers 0.841 -> 0.832.)"""
+    surface points with the body's own weights. The bare body, not the tracker's clothed one,
+    which scored lower (``docs/experiments/defaults.md#canonical-pool``)."""
     vertices, faces, weights = body.vertices.cpu(), body.faces.cpu(), body.weights.cpu()
     surface_rows = torch.randint(len(vertices), (count,), generator=generator)
     surface = vertices[surface_rows]
@@ -613,13 +577,10 @@ def diffused_weights(points: torch.Tensor, vertices: torch.Tensor, vertex_weight
     vertex's distance and ``s = max(base_width_m, growth · r_0)``: on the body that is the
     nearest vertices' weights; between the legs, where a skirt fills space the body does not,
     both thighs count alike, so the clothing there moves with the mean of the legs instead of
-    tearing along the midline (closest-point weights jump from one leg to the other). On the
-    estimated-pose ``fast`` fit of the skirt capture: the frame with the legs furthest apart
-    1.8 → 1.3 cm mean error (its skirt band 3.0 → 2.1 cm), the 10-frame means unchanged.
-    ``neighbours`` 256: 128 already truncates the blend between the legs (L1 0.14 off).
-    The blend is a sparse (points × vertices) kernel matrix times the (vertices, 24) weights,
-    instead of gathering 256 rows of 24 weights per point: per 4,096-point chunk the gather took
-    0.22 s beside the neighbour search's 0.19 s, the sparse product takes 0.02 s (one core).
+    tearing along the midline (closest-point weights jump from one leg to the other).
+    ``neighbours`` 256: 128 already truncates the blend between the legs. The blend is a sparse
+    (points × vertices) kernel matrix times the (vertices, 24) weights, far cheaper than gathering
+    256 rows per point. Figures: ``docs/experiments/defaults.md#diffused-weights``.
     """
     tree = scipy.spatial.cKDTree(vertices.numpy())
     table = vertex_weights.double().numpy()

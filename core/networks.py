@@ -120,14 +120,8 @@ class SDFConfig:
     num_freqs: int = 6  # positional-encoding frequencies of x_c
     pose_dim: int = POSE_CONDITION_DIM  # size P of the conditioning vector (see pose_condition)
     # pose conditioning → this many dims by a linear projection (PINA's small projection); 0: the P values
-    # enter the first and skip layers directly. With 69 values straight in, each training frame's pose
-    # could carry a shape of its own, and it fitted that frame's sensor noise: the posed meshes conditioned
-    # on the mean pose instead scored higher on every evaluation frame (standard trousers IoU 0.888 →
-    # 0.892). Through 4 dims, standard fits from the same refined poses (seed 0; the draft without it),
-    # IoU / Chamfer cm / NC: trousers 0.888 / 0.49 / 0.957 → 0.898 / 0.44 / 0.960 (fit seed 1: 0.889 / 0.48 /
-    # 0.958 → 0.898 / 0.45 / 0.958), top 0.893 / 0.48 / 0.953 → 0.903 / 0.45 / 0.953, every evaluation frame
-    # of the trousers better; 2 and 8 dims: trousers 0.894 each. (Long before the poses were tracked as well,
-    # 0 had beaten 8: fast skirt IoU 0.823 → 0.837, trousers 0.685 → 0.722.)
+    # enter the first and skip layers directly, which let each frame's pose fit its own sensor noise
+    # (docs/experiments/pose-projection.md, docs/experiments/defaults.md#pose-embed-dim)
     pose_embed_dim: int = 4
     feature_dim: int = 0  # extra per-point output feature (e.g. for a later colour field)
     softplus_beta: float = 100.0  # Softplus(β): smooth ReLU, keeps second derivatives (Eikonal)

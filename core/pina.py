@@ -184,9 +184,8 @@ class PinaModel(nn.Module):
         weighted joints j, under (B, J, 4, 4) canonical → posed transforms ``tfs``.
 
         Three starts that know where the point is on the body instead of one per initial bone
-        (nine): a third of the search, and they find the roots the nine find (tests/test_fit.py);
-        stage-2 step of the fast preset (``bench/fit_step_bench.py --presets fast --threads 1
-        --flush-denormal``) 236 → 222 ms, its on-surface search 72 → 54 ms."""
+        (nine): a third of the search, the same roots (tests/test_fit.py), a faster stage-2 step
+        (``docs/experiments/defaults.md#surface-starts``)."""
         bones = self._start_bones[vertex]  # (B, N, S)
         inverse = torch.linalg.inv(tfs.detach())
         frame = torch.arange(len(tfs), device=tfs.device)[:, None, None]

@@ -9,14 +9,12 @@ honours a cancel flag between steps, and resumes an interrupted fit from the ava
 checkpoint.
 
 Frame selection (long captures): poses are fitted on **every** frame first (forwards, then
-backwards: :func:`core.pose_init.fit_pose_track`), because the
-pose tracker follows the person from one frame to the next at the sensor's 30 fps (on the
-capture routine, skirt: 21 mm mean joint error tracking every frame; every 2nd frame lost
-the person for a second, up to 210 mm; every 9th or 27th frame lost them for good, 160 mm
-mean). The fit then trains on at most ``config.max_frames`` of those frames (fast 40,
-standard 100, best 300), evenly spread over the capture among the frames whose pose fit
-succeeded, and only these are preprocessed into the FrameSet: a 3-minute capture at 30 fps
-tracks 5,400 frames and preprocesses and trains on 100 of them.
+backwards: :func:`core.pose_init.fit_pose_track`), because the pose tracker follows the person
+from one frame to the next at the sensor's 30 fps (sparser frames lost the person:
+``docs/experiments/defaults.md#frame-selection``). The fit then trains on at most
+``config.max_frames`` of those frames (fast 40, standard 100, best 300), evenly spread over the
+capture among the frames whose pose fit succeeded, and only these are preprocessed into the
+FrameSet: a 3-minute capture at 30 fps tracks 5,400 frames and preprocesses and trains on 100 of them.
 """
 
 from __future__ import annotations

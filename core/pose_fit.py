@@ -30,18 +30,13 @@ surface the terms below compare with the camera's lies that far out along the bo
 thickness changes slowly from frame to frame (a garment keeps it), so it gathers the views of the
 whole turn; it is observable because the garment widens the silhouette as well as moving the
 surface towards the camera. Fitted as skin instead, a garment pulled the body onto its own
-surface: on the 300-frame captures the torso under a 3.5 cm quilted top sat 21 mm too close to
-the camera (the arms 28 mm), the legs in loose trousers 26 mm.
+surface, towards the camera (``docs/experiments/defaults.md#clothed-body``).
 
 On the long limb bones (:data:`TAPERED_JOINTS`) the thickness may also change linearly along the
 bone, one more unknown each (:func:`clothing_basis`): trousers widen from the hips to the shins,
-sleeves towards the cuffs. With one constant per bone the trousers' clothed hips came out 5-6 mm
-too wide at the sides and the thighs 3 mm too thin; seen side-on, the too-wide hips held the
-pelvis 9 mm too far along the camera ray (the avatar's hips grew by as much). With the taper the
-trousers capture's mean joint error fell 9.1 → 8.0 mm and the pelvis's mean offset along the ray
-7.0 → 3.2 mm (skirt 10.2 → 10.3 mm, top 8.7 → 8.6). Tapers on every joint, the pelvis's and
-the spine's too, let the skirt's fit trade pose for thickness (10.9 mm), so those keep one
-thickness each.
+sleeves towards the cuffs, and one constant per bone held the pelvis too far along the camera ray.
+The pelvis and the spine keep one thickness each, lest the skirt's fit trade pose for thickness
+(``docs/experiments/clothing-taper.md``).
 
 Terms (Gauss–Newton; the Adam energy :meth:`PoseFitter.energy` has the data terms, with the
 same hidden points, in an older, symmetric form, on the bare body):
@@ -106,12 +101,9 @@ _PRIOR_WEIGHTS = {
 _DEFAULT_PRIOR_WEIGHT = 0.05
 # Per-axis overrides of the prior weight (axis-angle x, y, z in the joint's frame; None: the
 # joint's weight). Knees are hinges that flex about x (the body's left-right axis) and barely
-# turn about y or z; a thigh (along -y) barely twists about its own axis. Under a skirt, where
-# the thighs are hidden, an unconstrained knee swung 0.3-0.6 rad about y and z and the hip
-# twisted up to 0.9 rad: knee joints 35-103 mm off. The spine barely twists about its own axis
-# (y), the lumbar part least; free to, it let the pelvis's heading wander where clothing hides
-# the hips (std 4.1-4.9° against the chest's 0.8-1.0° on the bench captures), and ×10 brought that
-# to 2.1° (skirt; mean joint error 10.3 → 9.6 mm).
+# turn about y or z; a thigh (along -y) barely twists about its own axis; nor does the spine (y),
+# which, free to, let the pelvis's heading wander where clothing hides the hips
+# (docs/experiments/spine-twist.md, docs/experiments/defaults.md#axis-prior-weights).
 _AXIS_PRIOR_WEIGHTS = {
     "left_knee": (None, 8.0, 8.0), "right_knee": (None, 8.0, 8.0),
     "left_hip": (None, 2.0, None), "right_hip": (None, 2.0, None),
@@ -133,22 +125,16 @@ _DEFAULT_ANGLE_BOUND = math.pi
 
 @dataclasses.dataclass
 class PoseFitOptions:
-    """Sizes, step counts and weights of the fit (defaults: the benchmark's settings).
+    """Sizes, step counts and weights of the fit (defaults: the benchmark's settings; the figures
+    behind them: ``docs/experiments/defaults.md#posefitoptions``).
 
     Attributes:
-        observed_points: observed points per frame used by the fit (random subsample). 2,000
-            instead of 1,000: mean joint error over the 300-frame bench captures 9.3 → 9.1 mm
-            (trousers), 9.3 → 8.9 (top), 11.0 → 10.6 (skirt), the arms most (9.3 → 8.8, 10.8 →
-            9.9, 9.2 → 8.3), for 4 % more CPU time; the fast fits from those poses: IoU 0.886 →
-            0.880, 0.881 → 0.888, 0.855 → 0.857, trousers over seeds 0-2 0.877 ± 0.008 → 0.874 ± 0.006
-            (``bench/fit_bench.py --seeds``): within the seeds' spread. At 4,000: 9.1, 8.7,
-            but the skirt's hidden legs drifted (11.7), for 13 % more.
+        observed_points: observed points per frame used by the fit (random subsample; 4,000 let
+            a skirt's hidden legs drift).
         body_points: body vertices used by the fit (fixed, area-weighted subset).
         first_iterations: Adam steps fitting the first frame's root and pose.
         shape_iterations: Adam steps then fitting the phenotype jointly with that pose; 0 keeps
-            the average phenotype of the measured stature. One frame's shape fit is biased by
-            clothing and the partial view (gender 0.44–0.59 for a true 0.3, a skirt read as
-            weight) and made the joints worse: 60 frames, skirt 19.7 → 29 mm, body 11 → 13 mm.
+            the average phenotype of the measured stature (one frame's shape fit is biased by clothing).
         gauss_newton_iterations: Gauss–Newton iterations per later frame.
         first_gauss_newton_iterations: Gauss–Newton iterations of each first-frame pose fit.
         damping: Levenberg–Marquardt damping (share of the normal equations' diagonal).
@@ -189,23 +175,13 @@ class PoseFitOptions:
         keypoint_arm_seen: a pulled arm competes only where the camera sees at least this share of it
             (:meth:`GaussNewtonTracker.seen_fraction` of its shoulder).
         smooth_scale_rad, smooth_scale_m: expected frame-to-frame change (30 fps).
-        thickness_scale_m: expected frame-to-frame change of the clothing thickness (metres);
-            the first frame's, from nothing, by ``first_thickness_scale_m``. A garment keeps its
-            thickness; one view cannot tell a thicker garment from a body farther away, so a
-            loose scale let each frame trade one for the other. At 2 mm instead of 1 cm the
-            300-frame bench captures' mean joint error fell 11.3 → 10.7 mm (trousers), 11.9 →
-            10.8 (top), 12.3 → 11.8 (skirt), and their fast fits' IoU / Chamfer / NC on the 10
-            frames 0.868 / 0.60 / 0.952 → 0.877 / 0.55 / 0.954, 0.871 / 0.60 / 0.946 → 0.874 /
-            0.57 / 0.947, 0.850 / 0.96 / 0.923 → 0.865 / 0.86 / 0.928.
-        thickness_bounds_m: the clothing thickness's range (metres): a little below zero takes
-            up limbs that the camera sees thinner than the body model's (edge pixels lost,
-            a slimmer person), the top keeps a skirt, which is no offset of the legs, from
-            inflating the thighs into it (skirt 14.0 → 12.7 mm mean joint error at 4 cm, from 6).
+        thickness_scale_m: expected frame-to-frame change of the clothing thickness (metres; the
+            first frame's by ``first_thickness_scale_m``): small, as a garment keeps its thickness.
+        thickness_bounds_m: the clothing thickness's range (metres): a little below zero for limbs
+            seen thinner than the model's; the top keeps a skirt from inflating the thighs.
         local_velocity: share of each arm joint's last frame-to-frame change that the smoothness
             expects again (1: constant velocity; 0: the pose held), times the share of its body
-            part the camera sees (a hidden arm holds still): 60–130 of the 300-frame routine,
-            body, 22.0 → 14.3 mm (the near arm lagged 0.35 rad behind a raise when held). Other
-            joints hold: legs under a skirt, half seen, drifted with it (skirt knees 82 → 140 mm).
+            part the camera sees; other joints hold (half-seen legs under a skirt drifted with it).
         min_points: frames with fewer person points are not fitted (flagged).
         silhouette_margin_px: the silhouette is dilated by this much before testing body points.
         bad_start_residual_mm: a first frame whose residual exceeds this is refitted from
@@ -219,28 +195,17 @@ class PoseFitOptions:
             of its shoulder) is below ``hidden_arm_seen`` while the other arm's is at least
             ``twin_arm_seen`` is smoothed towards the mirror image of the other arm instead of its
             previous pose (seen side-on, the far arm hides behind the torso or the near arm, and
-            capture routines move both arms alike); 60–130 of the 300-frame routine, body: the far
-            arm held while it rose cost 370 mm at the wrist.
+            capture routines move both arms alike).
         lost_arm_gap_m, lost_arm_share: an arm is lost when the observed points farther than
             ``lost_arm_gap_m`` from the body, above the pelvis, within the arm's reach and nearer
             its shoulder than the other's (an arm the camera sees where the fit has none) exceed
             their recent median by ``lost_arm_share`` of the observed points; it is then refitted
-            from several candidate arm poses. At 1.5 % an arm lowering behind the turning body
-            while the fit held it raised (12–15 strays of ~1,000 points, frames on end) went
-            unnoticed: at 0.6 % the 300-frame bench captures' arm error 17.7 → 12.5 mm (trousers),
-            16.1 → 13.6 (top), 12.3 → 11.1 (skirt); a false alarm costs only the candidates' time
-            (27 of the trousers capture's 299 tracked frames look for a lost arm instead of 4:
-            0.22 → 0.26 s per frame, 1 thread).
+            from several candidate arm poses. Low, as a false alarm costs only the candidates' time.
         arm_recovery_iterations: Gauss–Newton iterations of the best candidate of a lost arm.
         backward_pass: track the clip a second time, backwards from its last frame, and take each
             frame's pose halfway between the two passes (:func:`core.pose_init.fit_pose_track`,
-            where the frames can be read again). Smoothed towards the frames before it, a tracked
-            limb lags its motion by 1-2 frames and falls short of its turning points; backwards
-            it lags the other way. Mean joint error over the 300-frame bench captures, forward only
-            → both passes: trousers 10.7 → 9.3-9.4 mm, top 10.8 → 9.1-9.3, skirt 11.8 and 15.0 (two
-            subsample seeds; the second lost an arm) → 10.8-11.7 (three runs); twice the tracking
-            time. The fits' IoU moves by ±0.01 with the points' subsample alone, more than the
-            passes change it on average (bench fast, skirt: 0.865 / 0.841 forward, 0.844-0.859 both).
+            where the frames can be read again): smoothed towards the frames before it, a tracked
+            limb lags its motion, and backwards it lags the other way; twice the tracking time.
         seed: seed of the point subsampling.
     """
 
@@ -1208,8 +1173,7 @@ class GaussNewtonTracker:
     def _posed(self, state: FrameState) -> _PosedFrame:
         """:meth:`posed` itself. Works joint-major, (24, 3, M) arrays of each joint's share of every
         point, so that the sums over joints and over subtrees are contiguous reductions and one
-        matrix product: 19.6 → 7.7 ms for the 1,200 body points against point-major (M, 24, 3) arrays
-        with their strided sums; the whole tracker 0.68 → 0.49 s a frame, both passes (``bench/pose_bench.py``)."""
+        matrix product, faster than point-major arrays (``docs/experiments/defaults.md#posed``)."""
         bind_joints, bind_points, bind_normals = self._bind()
         pose = torch.zeros(1, NUM_JOINTS, 3, dtype=bind_joints.dtype, device=bind_joints.device)
         pose[0, 1:] = torch.as_tensor(state.local, dtype=pose.dtype, device=pose.device)

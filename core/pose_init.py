@@ -271,7 +271,7 @@ def fit_pose_track(frames: Iterable[PointCloud | tuple[RGBDFrame, Calibration]],
 
     NumPy's BLAS runs single-threaded meanwhile: the tracker's products (99 unknowns, ~10³ rows)
     gain nothing from threads, and idle-spinning BLAS threads on a busy 2-core CPU made each
-    frame ~2.5× slower (0.55 → 0.21 s per frame, measured with other jobs running).
+    frame ~2.5× slower (``docs/experiments/defaults.md#blas-threads``).
     """
     with threadpool_limits(limits=1, user_api="blas"):
         return _fit_pose_track(frames, count, device, progress, should_stop, options, keypoints, body, image_size, name)

@@ -76,8 +76,8 @@ def blended_transforms(rig: Rig, transforms: torch.Tensor) -> torch.Tensor:
     """(N, 24, 4, 4) transforms → (N, V, 3, 4) per-vertex ``Σ_k w_k B_{j_k}`` of the rig's top-k skinning.
 
     One (V, 24) @ (24, 12) matrix product over the rig's weights scattered into all 24 joints'
-    columns, instead of gathering each vertex's k transforms: 32,436 vertices, one frame,
-    one thread, 11.6 → 2.2 ms (``bench/animate_bench.py``'s fast mode)."""
+    columns, instead of gathering each vertex's k transforms: about five times faster
+    (``docs/experiments/defaults.md#blended-transforms``)."""
     transforms = transforms.detach()
     joints = torch.as_tensor(rig.joints, device=transforms.device)
     weights = torch.as_tensor(rig.weights, device=transforms.device, dtype=transforms.dtype)

@@ -92,3 +92,23 @@ def test_write_result_records_where_and_how(tmp_path):
     record = json.loads(path.read_text(encoding="utf-8"))
     assert record["source"] == "measured" and record["figures"] == {"mean_joint_error_mm": 7.8}
     assert record["machine"] and record["date"].endswith("Z") and record["command"]
+
+
+def _anchors(page: Path) -> set[str]:
+    """The anchors of a Markdown page: explicit ``<a id="...">`` ones and GitHub's heading slugs."""
+    text = page.read_text(encoding="utf-8")
+    slugs = {re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+             for heading in re.findall(r"^#+ (.*)$", text, re.M)}
+    return slugs | set(re.findall(r'<a id="([^"]+)"></a>', text))
+
+
+def test_docs_pages_named_in_the_code_exist():
+    """A docstring that sends the reader to ``docs/...md#anchor`` names a page and anchor that exist."""
+    missing = []
+    for source in sorted([*ROOT.glob("core/**/*.py"), *ROOT.glob("capture/**/*.py"), *ROOT.glob("app/**/*.py"),
+                          *ROOT.glob("bench/*.py")]):
+        for page, anchor in re.findall(r"(docs/[\w/.-]+\.md)(?:#([\w-]+))?", source.read_text(encoding="utf-8")):
+            path = ROOT / page
+            if not path.exists() or (anchor and anchor not in _anchors(path)):
+                missing.append(f"{source.relative_to(ROOT)}: {page}{'#' + anchor if anchor else ''}")
+    assert missing == []
