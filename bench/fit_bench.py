@@ -20,7 +20,7 @@ corrects (8.9), give 0.880. Another draw of the noise moves these by up to ±0.0
 
 ``--true-parts root spine legs`` starts from the tracked poses with those parts' rotations (and,
 with ``root``, the pelvis position) from the truth, to tell which part's tracking error costs
-what (README, "Where the skirt still loses").
+what (``docs/experiments/skirt-losses.md``).
 
 The bench subjects have Anny's average build, which the pose tracker starts from; ``--phenotype
 height=0.75 weight=0.65`` renders a capture of another build (cached under its own name) whose

@@ -24,7 +24,7 @@ the joint). Targets (issue 3): < 30 mm mean, < 20 mm visible, < 0.2 s per frame 
 Raised legs: a leg's knee and ankle errors in the frames where its true hip rotates more than
 0.2 rad (the routine's knee raises) and in the others, and its hip's and knee's mean rotation
 there, tracked and true. Under a skirt the tracker keeps the raised leg almost straight
-(README, "Where the skirt still loses").
+(``docs/experiments/skirt-losses.md``).
 """
 
 from __future__ import annotations
