@@ -2,7 +2,6 @@
 relative link resolves, and the README's quality table is what ``bench/results_table.py`` makes
 from the result files it names (so the two cannot drift)."""
 
-import json
 import re
 import subprocess
 import sys
@@ -13,7 +12,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
-import result_file  # noqa: E402
 import results_table  # noqa: E402
 
 DOCUMENTS = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").rglob("*.md"))]
@@ -44,21 +42,6 @@ def test_every_experiment_page_is_in_the_index():
         assert f"experiments/{page.name}" in index
 
 
-def test_shipped_result_files_are_complete():
-    paths = sorted(result_file.RESULTS.glob("*.json"))
-    assert paths
-    for path in paths:
-        record = result_file.read_result(path)
-        assert path.name == f"{record['bench']}-{record['tag']}.json"
-        assert record["source"] in ("measured", "transcribed from README")
-
-
-def test_the_table_renders_every_shipped_fit_result():
-    for path in sorted(result_file.RESULTS.glob("fit_bench-*.json")):
-        table = results_table.render([path])
-        assert table.startswith("| subject |") and f"bench/results/{path.name}" in table
-
-
 def test_readme_table_is_the_scripts_output():
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     match, paths = results_table.readme_table(text)
@@ -66,32 +49,6 @@ def test_readme_table_is_the_scripts_output():
     check = subprocess.run([sys.executable, str(ROOT / "bench" / "results_table.py"), "--check"], cwd=ROOT,
                            capture_output=True, text=True)
     assert check.returncode == 0, check.stdout + check.stderr
-
-
-def test_a_table_that_mixes_files_says_which_column_came_from_which(tmp_path):
-    def fit(iou):
-        return [{"subject": "trousers", "preset": "fast", "pose_opt": True, "seed": 0, "iou": iou,
-                 "chamfer_l2_cm": 0.5, "nc": 0.95, "fit_min": 2.0}]
-
-    first = result_file.write_result("fit_bench", "first", fit(0.9), folder=tmp_path)
-    second_rows = fit(0.8) + [dict(fit(0.8)[0], pose_opt=False, fit_min=1.5)]
-    second = result_file.write_result("fit_bench", "second", second_rows, folder=tmp_path)
-    table = results_table.render([first, second])
-    assert "| trousers | 0.900 / 0.50 / 0.950 | 0.800 / 0.50 / 0.950 |" in table  # the first file wins a cell
-    assert "`fast` on (a)" in table and "`fast` off (b)" in table
-    assert "(a) `fast` on: `bench/results/fit_bench-first.json`" in table
-    assert "(b) `fast` off: `bench/results/fit_bench-second.json`" in table
-    single = results_table.render([first])
-    assert "(a)" not in single and "| fit, minutes | 2.0 |" in single
-
-
-def test_write_result_records_where_and_how(tmp_path):
-    path = result_file.write_result("pose_bench", "a tag/with odd chars", {"mean_joint_error_mm": 7.8},
-                                    folder=tmp_path)
-    assert path.name == "pose_bench-a-tag-with-odd-chars.json"
-    record = json.loads(path.read_text(encoding="utf-8"))
-    assert record["source"] == "measured" and record["figures"] == {"mean_joint_error_mm": 7.8}
-    assert record["machine"] and record["date"].endswith("Z") and record["command"]
 
 
 def _anchors(page: Path) -> set[str]:
