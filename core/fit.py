@@ -312,9 +312,8 @@ def _off_surface_pools(data: FitData, bodies: torch.Tensor, config: FitConfig,
     too shallow by the garment's thickness, which pulled the surface in. Clothes enclose the
     body, so outside the body that target is only an upper bound of the clothed distance, and
     it has the wrong sign where clothes fill space away from the body (a skirt around the legs
-    is no uniform offset of them). Two
-    refinements keep every target sound (on the skirt capture: no wrong signs instead of
-    0.3-1.4 % of the samples, and half the mean target error, 1-1.7 cm instead of 2-3 cm):
+    is no uniform offset of them). Two refinements keep every target sound
+    (``docs/experiments/defaults.md#off-surface-pools``):
 
     * a point outside the body is kept only where its depth frame saw free space there
       (:func:`_seen_free`): the clothing may fill what the observed surface hides;
@@ -397,9 +396,8 @@ def _sole_pool(data: FitData, body_model, count: int, generator: torch.Generator
 
     No frame sees the bottom ``SOLE_BAND_M`` of the feet: the person segmentation removes it
     with the floor (:class:`core.pointcloud.SegmentationOptions`), and the off-surface pools
-    skip points this near the body. Left to itself the SDF there drifted during the fit: the
-    avatar's feet tapered off above the floor (skirt capture, frame 0: 55 cm³ of the truth's
-    154 in the bottom centimetre) and a blob under them reached 1.3 cm below it. These samples hold the
+    skip points this near the body. Left to itself the SDF there drifted during the fit (feet
+    tapering off above the floor, a blob below it: ``docs/experiments/soles.md``). These samples hold the
     soles to the body's, as pretraining set them: the body's vertices within ``SOLE_BAND_M``
     of its lowest in the bind pose (feet flat), spread by ``SOLE_SPREAD_M``, with the tracker's
     clothing (:func:`_clothed_sdf`: shoes) as for the off-surface targets."""
