@@ -91,7 +91,8 @@ def render(paths: list[Path]) -> str:
             continue
         label = f"({marks[number]}) " if several else ""
         what = ", ".join(f"`{preset}` {'on' if on else 'off'}" for preset, on in given)
-        lines.append(f"{label}{what}: `bench/results/{Path(path).name}`, {record['source']}, "
+        source = record["source"].replace("from README", "from an earlier README")
+        lines.append(f"{label}{what}: `bench/results/{Path(path).name}`, {source}, "
                      f"{record['date'][:10]}, {record['machine']}, `{record['command']}`.")
     return "\n".join(lines) + "\n"
 
