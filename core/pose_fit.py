@@ -711,8 +711,8 @@ class PoseFitter:
         best = FrameState.of(result, 0)
         best_cost = tracker.cost_mm(best, observation)
         for side in _ARM_CHAINS:
-            locals_ = [_with_arm(best.local, local, side) for local in first_arm_hypotheses(side)]
-            locals_ += [_with_arm(best.local, pulled.local, side) for pulled in self._pulled(observation, best, best, side)]
+            locals_ = [with_arm(best.local, local, side) for local in first_arm_hypotheses(side)]
+            locals_ += [with_arm(best.local, pulled.local, side) for pulled in self._pulled(observation, best, best, side)]
             scored = []
             for local in locals_:
                 start = dataclasses.replace(best, local=local)
@@ -811,7 +811,7 @@ class PoseFitter:
             state, residual_mm, recovered = self._recover_arms(observation, history, state, residual_mm)
             self._recent_residuals = (self._recent_residuals + [residual_mm])[-_RECENT_FRAMES:]
             for side in recovered:  # a recovered arm starts again without velocity
-                history[-1] = dataclasses.replace(history[-1], local=_with_arm(history[-1].local, state.local, side))
+                history[-1] = dataclasses.replace(history[-1], local=with_arm(history[-1].local, state.local, side))
             history = [history[-1], state]
             poses.append(state.pose())
             translations.append(state.trans)
@@ -867,7 +867,7 @@ class PoseFitter:
             starts = []
             for local in self._arm_candidates(observation, side, best, previous, before):
                 anchors = [None if frame is None else  # the candidate arm held still
-                           dataclasses.replace(frame, local=_with_arm(frame.local, local, side))
+                           dataclasses.replace(frame, local=with_arm(frame.local, local, side))
                            for frame in (previous, before)]
                 stepped, _ = tracker.fit_frame(observation, *anchors, start=dataclasses.replace(best, local=local),
                                                iterations=1)
@@ -913,9 +913,9 @@ class PoseFitter:
         sources = [self._good_arms.get(side), self._start_local]
         if before is not None:
             sources.append(previous.local + (previous.local - before.local))
-        candidates = [_with_arm(state.local, source, side) for source in sources if source is not None]
+        candidates = [with_arm(state.local, source, side) for source in sources if source is not None]
         return candidates + [mirrored_arms(state.local, state.local, [side])] + [
-            _with_arm(state.local, pulled.local, side) for pulled in self._pulled(observation, state, previous, side)]
+            with_arm(state.local, pulled.local, side) for pulled in self._pulled(observation, state, previous, side)]
 
     def _pulled(self, observation: Observation, state: FrameState, previous: FrameState, side: str) -> list[FrameState]:
         """``state`` moved onto the observation's keypoints (:meth:`GaussNewtonTracker.fit_frame`
@@ -951,7 +951,7 @@ def first_arm_hypotheses(side: str) -> list[np.ndarray]:
             for elbow, inward in ((0.0, 0.0), (0.8, 0.0), (1.5, 0.0), (0.6, 1.4), (1.5, 0.6))]
 
 
-def _with_arm(local: np.ndarray, source: np.ndarray, side: str) -> np.ndarray:
+def with_arm(local: np.ndarray, source: np.ndarray, side: str) -> np.ndarray:
     """A copy of ``local`` (23, 3) whose ``side`` arm joints come from ``source`` (23, 3)."""
     rows = np.array(_ARM_CHAINS[side]) - 1
     result = local.copy()
@@ -1023,8 +1023,9 @@ TAPERED_JOINTS: tuple[int, ...] = tuple(JOINT_INDEX[f"{side}_{part}"] for side i
 CLOTHING_PARAMS = NUM_JOINTS + len(TAPERED_JOINTS)  # a thickness per joint's part, a taper per tapered joint
 _THICKNESS_COLUMNS = slice(3 * NUM_JOINTS + 3, 3 * NUM_JOINTS + 3 + CLOTHING_PARAMS)  # then the clothing unknowns
 _PARAMS = 3 * NUM_JOINTS + 3 + CLOTHING_PARAMS
+ARM_SIDES = ("left", "right")
 _ARM_CHAINS = {side: [JOINT_INDEX[f"{side}_{part}"] for part in ("shoulder", "elbow", "wrist", "hand")]
-               for side in ("left", "right")}  # joints (0..23) of each arm, from the shoulder down
+               for side in ARM_SIDES}  # joints (0..23) of each arm, from the shoulder down
 _ARM_ROWS = np.isin(np.arange(1, NUM_JOINTS), sum(_ARM_CHAINS.values(), [])).astype(np.float64)  # (23,) 1 on arms
 _SEEN_WHEN_VISIBLE = 0.3  # share of a body part's points the camera sees when the part is in plain view
 

@@ -23,12 +23,15 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from core.pose_fit import (FrameState, GaussNewtonTracker, Observation, PoseFitOptions, PoseFitter, SkinnedSurface,
-                           area_weighted_vertices)
+from core.pose_fit import (ARM_SIDES, FrameState, GaussNewtonTracker, Observation, PoseFitOptions, PoseFitter,
+                           SkinnedSurface, area_weighted_vertices, mirrored_arms, with_arm)
 
 SURFACE_POINTS = 2000  # avatar surface points the tracker fits (the body model's subset: PoseFitOptions.body_points)
 SURFACE_RESOLUTION = 128  # the canonical mesh they are drawn from
 ITERATIONS = 8  # Gauss–Newton iterations per frame, from the optimised pose
+NEIGHBOURS = 2  # training frames on each side whose optimised arms are a frame's limb candidates
+SCREEN_ITERATIONS = 2  # Gauss–Newton iterations of each limb candidate before the best goes on
+CANDIDATE_MARGIN = 0.03  # a limb candidate replaces the refit arm only when it lowers the cost by this share
 
 
 def refine_options(options: PoseFitOptions | None = None) -> PoseFitOptions:
@@ -62,27 +65,63 @@ def avatar_surface(avatar, count: int = SURFACE_POINTS, resolution: int = SURFAC
 
 def refine_poses(avatar, observations: list[Observation], options: PoseFitOptions | None = None,
                  progress: Callable[[int, int], None] | None = None,
-                 should_stop: Callable[[], bool] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+                 should_stop: Callable[[], bool] | None = None,
+                 limb_candidates: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
     """Each training frame's pose refitted on the avatar's surface from its optimised pose.
 
     ``observations[k]``: training frame k's observation (:func:`core.pose_init.recording_observations`;
-    None: the pose stays as it is). Returns (F, 24, 3) axis-angle poses and (F, 3) pelvis
-    positions (float32, camera frame), or None when ``should_stop`` said so. ``progress(done,
-    total)`` after each frame.
+    None: the pose stays as it is). With ``limb_candidates``, each arm may also be replaced by a
+    candidate the surface explains clearly better (:func:`_best_arms`): the fit's gradients only
+    nudge a limb, and cannot move one the tracker put on the wrong side of the body. Returns
+    (F, 24, 3) axis-angle poses and (F, 3) pelvis positions (float32, camera frame), or None when
+    ``should_stop`` said so. ``progress(done, total)`` after each frame.
     """
     options = refine_options(options)
     fitter = PoseFitter(avatar.body_model, options)
     tracker = GaussNewtonTracker(fitter, avatar_surface(avatar, seed=options.seed))
-    poses, trans = [], []
+    starts = [_optimised_state(avatar, k) for k in range(len(observations))]
+    refined: list[FrameState] = []
     for k, observation in enumerate(observations):
         if should_stop is not None and should_stop():
             return None
-        pose, pelvis = (value.detach().cpu().double().numpy() for value in avatar.frame_pose(k))
-        start = FrameState(Rotation.from_rotvec(pose[0]).as_matrix(), pose[1:].copy(), pelvis.copy())
+        start = starts[k]
         state = start if observation is None else tracker.fit_frame(observation, start, None, start=start,
                                                                      iterations=ITERATIONS)[0]
-        poses.append(state.pose())
-        trans.append(state.trans)
+        if observation is not None and limb_candidates:
+            neighbours = refined[-NEIGHBOURS:] + starts[k + 1:k + 1 + NEIGHBOURS]
+            state = _best_arms(tracker, observation, state, neighbours)
+        refined.append(state)
         if progress is not None:
             progress(k + 1, len(observations))
-    return np.asarray(poses, np.float32), np.asarray(trans, np.float32)
+    return (np.asarray([state.pose() for state in refined], np.float32),
+            np.asarray([state.trans for state in refined], np.float32))
+
+
+def _optimised_state(avatar, k: int) -> FrameState:
+    """Training frame k's optimised pose as a tracker state."""
+    pose, pelvis = (value.detach().cpu().double().numpy() for value in avatar.frame_pose(k))
+    return FrameState(Rotation.from_rotvec(pose[0]).as_matrix(), pose[1:].copy(), pelvis.copy())
+
+
+def _best_arms(tracker: GaussNewtonTracker, observation: Observation, state: FrameState,
+               neighbours: list[FrameState]) -> FrameState:
+    """``state`` with each arm that leaves observed points unexplained (more than ``lost_arm_share``
+    of them, :meth:`GaussNewtonTracker.stray_points`) replaced by the best of its candidates where that lowers the frame's
+    cost (:meth:`GaussNewtonTracker.cost_mm`) by more than ``CANDIDATE_MARGIN``: the arms of the
+    neighbouring training frames (refined before it, optimised after it) and the mirror image of its
+    other arm. Each takes ``SCREEN_ITERATIONS`` steps, smoothed towards itself; the best goes on."""
+    best, best_cost = state, tracker.cost_mm(state, observation)
+    strays = tracker.stray_points(observation, state)
+    for side in [side for side in ARM_SIDES if strays[side] > tracker.options.lost_arm_share * len(observation.points)]:
+        sources = [neighbour.local for neighbour in neighbours] + [mirrored_arms(best.local, best.local, [side])]
+        screened = []
+        for source in sources:
+            start = dataclasses.replace(best, local=with_arm(best.local, source, side))
+            stepped, _ = tracker.fit_frame(observation, start, None, start=start, iterations=SCREEN_ITERATIONS)
+            screened.append((tracker.cost_mm(stepped, observation), stepped))
+        _, start = min(screened, key=lambda entry: entry[0])
+        candidate, _ = tracker.fit_frame(observation, start, None, start=start, iterations=ITERATIONS)
+        cost = tracker.cost_mm(candidate, observation)
+        if cost < (1.0 - CANDIDATE_MARGIN) * best_cost:
+            best, best_cost = candidate, cost
+    return best

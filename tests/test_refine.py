@@ -62,28 +62,64 @@ def test_the_surface_in_the_bind_pose_skins_back_onto_the_canonical_mesh(avatar)
     assert (np.einsum("mc,mc->m", posed.normals, mesh.vertex_normals[nearest]) > 0.999).all()
 
 
-def test_refinement_on_a_body_tight_avatar_brings_a_displaced_arm_back(frames, tmp_path):
-    """An avatar pretrained on the body (no clothes to learn) whose training poses hold the
-    right arm 0.3 rad off: refit on its own surface, each frame's wrist comes more than half way back."""
-    frame_list, calibration, truths = frames
-    shoulder = skeleton.JOINT_INDEX["right_shoulder"]
+@pytest.fixture(scope="module")
+def displaced_arm_avatar(frames, tmp_path_factory) -> Avatar:
+    """An avatar pretrained on the body (no clothes to learn) whose training poses hold the right
+    arm 0.3 rad off."""
     offset = np.zeros((24, 3))
-    offset[shoulder, 2] = 0.3
+    offset[skeleton.JOINT_INDEX["right_shoulder"], 2] = 0.3
     body_tight = replace(TINY, pretrain_iterations=600, iterations=0)  # at 300 the result swung 45-96 mm with 1e-4 rad
-    avatar = _avatar(frames, tmp_path, body_tight, offset)
+    return _avatar(frames, tmp_path_factory.mktemp("displaced"), body_tight, offset)
+
+
+@pytest.fixture(scope="module")
+def observations(frames):
+    frame_list, calibration, _ = frames
     size = (calibration.depth.width, calibration.depth.height)
-    observations = []
+    result = []
     for frame in frame_list:
         cloud, floor = person_cloud_and_floor(frame, calibration)
-        observations.append(make_observation(cloud, PoseFitOptions(), image_size=size, depth_mm=frame.depth, floor=floor))
-    poses, trans = refine_poses(avatar, observations)
+        result.append(make_observation(cloud, PoseFitOptions(), image_size=size, depth_mm=frame.depth, floor=floor))
+    return result
+
+
+def _wrist_errors_mm(avatar: Avatar, truths, poses: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """(F,) mm: the right wrist of (F, 24, 3) poses against the true poses' (same pelvis positions)."""
     body = avatar.body_model
     with torch.no_grad():
-        def wrist_error_mm(pose: np.ndarray) -> np.ndarray:
-            joints = body(torch.as_tensor(pose, dtype=torch.float32), torch.as_tensor(trans), avatar.model_phenotype()).joints
-            true = body(torch.tensor(np.stack([t.pose for t in truths]), dtype=torch.float32), torch.as_tensor(trans),
-                        avatar.model_phenotype()).joints
-            return 1000.0 * (joints - true)[:, skeleton.JOINT_INDEX["right_wrist"]].norm(dim=-1).numpy()
-        before = wrist_error_mm(avatar.model.base_poses.numpy())
-        after = wrist_error_mm(poses)
+        joints = body(torch.as_tensor(poses, dtype=torch.float32), torch.as_tensor(trans), avatar.model_phenotype()).joints
+        true = body(torch.tensor(np.stack([t.pose for t in truths]), dtype=torch.float32), torch.as_tensor(trans),
+                    avatar.model_phenotype()).joints
+    return 1000.0 * (joints - true)[:, skeleton.JOINT_INDEX["right_wrist"]].norm(dim=-1).numpy()
+
+
+def test_refinement_on_a_body_tight_avatar_brings_a_displaced_arm_back(displaced_arm_avatar, observations, frames):
+    """Refit on its own surface, each frame's displaced wrist comes more than half way back."""
+    avatar, truths = displaced_arm_avatar, frames[2]
+    poses, trans = refine_poses(avatar, observations)
+    before = _wrist_errors_mm(avatar, truths, avatar.model.base_poses.numpy(), trans)
+    after = _wrist_errors_mm(avatar, truths, poses, trans)
     assert (before > 100.0).all() and (after < 0.5 * before).all()  # 143 mm -> 23-30 mm
+
+
+def test_an_arm_tracked_on_the_wrong_side_is_moved_by_the_limb_candidates(displaced_arm_avatar, observations, frames):
+    """A training frame whose optimised pose holds the right arm a further 1.2 rad off: the refit
+    from there alone cannot bring it back; its neighbours' arm among the limb candidates does."""
+    avatar, truths = displaced_arm_avatar, frames[2]
+    shoulder, wrong = skeleton.JOINT_INDEX["right_shoulder"], 1
+
+    class WrongArm:  # the avatar, but with frame ``wrong``'s optimised right arm far off
+        def __getattr__(self, name):
+            return getattr(avatar, name)
+
+        def frame_pose(self, k):
+            pose, trans = avatar.frame_pose(k)
+            if k == wrong:
+                pose = pose.clone()
+                pose[shoulder, 2] += 1.2
+            return pose, trans
+
+    alone = _wrist_errors_mm(avatar, truths, *refine_poses(WrongArm(), observations, limb_candidates=False))[wrong]
+    poses, trans = refine_poses(WrongArm(), observations)
+    with_candidates = _wrist_errors_mm(avatar, truths, poses, trans)
+    assert alone > 200.0 and with_candidates[wrong] < 60.0, (alone, with_candidates)
