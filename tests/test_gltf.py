@@ -17,6 +17,7 @@ import types
 from pathlib import Path
 
 import cv2
+from hang_guard import HANG_GUARD_S
 import numpy as np
 import pygltflib
 import pytest
@@ -287,7 +288,7 @@ def test_three_js_plays_the_clip_like_our_fast_mesh(export, avatar, rig, motions
     motion, last = motions[1], motions[1].num_frames - 1
     result = subprocess.run([sys.executable, str(node_tools / "check.py"), str(export[0]), "--clip", "arm_raises",
                              "--frame", "0", "--frame", str(last), "--out", str(tmp_path)],
-                            capture_output=True, text=True, timeout=300)
+                            capture_output=True, text=True, timeout=HANG_GUARD_S)
     assert result.returncode == 0, result.stderr + result.stdout
     for frame in (0, last):
         three = np.asarray(json.loads((tmp_path / f"frame_{frame}.json").read_text())["vertices"])
@@ -302,7 +303,7 @@ def test_three_js_shows_the_baked_shape(export, node_tools, tmp_path):
     if shutil.which("chromium") is None:
         pytest.skip("Chromium is not installed (Debian: apt-get install chromium)")
     result = subprocess.run([sys.executable, str(node_tools / "check.py"), str(export[0]), "--clip", "squat",
-                             "--frame", "9", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+                             "--frame", "9", "--out", str(tmp_path)], capture_output=True, text=True, timeout=HANG_GUARD_S)
     assert result.returncode == 0, result.stderr + result.stdout  # three.js within 1 mm of read_posed_vertices
     influences = json.loads((tmp_path / "frame_9.json").read_text())["morph_influences"]
     assert len(influences) == MAX_TARGETS and sum(influences) == pytest.approx(1.0) and max(influences) < 1
@@ -427,7 +428,7 @@ def test_blender_check_refuses_bad_input_in_one_sentence(blender_compare, export
     else:
         extra = ["--clip", "arm_raises", "--keyframe", "999"]
     result = subprocess.run([str(blender_compare.find_blender_python()), str(blender_compare.CHECK_SCRIPT), str(glb),
-                             *extra, "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+                             *extra, "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=HANG_GUARD_S)
     assert result.returncode == 2 and not (tmp_path / "out").exists()
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith("blender_check.py: ") and line.endswith(".")

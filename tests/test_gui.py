@@ -14,6 +14,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+from hang_guard import HANG_GUARD_S
 import pytest
 from conftest_gui import (RECORDING_FRAMES, no_leftover_workers, studio_settings,  # noqa: F401 (fixtures)
                           synthetic_recording, window, xvfb_display)
@@ -433,7 +434,7 @@ def test_window_renders_under_xvfb_with_xcb(xvfb_display, synthetic_recording, t
     """)
     env = dict(os.environ, DISPLAY=xvfb_display, QT_QPA_PLATFORM="xcb")
     result = subprocess.run([sys.executable, "-c", child], cwd=ROOT, env=env, capture_output=True, text=True,
-                            timeout=180)
+                            timeout=HANG_GUARD_S)
     assert result.returncode == 0, result.stderr[-3000:]
     line = next(line for line in result.stdout.splitlines() if line.startswith("VARIANCE"))
     assert float(line.split()[1]) > 50.0

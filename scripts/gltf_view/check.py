@@ -84,7 +84,7 @@ def _handler(glb: Path, results: queue.Queue):
     return Handler
 
 
-def view_frames(glb: str | Path, clip: str, frames: list[int], timeout_s: float = 120.0,
+def view_frames(glb: str | Path, clip: str, frames: list[int], timeout_s: float = 1800.0,
                 size: tuple[int, int] = (480, 640)) -> list[dict]:
     """Render keyframes ``frames`` of animation ``clip`` in headless Chromium.
 
@@ -104,7 +104,7 @@ def view_frames(glb: str | Path, clip: str, frames: list[int], timeout_s: float 
         with log.open("wb") as log_file:
             browser = subprocess.Popen(_chromium_command(url, profile, size), stdout=log_file, stderr=log_file)
         try:
-            return _collect(results, len(frames), timeout_s, log)
+            return _collect(results, len(frames), timeout_s, log, browser)
         finally:
             browser.terminate()
             browser.wait(timeout=10)
@@ -121,15 +121,24 @@ def _chromium_command(url: str, profile: str, size: tuple[int, int]) -> list[str
             f"--window-size={size[0]},{size[1]}", url]
 
 
-def _collect(results: queue.Queue, count: int, timeout_s: float, log: Path) -> list[dict]:
-    """The page's ``/result`` posts until ``/done``; raises ViewerError on ``/error`` or time-out."""
+def _collect(results: queue.Queue, count: int, timeout_s: float, log: Path, browser: subprocess.Popen) -> list[dict]:
+    """The page's ``/result`` posts until ``/done``; raises ViewerError on ``/error``, when Chromium
+    exits without answering, or when the page says nothing for ``timeout_s`` (a hang: a slow,
+    loaded machine only takes longer)."""
     frames = []
+    waited = 0.0
     while True:
         try:
-            path, body = results.get(timeout=timeout_s)
+            path, body = results.get(timeout=1.0)
+            waited = 0.0
         except queue.Empty:
+            waited += 1.0
+            if browser.poll() is None and waited < timeout_s:
+                continue
             tail = log.read_text(errors="replace")[-2000:]
-            raise ViewerError(f"the viewer page did not answer within {timeout_s:.0f} s; Chromium said:\n{tail}")
+            why = f"Chromium exited ({browser.returncode})" if browser.poll() is not None else \
+                f"the viewer page did not answer within {timeout_s:.0f} s"
+            raise ViewerError(f"{why}; Chromium said:\n{tail}")
         if path == "/error":
             raise ViewerError(f"the viewer page failed: {body['message']}")
         if path == "/done":
@@ -158,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frame", type=int, action="append", help="keyframe index (repeatable; default 0)")
     parser.add_argument("--out", type=Path, default=Path("gltf_view_out"))
     parser.add_argument("--tolerance-mm", type=float, default=1.0)
-    parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the page")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds the page may stay silent (a hang)")
     args = parser.parse_args(argv)
     frames = args.frame or [0]
     try:
