@@ -44,6 +44,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from capture.frames import CaptureError
+from capture.textures import SurfaceAppearance, regions_and_layout
 from core import skeleton
 from core.body import BodyModel, cache_dir, linear_blend_skinning
 from core.body_sdf import BodySDF
@@ -107,12 +108,17 @@ class SubjectMesh:
         pose: the pose parameters that produced this mesh (any dict), or ``None``. A
             ``"body"`` entry holding a :class:`BodyPose` (world frame) is carried into the
             ground truth in the depth-camera frame.
+        appearance: a printed subject's albedo on its rest surface
+            (:class:`capture.textures.SurfaceAppearance`, same vertex order), which the
+            renderer evaluates at every ray hit instead of interpolating ``vertex_colors``;
+            ``None``: plain vertex colours.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     vertex_colors: np.ndarray
     pose: dict | None = None
+    appearance: SurfaceAppearance | None = None
 
 
 class MeshSequence(Protocol):
@@ -686,6 +692,13 @@ def _colors(template: _Template, garments: Sequence[Garment], seed: int) -> np.n
     return colors
 
 
+def _appearance(template: _Template) -> SurfaceAppearance:
+    """The printed albedo of a template (:mod:`capture.textures`) on its rest vertices."""
+    regions, layout = regions_and_layout(template.vertices, template.weights.argmax(axis=1), template.labels,
+                                         template.reference_joints, J)
+    return SurfaceAppearance(np.asarray(template.vertices, np.float64), regions, layout)
+
+
 # ---------------------------------------------------------------------------- the subject
 class BodySubject:
     """A :class:`MeshSequence`: the 24-joint body (``core.body``) playing a motion, optionally clothed.
@@ -700,6 +713,8 @@ class BodySubject:
         fps: frame rate the motion is resampled to.
         seed: varies the fold phases and jitters garment colours.
         resolution: grid cells per axis for the clothed template (256 ≈ 6.5 mm voxels).
+        textured: printed clothes, a face and hair (:mod:`capture.textures`) instead of plain
+            colours; the shape is the same either way.
 
     ``mesh(i)`` is in the world frame with ``pose = {"body": BodyPose (world), "motion": name,
     "time_s": i / fps}``; the body pose is the ground truth a pose fit should recover
@@ -708,7 +723,7 @@ class BodySubject:
 
     def __init__(self, motion: Motion | str = "turn", phenotype: dict[str, float] | np.ndarray | None = None,
                  garments: Sequence[Garment] = (), num_frames: int | None = None, fps: float = 30,
-                 seed: int = 0, resolution: int = 256) -> None:
+                 seed: int = 0, resolution: int = 256, textured: bool = False) -> None:
         self.body = _body_model()
         self.garments = tuple(garments)
         self.fps = float(fps)
@@ -724,7 +739,8 @@ class BodySubject:
             self._bind = self.body.bind_shape(phenotype_tensor)
             self._play_motion()
         self.normals = _vertex_normals(self.template.vertices, self.template.faces)
-        self.colors = _colors(self.template, self.garments, seed)
+        self.appearance = _appearance(self.template) if textured else None
+        self.colors = _colors(self.template, self.garments, seed) if not textured else self.appearance.vertex_albedo()
         self._folds = _Folds(self.template, self.garments, seed) if self.garments else None
         skirts = [g for g in self.garments if g.kind == "skirt"]
         self._skirt = None
@@ -824,6 +840,6 @@ class BodySubject:
             return self._last[1]
         vertices = _canonical_to_world(self.canonical_vertices(index))
         pose = {"body": self.body_pose(index), "motion": self.motion.name, "time_s": index / self.fps}
-        mesh = SubjectMesh(vertices, self.template.faces, self.colors, pose)
+        mesh = SubjectMesh(vertices, self.template.faces, self.colors, pose, self.appearance)
         self._last = (index, mesh)
         return mesh

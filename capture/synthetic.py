@@ -44,6 +44,7 @@ from capture.calibration import Calibration, CameraIntrinsics, kinect_like_calib
 from capture.frames import CaptureError, RGBDFrame
 from capture.subjects import BodyPose, BodySubject, MeshSequence, SubjectMesh, garments_for
 from capture.synthetic_noise import SensorNoise, noisy_color, noisy_depth_mm
+from capture.textures import ColorDrift, SurfaceAppearance
 from core.motion import Motion
 
 __all__ = ["Backdrop", "BodyPose", "CameraPlacement", "GroundTruth", "GroundTruthSequence", "MeshSequence",
@@ -230,8 +231,11 @@ class _View:
         return slice(max(v0, 0), min(v1, h)), slice(max(u0, 0), min(u1, w))
 
     def cast_subject(self, vertices: np.ndarray, faces: np.ndarray, vertex_normals: np.ndarray,
-                     vertex_colors: np.ndarray | None = None, num_threads: int = 0) -> _SubjectHits:
-        """Raycast the subject mesh (depth frame) inside its window; keep hits before the backdrop."""
+                     vertex_colors: np.ndarray | None = None, num_threads: int = 0,
+                     appearance: SurfaceAppearance | None = None) -> _SubjectHits:
+        """Raycast the subject mesh (depth frame) inside its window; keep hits before the backdrop.
+
+        Albedo: ``appearance`` evaluated at each hit when given, else ``vertex_colors`` interpolated."""
         window = self.window(vertices)
         scene = o3d.t.geometry.RaycastingScene(nthreads=num_threads)
         scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
@@ -247,6 +251,8 @@ class _View:
         normal = (vertex_normals[corners] * barycentric).sum(axis=1)
         normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
         albedo = None if vertex_colors is None else (vertex_colors[corners] * barycentric).sum(axis=1)
+        if appearance is not None and vertex_colors is not None:
+            albedo = appearance.albedo(corners, barycentric[..., 0])
         return _SubjectHits(window, mask, t_hit[mask].astype(np.float64), normal, albedo)
 
 
@@ -292,13 +298,15 @@ class SyntheticSource:
     of the turn (90 frames: a quarter turn; a given subject's own length wins, and its
     frame rate should be ``fps``). ``seed`` drives the noise only. The noise of frame ``i`` depends only on ``(seed, i)``: frames can be rendered in any
     order and the same seed gives identical frames. ``num_threads`` is the raycaster's
-    thread count (0: all cores).
+    thread count (0: all cores). ``color_drift`` (:class:`capture.textures.ColorDrift`):
+    per-frame auto-exposure and white-balance gains on the colour image (``None``: none).
     """
 
     def __init__(self, subject: MeshSequence | None = None, *, num_frames: int = 90, fps: int = 30, seed: int = 0,
                  noise: SensorNoise | None = None, calibration: Calibration | None = None,
                  camera: CameraPlacement | None = None, render_color: bool = True,
-                 backdrop: Backdrop | None = None, num_threads: int = 0) -> None:
+                 backdrop: Backdrop | None = None, num_threads: int = 0,
+                 color_drift: ColorDrift | None = None) -> None:
         if fps < 1:
             raise CaptureError(f"The synthetic source needs a positive frame rate, got fps={fps}.")
         self.subject = subject if subject is not None else BodySubject("turn", num_frames=num_frames, fps=fps)
@@ -312,6 +320,7 @@ class SyntheticSource:
         self.backdrop = backdrop or Backdrop()
         self.render_color = render_color
         self.num_threads = num_threads
+        self.color_drift = color_drift
         self._world_to_camera = self.camera.world_to_camera()
         self._planes = self.backdrop.planes(self._world_to_camera)
         self._light = self._world_to_camera[:3, :3] @ _LIGHT_DIRECTION_WORLD
@@ -350,8 +359,8 @@ class SyntheticSource:
         color = None
         if self._color_view is not None:
             color_hits = self._color_view.cast_subject(vertices, mesh.faces, normals, mesh.vertex_colors,
-                                                       self.num_threads)
-            color = noisy_color(self._color_image(color_hits), self.noise, rng)
+                                                       self.num_threads, mesh.appearance)
+            color = noisy_color(self._drifted(self._color_image(color_hits), index), self.noise, rng)
         timestamp = int(round(index * 1_000_000 / self.fps))
         return RGBDFrame(depth=depth, color=color, timestamp_us=timestamp, index=index)
 
@@ -390,6 +399,16 @@ class SyntheticSource:
         image[hits.window][hits.mask] = _to_levels(shaded)
         return image
 
+    def color_gains(self, index: int) -> np.ndarray:
+        """(3,) the colour camera's RGB gain on frame ``index`` (ones without drift)."""
+        return np.ones(3) if self.color_drift is None else self.color_drift.gains(index)
+
+    def _drifted(self, levels: np.ndarray, index: int) -> np.ndarray:
+        """Levels (H, W, 3) int16 times frame ``index``'s exposure/white-balance gains (unchanged without drift)."""
+        if self.color_drift is None:
+            return levels
+        return np.rint(np.clip(levels * self.color_gains(index).astype(np.float32), 0, 255)).astype(np.int16)
+
     def _shade_backdrop(self, view: _View) -> np.ndarray:
         """The backdrop as ``view`` sees it, shaded: ``(H, W, 3)`` int16 levels (static, computed once)."""
         backdrop, hits = self.backdrop, view.backdrop
@@ -425,7 +444,7 @@ def _checked_mesh(mesh: SubjectMesh, subject: str, index: int) -> SubjectMesh:
         problem = f"vertex_colors must have the vertices' shape {vertices.shape}, got {colors.shape}"
     if problem:
         raise CaptureError(f"Frame {index} of the synthetic subject {subject} is malformed: {problem}.")
-    return SubjectMesh(vertices, faces, colors, mesh.pose)
+    return SubjectMesh(vertices, faces, colors, mesh.pose, mesh.appearance)
 
 
 # ---------------------------------------------------------------------------- captures on disk
@@ -461,6 +480,9 @@ class GroundTruthSequence:
         faces: ``(F, 3)`` triangles shared by every frame (fixed topology).
         vertices: ``(N, V, 3)`` float32 watertight surface per frame (memory-mapped).
         info: subject, motion, garments and format version (``meta.json``).
+        appearance: a textured capture's albedo on the surface
+            (:class:`capture.textures.SurfaceAppearance`, the faces' vertex order), else ``None``.
+        color_gains: ``(N, 3)`` the colour camera's per-frame RGB gains, or ``None``.
     """
 
     pose: np.ndarray
@@ -473,6 +495,8 @@ class GroundTruthSequence:
     faces: np.ndarray
     vertices: np.ndarray
     info: dict
+    appearance: SurfaceAppearance | None = None
+    color_gains: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.pose)
@@ -491,7 +515,8 @@ def ground_truth_folder(recording: str | os.PathLike) -> Path:
 def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", motion: str | Motion = "turn", *,
                             num_frames: int | None = None, fps: int = 30, seed: int = 0, noise: bool = True,
                             phenotype: dict[str, float] | None = None, resolution: int = 256,
-                            progress: Callable[[int, int], None] | None = None) -> SynthSummary:
+                            progress: Callable[[int, int], None] | None = None,
+                            textured: bool = False) -> SynthSummary:
     """Render a synthetic capture to ``out_mkv`` (Azure Kinect layout) and its ground truth.
 
     ``subject``: a name of :data:`capture.subjects.SUBJECTS` (``body``, ``skirt``, ``top``,
@@ -503,14 +528,20 @@ def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", 
     ``phenotype``, ``world_to_camera``, ``fps``, ``timestamps_us``; camera frame),
     ``faces.npy`` (F, 3) int32, ``vertices.npy`` (N, V, 3) float32 and ``meta.json``.
     A first run for a clothed subject builds its template (~1 min at 256, then cached).
+    ``textured``: printed clothes, face and hair (:mod:`capture.textures`) and the colour
+    camera's exposure/white-balance drift; the ground truth then also holds the albedo
+    (``albedo.npy`` (V, 3) per vertex, the same in every frame since the prints move with the
+    surface, ``albedo_coords.npy``/``albedo_regions.npy`` to evaluate it anywhere on the surface,
+    ``color_gains.npy`` (N, 3) the drift of each frame). Shape and depth are the same either way.
     """
     from capture.recording import record
 
     out = Path(out_mkv)
     if not out.parent.is_dir():
         raise CaptureError(f"Cannot write {out}: the folder {out.parent} does not exist.")
-    body = BodySubject(motion, phenotype, garments_for(subject), num_frames, fps, seed, resolution)
-    source = SyntheticSource(body, fps=fps, seed=seed, noise=None if noise else SensorNoise.none())
+    body = BodySubject(motion, phenotype, garments_for(subject), num_frames, fps, seed, resolution, textured)
+    source = SyntheticSource(body, fps=fps, seed=seed, noise=None if noise else SensorNoise.none(),
+                             color_drift=ColorDrift(seed, fps) if textured else None)
     writer = _GroundTruthWriter(ground_truth_folder(out), source, subject, motion)
     total = len(source)
 
@@ -546,6 +577,13 @@ class _GroundTruthWriter:
                      "garments": [g.kind for g in getattr(source.subject, "garments", ())],
                      "frame": "depth camera (metres, x right, y down, z forward)"}
         self.written = 0
+        appearance = getattr(source.subject, "appearance", None)
+        if appearance is not None:
+            np.save(folder / "albedo.npy", appearance.vertex_albedo().astype(np.float32))
+            np.save(folder / "albedo_coords.npy", appearance.coords.astype(np.float64))
+            np.save(folder / "albedo_regions.npy", appearance.regions)
+            np.save(folder / "color_gains.npy", np.stack([source.color_gains(i) for i in range(count)]))
+            self.meta["texture"] = {"layout": appearance.layout.as_dict()}
 
     def add(self, frame: RGBDFrame) -> None:
         truth = self.source.ground_truth(frame.index)
@@ -584,6 +622,14 @@ def load_ground_truth(folder: str | os.PathLike) -> GroundTruthSequence:
     if vertices.ndim != 3 or len(vertices) != len(arrays["pose"]):
         raise CaptureError(f"{needed[2]} holds {vertices.shape} vertices for {len(arrays['pose'])} poses; "
                            "the folder is incomplete, write it again.")
+    info = json.loads(needed[3].read_text())
+    appearance, gains = None, None
+    if "texture" in info and (folder / "albedo_coords.npy").is_file():
+        from capture.textures import FaceLayout
+
+        appearance = SurfaceAppearance(np.load(folder / "albedo_coords.npy"), np.load(folder / "albedo_regions.npy"),
+                                       FaceLayout.from_dict(info["texture"]["layout"]))
+        gains = np.load(folder / "color_gains.npy")
     return GroundTruthSequence(arrays["pose"], arrays["trans"], arrays["joints"], arrays["phenotype"],
                                arrays["world_to_camera"], float(arrays["fps"]), arrays["timestamps_us"],
-                               np.load(needed[1]), vertices, json.loads(needed[3].read_text()))
+                               np.load(needed[1]), vertices, info, appearance, gains)

@@ -1,0 +1,134 @@
+"""Texture baking (core.appearance): projection through the real calibration, visibility, blending."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.appearance import (AppearanceConfig, AppearanceError, FrameView, TexturedMesh, bake_texture,
+                             frame_samples, load_appearance, rasterize_atlas, robust_blend, save_appearance)
+
+
+def _grid(x0: float, x1: float, y0: float, y1: float, z: float, n: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A flat (n+1)² grid at depth z (depth-camera frame, facing the camera), faces wound towards it,
+    and planar UVs (u along x, v up = −y)."""
+    xs, ys = np.meshgrid(np.linspace(x0, x1, n + 1), np.linspace(y0, y1, n + 1))
+    vertices = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, z)], axis=1)
+    ids = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel(), ids[1:, :-1].ravel(), ids[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)])
+    uv = np.stack([(xs.ravel() - x0) / (x1 - x0), 1.0 - (ys.ravel() - y0) / (y1 - y0)], axis=1)
+    return vertices, faces, uv
+
+
+def _plane_mesh(vertices, faces, uv) -> TexturedMesh:
+    # Inset the UVs so that every chart texel centre is inside.
+    uv = 0.02 + 0.96 * uv
+    return TexturedMesh(vertices.astype(np.float32), faces.astype(np.int64), np.arange(len(vertices)),
+                        uv.astype(np.float32), faces.astype(np.int64))
+
+
+def _colour_of(points: np.ndarray) -> np.ndarray:
+    """A known albedo on the plane (levels): a horizontal ramp in red, a vertical one in green, blue 4 cm bands."""
+    red = 40 + 400 * (points[:, 0] + 0.25)
+    green = 40 + 300 * (points[:, 1] + 0.3)
+    blue = np.where(np.floor(points[:, 0] / 0.04) % 2 == 0, 60.0, 200.0)
+    return np.clip(np.stack([red, green, blue], axis=1), 0, 255)
+
+
+def _image_of_plane(calibration, z_depth: float, colour=_colour_of) -> np.ndarray:
+    """The colour image of the plane z = z_depth (depth frame) through the colour camera's lens model:
+    each pixel's undistorted ray is intersected with the plane (in the depth frame) and takes its colour."""
+    table = calibration.color.ray_table.astype(np.float64)
+    h, w = table.shape[:2]
+    R, t = calibration.depth_to_color_R, calibration.depth_to_color_t
+    directions = np.concatenate([np.nan_to_num(table), np.ones((h, w, 1))], axis=-1) @ R  # depth frame
+    origin = -R.T @ t
+    s = (z_depth - origin[2]) / directions[..., 2]
+    points = origin + s[..., None] * directions
+    return colour(points.reshape(-1, 3)).reshape(h, w, 3).round().astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def real_calibration(kinect_recording):
+    """The real Azure Kinect's calibration (its own colour intrinsics, Brown–Conrady distortion, extrinsics)."""
+    from capture.mkv_reader import MkvReader
+
+    with MkvReader(kinect_recording) as reader:
+        return reader.calibration.with_modes("NFOV_UNBINNED", "MJPG_720P")
+
+
+def test_a_coloured_plane_lands_on_the_right_texels(real_calibration):
+    calibration = real_calibration
+    assert calibration.color.has_distortion  # the real lens model, not a pinhole
+    vertices, faces, uv = _grid(-0.25, 0.25, -0.3, 0.3, 1.5)
+    mesh = _plane_mesh(vertices, faces, uv)
+    image = _image_of_plane(calibration, 1.5)
+    config = AppearanceConfig(texture_size=128, bake_size=128, padding_px=2)
+    textured, report = bake_texture(mesh, [FrameView(image, vertices)], calibration, 1, config)
+    texels = rasterize_atlas(textured, 128)
+    points = np.einsum("tk,tkd->td", texels.barycentric, vertices[faces[texels.face]])
+    expected = _colour_of(points)
+    got = textured.texture[texels.rows, texels.cols].astype(float)
+    # Away from the blue bands' edges (a texel straddles them) and the silhouette ramp.
+    inner = (np.abs(points[:, 0]) < 0.2) & (np.abs(points[:, 1]) < 0.25)
+    inner &= np.abs(points[:, 0] / 0.04 - np.round(points[:, 0] / 0.04)) > 0.15
+    error = np.abs(got[inner] - expected[inner])
+    assert np.median(error) < 1.5 and np.percentile(error, 99) < 6
+    assert report.texels_seen > 0.8 * len(texels.face)
+
+
+def test_occluded_points_take_no_colour_from_the_frame(real_calibration):
+    calibration = real_calibration
+    back = _grid(-0.25, 0.25, -0.3, 0.3, 1.6)
+    front = _grid(-0.08, 0.08, -0.08, 0.08, 1.2, n=6)
+    vertices = np.concatenate([back[0], front[0]])
+    faces = np.concatenate([back[1], front[1] + len(back[0])])
+    uv = np.concatenate([back[2] * [0.5, 1.0], front[2] * [0.45, 1.0] + [0.55, 0.0]])
+    mesh = _plane_mesh(vertices, faces, uv)
+    image = np.zeros((calibration.color.height, calibration.color.width, 3), np.uint8)
+    texels = rasterize_atlas(mesh, 128)
+    index, colour, weight = frame_samples(FrameView(image, vertices), mesh, texels, calibration,
+                                          AppearanceConfig(bake_size=128))
+    points = np.einsum("tk,tkd->td", texels.barycentric, vertices[faces[texels.face]])
+    on_back = points[:, 2] > 1.5
+    # A back texel is hidden when the ray from the colour camera's centre to it crosses the front square.
+    centre = -calibration.depth_to_color_R.T @ calibration.depth_to_color_t
+    s = (1.2 - centre[2]) / (points[:, 2] - centre[2])
+    crossing = centre[:2] + s[:, None] * (points[:, :2] - centre[:2])
+    hidden = on_back & (np.abs(crossing) < 0.075).all(axis=1)
+    clear = on_back & (np.abs(crossing) > 0.09).any(axis=1) & (np.abs(points[:, :2]) < [0.22, 0.27]).all(axis=1)
+    assert hidden.sum() > 50
+    sampled = np.zeros(len(points), bool)
+    sampled[index] = True
+    assert not sampled[hidden].any()
+    assert sampled[clear].mean() > 0.95
+
+
+def test_robust_blend_rejects_outliers_and_solves_gains():
+    rng = np.random.default_rng(0)
+    count, frames = 400, 12
+    truth = rng.uniform(30, 220, (count, 3))
+    gains = np.exp(rng.normal(0, 0.1, (frames, 3)))
+    gains /= np.exp(np.log(gains).mean(0))
+    index = np.tile(np.arange(count), frames)
+    frame = np.repeat(np.arange(frames), count)
+    colour = truth[index] * gains[frame]
+    bleed = rng.random(len(index)) < 0.1
+    colour[bleed] = 20.0  # background bleeding in
+    blended, total, solved = robust_blend(index, colour.astype(np.float32), np.ones(len(index)), frame, count, frames,
+                                          AppearanceConfig(iterations=4))
+    assert np.abs(solved - gains).max() < 0.03
+    assert np.median(np.abs(blended - truth)) < 2.0
+
+
+def test_saved_texture_reads_back_and_a_missing_one_says_what_to_do(tmp_path):
+    vertices, faces, uv = _grid(-0.2, 0.2, -0.2, 0.2, 1.0, n=4)
+    mesh = _plane_mesh(vertices, faces, uv)
+    mesh.texture = np.full((16, 16, 3), 90, np.uint8)
+    with pytest.raises(AppearanceError, match="pina-studio texture"):
+        load_appearance(tmp_path)
+    save_appearance(tmp_path, mesh)
+    back = load_appearance(tmp_path)
+    assert np.array_equal(back.texture, mesh.texture) and np.array_equal(back.uv_faces, mesh.uv_faces)
+    assert (back.vertex_colors() == 90).all()
