@@ -146,7 +146,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
             bar.refresh()
 
         summary = write_synthetic_capture(args.out, subject=args.subject, motion=motion, num_frames=frames,
-                                          fps=args.fps, seed=args.seed, noise=not args.clean, progress=progress)
+                                          fps=args.fps, seed=args.seed, noise=not args.clean, progress=progress,
+                                          textured=getattr(args, "printed", False))
     print(f"wrote {summary.path} ({summary.frames} frames, {summary.duration_s:.2f} s) "
           f"and its ground truth in {summary.ground_truth}")
     return 0
@@ -157,7 +158,7 @@ class _FitBar:
 
     LABELS = {"preprocess": "preprocessing", "poses": "fitting poses (2 passes)", "draft": "fitting a draft avatar",
               "refine": "refining poses on the draft", "pretrain": "pretraining", "fit": "fitting avatar",
-              "polish": "polishing the poses", "mesh": "meshing"}
+              "polish": "polishing the poses", "mesh": "meshing", "texture": "colouring (texture)"}
 
     def __init__(self, quiet: bool) -> None:
         self.quiet, self.stage, self.bar = quiet, None, None
@@ -198,17 +199,51 @@ def cmd_fit(args: argparse.Namespace) -> int:
     bar = _FitBar(args.quiet)
     try:
         with StopOnSignals() as stop:
+            extra = {"texture": None} if getattr(args, "no_texture", False) else {}
             out = fit_recording(args.file, args.out, preset=args.preset, config=config, device=args.device,
-                                resume=not args.restart, report=bar, should_stop=stop)
+                                resume=not args.restart, report=bar, should_stop=stop, **extra)
     finally:
         bar.close()
     if out is None:
         print(f"pina-studio: interrupted; the fit so far is kept in {args.out}, and the same command "
               f"resumes it (add --restart to start over).", file=sys.stderr)
         return stop.exit_code
-    print(f"wrote the avatar to {out} (canonical mesh: {out / CANONICAL_MESH})")
+    from core.appearance import TEXTURE_FILE, has_appearance
+
+    coloured = f", texture: {out / TEXTURE_FILE}" if has_appearance(out) else ""
+    print(f"wrote the avatar to {out} (canonical mesh: {out / CANONICAL_MESH}{coloured})")
     return 0
 
+
+def cmd_texture(args: argparse.Namespace) -> int:
+    """Bake (again) the avatar's texture from its recording's colour frames."""
+    from core.appearance import TEXTURE_FILE, AppearanceConfig, AppearanceError, texture_avatar
+
+    avatar = _load_avatar(args.avatar, args.device)
+    recording = args.recording or avatar.meta.get("recording")
+    if not recording or not Path(recording).is_file():
+        raise AppearanceError(f"The recording this avatar was fitted on ({recording or 'unknown'}) is not there; "
+                              f"give it: `pina-studio texture {args.avatar} RECORDING.mkv`.")
+    config = AppearanceConfig(texture_size=args.size, max_frames=args.frames)
+    bar = _FitBar(args.quiet)
+    try:
+        with StopOnSignals() as stop:
+            report = texture_avatar(avatar, args.avatar, recording, config, should_stop=stop,
+                                    progress=lambda done, total: bar(_texture_progress(done, total)))
+    finally:
+        bar.close()
+    if report is None:
+        print("pina-studio: interrupted; the avatar's texture is unchanged.", file=sys.stderr)
+        return stop.exit_code
+    print(f"wrote {Path(args.avatar) / TEXTURE_FILE} ({args.size}²) from {report.frames} frames in "
+          f"{report.seconds:.0f} s: {report.texels_seen} texels seen, {report.texels_filled} filled")
+    return 0
+
+
+def _texture_progress(done: int, total: int):
+    from core.fit import FitProgress
+
+    return FitProgress("texture", done, total, {}, 0.0, float("nan"))
 
 class StopOnSignals:
     """While active, SIGINT (Ctrl-C) and SIGTERM ask the work to stop (``stop()`` turns
@@ -263,7 +298,16 @@ def cmd_mesh(args: argparse.Namespace) -> int:
     """Write the avatar's canonical mesh, or its posed mesh at one training frame."""
     from core.files import write_atomic
 
+    from core.appearance import has_appearance, load_appearance, write_textured_mesh
+
     avatar = _load_avatar(args.avatar, args.device)
+    suffix = args.out.suffix.lower()
+    if args.frame is None and suffix in (".ply", ".obj") and not args.grey and has_appearance(args.avatar):
+        textured = load_appearance(args.avatar)
+        paths = write_textured_mesh(textured, args.out)
+        print(f"wrote {', '.join(str(p) for p in paths)}: {len(textured.vertices)} vertices, "
+              f"{len(textured.faces)} faces, in colour (the mesh the texture was baked on)")
+        return 0
     if args.frame is None:
         mesh = avatar.canonical_mesh(args.resolution)
     else:
@@ -289,6 +333,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_textured(folder: Path):
+    from core.appearance import load_appearance
+
+    return load_appearance(folder)
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """Write the avatar as a rigged .glb with a clip per --motion, or its canonical mesh as .ply/.obj."""
     from core.gltf import DEFAULT_MAX_TARGETS, ExportError, export_glb, export_mesh
@@ -300,17 +350,26 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.baked and not args.motion:
         raise ExportError("--baked bakes the first --motion into morph targets; give one with --motion.")
     motions = [load_motion(motion, joint_map=args.joint_map) for motion in args.motion]
+    from core.appearance import has_appearance, textured_rig, write_textured_mesh
+
     avatar = _load_avatar(args.avatar, args.device)
+    coloured = has_appearance(args.avatar) and not getattr(args, "grey", False)
+    if suffix != ".glb" and coloured:
+        paths = write_textured_mesh(load_textured(args.avatar), args.out)
+        print(f"wrote {', '.join(str(p) for p in paths)} (canonical Da-pose, in colour)")
+        return 0
     if suffix != ".glb":
         mesh = avatar.canonical_mesh(args.resolution)
         export_mesh(mesh, args.out)
         print(f"wrote {args.out}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (canonical Da-pose)")
         return 0
     with _FractionBar(args.quiet) as bar:
-        export_glb(avatar, args.out, motions, baked=motions[0] if args.baked else None, resolution=args.resolution,
+        rig = textured_rig(avatar, args.avatar) if coloured else None
+        export_glb(avatar, args.out, motions, baked=motions[0] if args.baked else None, resolution=args.resolution, rig=rig,
                    progress=bar, max_targets=DEFAULT_MAX_TARGETS if args.max_targets is None else args.max_targets)
     clips = ", ".join(f"{motion.name} ({motion.num_frames} frames, {motion.duration:.2f} s)" for motion in motions)
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB): 24-joint skin"
+          + (", baseColorTexture" if coloured else " (grey: the avatar has no texture; `pina-studio texture` bakes one)")
           + (f", clips {clips}" if clips else ", no clips") + (f"; {motions[0].name} baked" if args.baked else ""))
     return 0
 
@@ -346,6 +405,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from core.animate import animate, write_mesh_sequence
+    from core.appearance import has_appearance, textured_rig
     from core.motion import load_motion
 
     out = Path(args.out)
@@ -359,7 +419,10 @@ def cmd_animate(args: argparse.Namespace) -> int:
     shutil.rmtree(partial, ignore_errors=True)
     try:
         with tqdm(total=motion.num_frames, unit="frame", desc=f"animating ({args.mode})", disable=args.quiet) as bar:
-            frames = animate(avatar, motion, args.mode, args.resolution)
+            rig = None
+            if args.mode == "fast" and has_appearance(args.avatar):
+                rig = textured_rig(avatar, args.avatar)
+            frames = animate(avatar, motion, args.mode, args.resolution, rig=rig)
             paths = write_mesh_sequence(frames, partial, args.format, progress=lambda frame: bar.update(1))
         if out.exists():
             out.rmdir()  # empty, checked above
@@ -387,9 +450,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"reusing {recording}")
     else:
         cmd_synth(argparse.Namespace(subject=args.subject, motion="routine", seconds=args.seconds, fps=args.fps,
-                                     seed=0, clean=False, out=recording, quiet=args.quiet, joint_map=None))
+                                     seed=0, clean=False, out=recording, quiet=args.quiet, joint_map=None,
+                                     printed=True))
     code = cmd_fit(argparse.Namespace(file=recording, out=avatar, preset=args.preset, no_pose_opt=False,
-                                      restart=False, **common))
+                                      restart=False, no_texture=False, **common))
     if code != 0:  # interrupted: the rest needs the avatar
         return code
     cmd_eval(argparse.Namespace(avatar=avatar, gt=ground_truth_folder(recording), frames=4,
@@ -448,6 +512,8 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--fps", type=int, choices=(5, 15, 30), default=30)
     synth.add_argument("--seed", type=check.integer(0, 2**32 - 1), default=0)
     synth.add_argument("--clean", action="store_true", help="no sensor noise")
+    synth.add_argument("--printed", action="store_true",
+                       help="printed clothes, a face and hair, and the colour camera's exposure/white-balance drift")
     synth.add_argument("--out", type=check.output_file(".mkv"), required=True)
     synth.add_argument("--quiet", action="store_true")
     synth.set_defaults(run=cmd_synth)
@@ -459,13 +525,25 @@ def build_parser() -> argparse.ArgumentParser:
     fit_cmd.add_argument("--device", default="cpu", help="cpu or cuda")
     fit_cmd.add_argument("--restart", action="store_true", help="start over, ignoring a checkpoint in the avatar folder")
     fit_cmd.add_argument("--no-pose-opt", action="store_true", help="keep the initial poses (ablation)")
+    fit_cmd.add_argument("--no-texture", action="store_true", help="skip the colour (texture) stage")
     fit_cmd.add_argument("--quiet", action="store_true")
     fit_cmd.set_defaults(run=cmd_fit)
+
+    tex = sub.add_parser("texture", help="bake (again) an avatar's colour texture from its recording")
+    tex.add_argument("avatar", type=check.input_path("avatar"))
+    tex.add_argument("recording", type=check.input_file("recording"), nargs="?",
+                     help="default: the recording the avatar was fitted on")
+    tex.add_argument("--size", type=int, choices=(512, 1024, 2048, 4096), default=2048, help="texture side (texels)")
+    tex.add_argument("--frames", type=check.integer(1), default=100, help="training frames used at most")
+    tex.add_argument("--device", default="cpu")
+    tex.add_argument("--quiet", action="store_true")
+    tex.set_defaults(run=cmd_texture)
 
     mesh = sub.add_parser("mesh", help="write an avatar's canonical (or posed) mesh")
     mesh.add_argument("avatar", type=check.input_path("avatar"))
     mesh.add_argument("--out", type=check.output_file(".ply", ".obj", ".glb"), required=True, help=".ply, .obj or .glb")
-    mesh.add_argument("--frame", type=check.integer(0), default=None, help="posed at this training frame instead")
+    mesh.add_argument("--frame", type=check.integer(0), default=None, help="posed at this training frame instead (grey)")
+    mesh.add_argument("--grey", action="store_true", help="the shape alone, meshed at --resolution, without colour")
     mesh.add_argument("--resolution", type=check.resolution, default=256)
     mesh.add_argument("--device", default="cpu")
     mesh.set_defaults(run=cmd_mesh)
@@ -489,6 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="most morph targets of a baked motion (frames kept; default 30)")
     export.add_argument("--resolution", type=check.resolution, default=256, help="grid of the canonical mesh")
     export.add_argument("--out", type=check.output_file(".glb", ".ply", ".obj"), required=True, help=".glb (rigged), or .ply/.obj (canonical mesh)")
+    export.add_argument("--grey", action="store_true", help="without the texture (a grey material)")
     export.add_argument("--device", default="cpu")
     export.add_argument("--quiet", action="store_true")
     export.set_defaults(run=cmd_export)

@@ -44,13 +44,14 @@ FAR_POSE_RAD = 1.2  # a joint this far (radians) from every training pose warns 
 class AnimationFrame:
     """One posed mesh of a motion: frame ``index`` (0-based) of ``total``; vertices (V, 3)
     float32 metres in the motion's y-up world frame, faces (F, 3) int64, normals (V, 3)
-    float32 unit."""
+    float32 unit, ``colors`` (V, 3) uint8 RGB of a textured rig's vertices (else None)."""
 
     index: int
     total: int
     vertices: np.ndarray
     faces: np.ndarray
     normals: np.ndarray
+    colors: np.ndarray | None = None
 
 
 def animate(avatar: Avatar, motion: Motion, mode: str = "fast", resolution: int = 128, *, rig: Rig | None = None,
@@ -80,12 +81,25 @@ def _fast_frames(avatar: Avatar, motion: Motion, rig: Rig) -> Iterator[Animation
     """The rig skinned by each frame's transforms, with normals from the posed faces."""
     transforms = pose_transforms(avatar, motion.poses, motion.trans)
     faces = torch.as_tensor(rig.faces, device=transforms.device)
+    colors = rig_colors(rig)
     for index in range(motion.num_frames):
         with torch.no_grad(), cpu_compute(avatar.device, avatar.config.threads):
             vertices = skin(rig, transforms[index : index + 1])
             normals = vertex_normals(vertices, faces)
         yield AnimationFrame(index, motion.num_frames, vertices[0].cpu().numpy().astype(np.float32), rig.faces,
-                                 normals[0].cpu().numpy().astype(np.float32))
+                             normals[0].cpu().numpy().astype(np.float32), colors)
+
+
+def rig_colors(rig: Rig) -> np.ndarray | None:
+    """(V, 3) uint8 the texture at each vertex of a textured rig (bilinear), None for a grey one."""
+    if rig.texture is None or rig.uv is None:
+        return None
+    from scipy import ndimage
+
+    size = rig.texture.shape[0]
+    rows, columns = (1.0 - rig.uv[:, 1]) * size - 0.5, rig.uv[:, 0] * size - 0.5
+    return np.stack([ndimage.map_coordinates(rig.texture[..., c], [rows, columns], order=1, mode="nearest")
+                     for c in range(3)], axis=1).astype(np.uint8)
 
 
 def _exact_frames(avatar: Avatar, motion: Motion, resolution: int, rig: Rig) -> Iterator[AnimationFrame]:
@@ -135,7 +149,8 @@ def write_mesh_sequence(frames: Iterable[AnimationFrame], folder: str | Path, fm
     paths = []
     for frame in frames:
         path = folder / f"frame_{frame.index:04d}.{fmt}"
-        mesh = trimesh.Trimesh(frame.vertices, frame.faces, vertex_normals=frame.normals, process=False)
+        mesh = trimesh.Trimesh(frame.vertices, frame.faces, vertex_normals=frame.normals, process=False,
+                               vertex_colors=frame.colors)
         write_atomic(path, lambda file: mesh.export(file_obj=file, file_type=fmt))
         paths.append(path)
         if progress is not None:

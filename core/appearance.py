@@ -507,3 +507,61 @@ def texture_avatar(avatar, folder: str | Path, recording: str | Path, config: Ap
     textured, report = result
     save_appearance(folder, textured, report)
     return report
+
+
+def textured_rig(avatar, folder: str | Path):
+    """The avatar's :class:`core.rig.Rig` on its textured canonical mesh, split along the atlas
+    seams, with ``uv`` and ``texture``: what the glTF export and fast animation use in colour.
+    Raises AppearanceError (one sentence) when the avatar has no texture."""
+    import trimesh
+
+    from core.rig import rig_avatar
+
+    mesh = load_appearance(folder)
+    rig = rig_avatar(avatar, mesh=trimesh.Trimesh(mesh.vertices, mesh.faces, process=False))
+    split = mesh.uv_vertex
+    return dataclasses.replace(rig, vertices=rig.vertices[split], faces=mesh.uv_faces, normals=rig.normals[split],
+                               joints=rig.joints[split], weights=rig.weights[split], uv=mesh.uv, texture=mesh.texture)
+
+
+def texture_jpeg(texture: np.ndarray, quality: int = 90) -> bytes:
+    """The texture as JPEG bytes (a 2048² body texture: ~1–3 MB, inside glTF's budget)."""
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(texture).save(buffer, format="JPEG", quality=quality)
+    return buffer.getvalue()
+
+
+def write_textured_mesh(mesh: TexturedMesh, path: str | Path, vertices: np.ndarray | None = None) -> list[Path]:
+    """Write the textured mesh: ``.ply`` with per-vertex RGB, or ``.obj`` + ``.mtl`` + ``.png``
+    (UVs, ``map_Kd``) beside it; ``vertices`` (V, 3) replace the canonical ones (a posed
+    frame). Each file is written under a temporary name and renamed. Returns the paths."""
+    import trimesh
+    from PIL import Image
+
+    path = Path(path)
+    vertices = mesh.vertices if vertices is None else np.asarray(vertices, np.float32)
+    if path.suffix.lower() == ".ply":
+        colours = np.concatenate([mesh.vertex_colors(), np.full((len(vertices), 1), 255, np.uint8)], axis=1)
+        shape = trimesh.Trimesh(vertices, mesh.faces, vertex_colors=colours, process=False)
+        write_atomic(path, lambda file: shape.export(file_obj=file, file_type="ply"))
+        return [path]
+    mtl, png = path.with_suffix(".mtl"), path.with_suffix(".png")
+    image = Image.fromarray(mesh.texture)
+    write_atomic(png, lambda file: image.save(file, format="PNG"))
+    material = f"newmtl albedo\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd {png.name}\n"
+    write_atomic(mtl, lambda file: file.write(material.encode()))
+    write_atomic(path, lambda file: file.write(_obj_text(vertices[mesh.uv_vertex], mesh.uv, mesh.uv_faces, mtl.name)))
+    return [path, mtl, png]
+
+
+def _obj_text(vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray, mtl_name: str) -> bytes:
+    """Wavefront OBJ text of atlas-split vertices with their UVs (one ``vt`` per ``v``)."""
+    lines = [f"mtllib {mtl_name}", "usemtl albedo"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
+    lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in faces + 1]
+    return ("\n".join(lines) + "\n").encode()

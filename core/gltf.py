@@ -273,9 +273,7 @@ def _build_glb(avatar, rig: Rig, clips: Sequence[Motion], baked: Motion | None,
     """The whole ``.glb`` file: scene, skinned mesh, skeleton, animations."""
     builder = _GlbBuilder()
     gltf = builder.gltf
-    gltf.materials.append(pygltflib.Material(
-        name="skin", pbrMetallicRoughness=pygltflib.PbrMetallicRoughness(
-            baseColorFactor=list(_SKIN_COLOUR), metallicFactor=0.0, roughnessFactor=0.8)))
+    gltf.materials.append(_material(builder, rig))
     gltf.meshes.append(_mesh(builder, rig, targets))
     gltf.nodes.append(pygltflib.Node(name="avatar", mesh=0, skin=0))
     gltf.nodes.extend(_joint_nodes(rest_local_transforms(avatar)))
@@ -290,6 +288,24 @@ def _build_glb(avatar, rig: Rig, clips: Sequence[Motion], baked: Motion | None,
         gltf.animations.append(_animation(builder, avatar, motion, name,
                                           targets if motion is baked else None))
     return builder.to_bytes()
+
+
+def _material(builder: _GlbBuilder, rig: Rig) -> pygltflib.Material:
+    """PBR material: the baked texture as ``baseColorTexture`` (embedded JPEG, mipmapped sampler)
+    for a textured rig, else a plain skin colour."""
+    if rig.texture is None:
+        return pygltflib.Material(name="skin", pbrMetallicRoughness=pygltflib.PbrMetallicRoughness(
+            baseColorFactor=list(_SKIN_COLOUR), metallicFactor=0.0, roughnessFactor=0.8))
+    from core.appearance import texture_jpeg
+
+    gltf = builder.gltf
+    jpeg = np.frombuffer(texture_jpeg(rig.texture), np.uint8)
+    gltf.images.append(pygltflib.Image(name="albedo", mimeType="image/jpeg", bufferView=builder.buffer_view(jpeg)))
+    gltf.samplers.append(pygltflib.Sampler(magFilter=pygltflib.LINEAR, minFilter=pygltflib.LINEAR_MIPMAP_LINEAR,
+                                           wrapS=pygltflib.CLAMP_TO_EDGE, wrapT=pygltflib.CLAMP_TO_EDGE))
+    gltf.textures.append(pygltflib.Texture(sampler=0, source=0, name="albedo"))
+    return pygltflib.Material(name="albedo", pbrMetallicRoughness=pygltflib.PbrMetallicRoughness(
+        baseColorTexture=pygltflib.TextureInfo(index=0, texCoord=0), metallicFactor=0.0, roughnessFactor=0.85))
 
 
 def _joint_node(joint: int) -> int:
@@ -317,6 +333,9 @@ def _mesh(builder: _GlbBuilder, rig: Rig, targets: dict[int, np.ndarray] | None)
         NORMAL=builder.accessor(_unit(rig.normals), pygltflib.ARRAY_BUFFER),
         JOINTS_0=builder.accessor(joints, pygltflib.ARRAY_BUFFER),
         WEIGHTS_0=builder.accessor(weights, pygltflib.ARRAY_BUFFER))
+    if rig.uv is not None:  # glTF's texture origin is the image's top-left: t = 1 - v
+        texcoord = np.stack([rig.uv[:, 0], 1.0 - rig.uv[:, 1]], axis=1).astype(np.float32)
+        attributes.TEXCOORD_0 = builder.accessor(texcoord, pygltflib.ARRAY_BUFFER)
     primitive = pygltflib.Primitive(
         attributes=attributes, material=0, mode=pygltflib.TRIANGLES,
         indices=builder.accessor(rig.faces.reshape(-1).astype(index_type), pygltflib.ELEMENT_ARRAY_BUFFER))

@@ -2,7 +2,7 @@
 
 :func:`fit_recording` is what ``pina-studio fit`` and the GUI's **Fit** button run. It
 reports every step through one callback of :class:`core.fit.FitProgress` (stages
-``poses``, ``preprocess``, [``draft``, ``refine``,] ``pretrain``, ``fit``, [``polish``,] ``mesh``, ``done``,
+``poses``, ``preprocess``, [``draft``, ``refine``,] ``pretrain``, ``fit``, [``polish``,] ``mesh``, [``texture``,] ``done``,
 in this order; the two in the first brackets where ``FitConfig.draft_iterations`` > 0, see
 :func:`refined_data`, the polish where ``FitConfig.polish_iterations`` > 0, see :mod:`core.fit`),
 honours a cancel flag between steps, and resumes an interrupted fit from the avatar folder's
@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 import torch
 
+from core.appearance import AppearanceConfig, AppearanceError, BakeReport, texture_avatar
 from core.avatar import Avatar
 from core.files import write_atomic
 from core.fit import PRESETS, CHECKPOINT, FitConfig, FitData, FitProgress, build_model, fit, select_frames
@@ -47,14 +48,20 @@ DRAFT_FOLDER = "draft"  # the draft fit's checkpoint, in the avatar folder until
 REFINED_POSES = "refined_poses.npz"  # the training frames' refined poses, so that a resumed fit skips the draft
 
 Report = Callable[[FitProgress], None]
+DEFAULT_TEXTURE = AppearanceConfig()
+TINY_TEXTURE = AppearanceConfig(texture_size=256, bake_size=256, max_frames=8, padding_px=2)
+"""The ``tiny`` preset's bake (checks the plumbing in seconds, as the preset does)."""
 
 
 def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "standard",
                   config: FitConfig | None = None, device: str = "cpu", resume: bool = True,
                   report: Report | None = None, should_stop: Callable[[], bool] | None = None,
-                  mesh_resolution: int = 256, poses: PoseTrack | None = None) -> Path | None:
+                  mesh_resolution: int = 256, poses: PoseTrack | None = None,
+                  texture: AppearanceConfig | None = DEFAULT_TEXTURE) -> Path | None:
     """Fit an avatar to a k4a recording; returns the avatar folder, or None when cancelled.
 
+    ``texture``: the appearance bake after the mesh (stage ``texture``, :mod:`core.appearance`;
+    ``None`` skips it); a recording without colour gets a message and an avatar without colour.
     ``config`` overrides the preset. ``poses`` (a :class:`core.pose_init.PoseTrack`) replaces
     the pose initialisation, e.g. ground-truth poses to measure the fit on its own. Raises CaptureError (bad recording, no person),
     FitError (divergence) with one sentence each.
@@ -88,8 +95,28 @@ def fit_recording(recording: str | Path, out_dir: str | Path, *, preset: str = "
     Avatar.save(avatar.model, data, config, out, recording=str(recording), preset=preset)
     report(FitProgress("mesh", 0, 1, {}, time.perf_counter() - started, float("nan")))
     avatar.canonical_mesh(mesh_resolution).export(out / CANONICAL_MESH)
+    if texture is DEFAULT_TEXTURE and config.max_frames <= PRESETS["tiny"].max_frames:
+        texture = TINY_TEXTURE
+    if texture is not None:
+        if bake_stage(avatar, out, recording, texture, report, started, stopped) is None and stopped():
+            return None
     report(FitProgress("done", 1, 1, {}, time.perf_counter() - started, 0.0))
     return out
+
+
+def bake_stage(avatar: Avatar, out: Path, recording: str | Path, texture: AppearanceConfig, report: Report,
+               started: float, stopped: Callable[[], bool]) -> BakeReport | None:
+    """The ``texture`` stage: bake the avatar's colour into ``out``; a recording that cannot
+    colour it (no colour track) is a message, not an error: the shape is kept."""
+    def progress(done: int, total: int) -> None:
+        report(FitProgress("texture", done, total, {}, time.perf_counter() - started, float("nan")))
+
+    report(FitProgress("texture", 0, 1, {}, time.perf_counter() - started, float("nan")))
+    try:
+        return texture_avatar(avatar, out, recording, texture, progress=progress, should_stop=stopped)
+    except AppearanceError as error:
+        report(FitProgress("texture", 1, 1, {}, time.perf_counter() - started, float("nan"), str(error)))
+        return None
 
 
 def trained_avatar(data: FitData, config: FitConfig, body_model: BodyModel, folder: Path, device: str) -> Avatar:

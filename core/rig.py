@@ -24,7 +24,10 @@ DEFAULT_INFLUENCES = 4  # glTF's JOINTS_0/WEIGHTS_0 carry four joints per vertex
 class Rig:
     """Canonical mesh + top-k skinning. vertices/normals (V, 3) float32 canonical metres,
     faces (F, 3) int64, joints (V, k) int64 and weights (V, k) float32 (rows sum to 1),
-    ``condition_pose`` (24, 3) the pose whose conditioning shaped this mesh."""
+    ``condition_pose`` (24, 3) the pose whose conditioning shaped this mesh. A textured rig
+    (:func:`core.appearance.textured_rig`) also has ``uv`` (V, 2) float32 atlas coordinates
+    (v up) and ``texture`` (T, T, 3) uint8 (row 0 at v = 1); its vertices are split along the
+    atlas seams."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -32,6 +35,8 @@ class Rig:
     joints: np.ndarray
     weights: np.ndarray
     condition_pose: np.ndarray
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
 
     @property
     def num_vertices(self) -> int:

@@ -43,8 +43,9 @@ def test_whole_pipeline_smoke_on_a_tiny_capture(tmp_path):
     stages = []
     avatar_dir = fit_recording(recording, tmp_path / "avatar", preset="tiny", mesh_resolution=32,
                                report=lambda p: stages.append(p.stage))
-    assert {"preprocess", "poses", "pretrain", "fit", "mesh", "done"} <= set(stages)
+    assert {"preprocess", "poses", "pretrain", "fit", "mesh", "texture", "done"} <= set(stages)
     assert (avatar_dir / AVATAR_FILE).exists() and (avatar_dir / CANONICAL_MESH).exists()
+    assert (avatar_dir / "texture.png").exists() and (avatar_dir / "appearance.npz").exists()
     avatar = Avatar.load(avatar_dir, BodyModel.load())
     assert avatar.meta["preset"] == "tiny" and len(avatar.frame_indices) == 4
     pose, trans = avatar.frame_pose(0)
@@ -61,7 +62,7 @@ def test_a_draft_refines_the_poses_and_a_resumed_fit_skips_it(tmp_path):
     avatar_dir = fit_recording(recording, tmp_path / "avatar", config=config, mesh_resolution=32,
                                report=lambda p: stages.append(p.stage))
     order = [stage for k, stage in enumerate(stages) if k == 0 or stages[k - 1] != stage]
-    assert order == ["poses", "preprocess", "draft", "refine", "pretrain", "fit", "mesh", "done"]
+    assert order == ["poses", "preprocess", "draft", "refine", "pretrain", "fit", "mesh", "texture", "done"]
     assert not (avatar_dir / DRAFT_FOLDER).exists()
     with np.load(avatar_dir / REFINED_POSES) as saved:
         refined = saved["poses"]
