@@ -268,7 +268,11 @@ class MainWindow(QMainWindow):
         self.wireframe_action.toggled.connect(self.viewport.set_wireframe)
         reset_action = QAction("&Reset 3D view", self)
         reset_action.triggered.connect(self.viewport.reset_view)
+        self.colour_action = QAction("&Colour (texture)", self, checkable=True, checked=True)
+        self.colour_action.setToolTip("Show the avatar in its baked colours; off: grey shading")
+        self.colour_action.toggled.connect(self._redraw_avatar_mesh)
         view_menu.addAction(self.wireframe_action)
+        view_menu.addAction(self.colour_action)
         view_menu.addAction(reset_action)
 
     def _restore_settings(self) -> None:
@@ -767,19 +771,31 @@ class MainWindow(QMainWindow):
         if self._fit_monitor is not None:
             self._fit_monitor.finish()
             self.fit_panel.show_monitor(self._fit_monitor)
-        self.show_avatar_mesh(result.mesh)
+        self.show_avatar_mesh(result.mesh, result.folder)
         self.fit_panel.show_status(f"Avatar written to {result.folder}.")
         self._set_avatar_folder(result.folder)
         if self._recording is not None and self._skeleton is None:  # the fit saved the recording's poses
             self._set_skeleton_recording(self._recording)
         self.fit_finished.emit(result)
 
-    def show_avatar_mesh(self, mesh) -> None:
-        """Show a canonical-frame ``trimesh.Trimesh`` upright in the viewport, in place of the live cloud."""
+    def show_avatar_mesh(self, mesh, folder: Path | None = None) -> None:
+        """Show a canonical-frame ``trimesh.Trimesh`` upright in the viewport, in place of the live cloud;
+        when ``folder``'s avatar has a texture (and View → Colour is on), its textured mesh in colour."""
         if not self._avatar_on_view:
             self._avatar_on_view = True
             self.viewport.clear()  # the frames' cloud and skeleton go; the view fits the mesh
-        self.viewport.show_mesh(canonical_to_view(mesh.vertices), mesh.faces)
+        self._avatar_mesh = (mesh, _textured_mesh(folder))
+        self._redraw_avatar_mesh()
+
+    def _redraw_avatar_mesh(self, *_: object) -> None:
+        """The avatar mesh last shown, in colour or grey as View → Colour says."""
+        mesh, textured = getattr(self, "_avatar_mesh", (None, None))
+        if mesh is None:
+            return
+        if textured is not None and self.colour_action.isChecked():
+            self.viewport.show_mesh(canonical_to_view(textured.vertices), textured.faces, textured.vertex_colors())
+        else:
+            self.viewport.show_mesh(canonical_to_view(mesh.vertices), mesh.faces)
 
     def _on_fit_error(self, message: str) -> None:
         self._take_fit_reports()
@@ -1075,3 +1091,18 @@ def run_gui(recording: str | Path | None = None, settings_path: str | Path | Non
     if recording is not None:
         window.open_recording(recording)
     return app.exec()
+
+
+def _textured_mesh(folder: Path | None):
+    """The textured canonical mesh of the avatar in ``folder`` (:func:`core.appearance.load_appearance`),
+    or None when there is none or it cannot be read (the grey mesh is shown then)."""
+    if folder is None:
+        return None
+    from core.appearance import AppearanceError, has_appearance, load_appearance
+
+    if not has_appearance(folder):
+        return None
+    try:
+        return load_appearance(folder)
+    except AppearanceError:
+        return None

@@ -153,14 +153,15 @@ class RateMeter:
 
 
 # ---------------------------------------------------------------------- fit
-FIT_STAGES = ("poses", "preprocess", "draft", "refine", "pretrain", "fit", "polish", "mesh")
+FIT_STAGES = ("poses", "preprocess", "draft", "refine", "pretrain", "fit", "polish", "mesh", "texture")
 """The stages of :func:`core.pipeline.fit_recording` in the order they run (``done`` ends it)."""
 DRAFT_STAGES = ("draft", "refine")
 """The stages only a fit with a draft runs (``FitConfig.draft_iterations`` > 0)."""
 POLISH_STAGE = "polish"
 """The stage only a fit with a pose polish runs (``FitConfig.polish_iterations`` > 0, poses optimised)."""
 FIT_STAGE_LABELS = {"preprocess": "Preprocess", "poses": "Poses", "draft": "Draft", "refine": "Refine poses",
-                    "pretrain": "Pretrain", "fit": "Fit", "polish": "Polish poses", "mesh": "Mesh"}
+                    "pretrain": "Pretrain", "fit": "Fit", "polish": "Polish poses", "mesh": "Mesh",
+                    "texture": "Texture"}
 
 
 def fit_stages(draft: bool, polish: bool = False) -> tuple[str, ...]:

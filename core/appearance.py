@@ -60,6 +60,10 @@ class AppearanceConfig:
     1024 a texel is ~1.5 mm of body surface, finer than a 720p colour pixel at 2 m (~3.5 mm)."""
     max_frames: int = 100
     """Training frames used at most (evenly spread)."""
+    atlas_faces: int = 20000
+    """The canonical mesh is simplified (quadric decimation) to this many triangles before
+    unwrapping: xatlas takes ~15 s on 20k triangles and minutes on the 270k of a 256³ mesh,
+    and the texture, not the triangles, carries the detail of the colour."""
     depth_tolerance_m: float = 0.015
     """A texel is visible in a frame when it lies at most this far behind the z-buffer."""
     min_cos: float = 0.2
@@ -115,17 +119,34 @@ class BakeReport:
 
 
 # ---------------------------------------------------------------------------- the atlas
+def simplified(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh decimated to about ``target_faces`` triangles (Open3D's quadric decimation),
+    unchanged when it has fewer; vertices (V, 3) float32, faces (F, 3) int64."""
+    if len(faces) <= target_faces:
+        return np.asarray(vertices, np.float32), np.asarray(faces, np.int64)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
+    mesh = mesh.simplify_quadric_decimation(int(target_faces))
+    mesh.remove_degenerate_triangles()
+    mesh.remove_unreferenced_vertices()
+    return np.asarray(mesh.vertices, np.float32), np.asarray(mesh.triangles, np.int64)
+
+
 def unwrap(vertices: np.ndarray, faces: np.ndarray, size: int = 1024) -> TexturedMesh:
-    """UV atlas of a mesh by xatlas, packed for a ``size``² texture with a few texels between charts."""
+    """UV atlas of a mesh by xatlas, packed for a ``size``² texture with a few texels between
+    charts (packed at ≤ 512 texels, which is ~4× faster than at 1024 and gives the same layout
+    up to the padding's width)."""
     import xatlas
 
     atlas = xatlas.Atlas()
     atlas.add_mesh(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
     pack = xatlas.PackOptions()
-    pack.resolution = int(size)
-    pack.padding = 3
+    pack.resolution = int(min(size, 512))
+    pack.padding = 2
     pack.bilinear = True
+    pack.blockAlign = True
     chart = xatlas.ChartOptions()
+    chart.max_cost = 8.0
     atlas.generate(chart, pack)
     vmapping, indices, uvs = atlas[0]
     return TexturedMesh(np.asarray(vertices, np.float32), np.asarray(faces, np.int64), vmapping.astype(np.int64),
@@ -214,30 +235,42 @@ def frame_samples(view: FrameView, mesh: TexturedMesh, texels: _Texels, calibrat
 
     A texel is seen when it faces the colour camera (cosine ≥ ``min_cos``), projects into the
     image through the calibration and lies within ``depth_tolerance_m`` of the z-buffer there.
+    Faces turned away are culled first, so only the texels of the camera's side are computed.
     """
-    posed = view.vertices @ calibration.depth_to_color_R.T + calibration.depth_to_color_t
-    corners = mesh.faces[texels.face]
-    bary = texels.barycentric
-    points = np.einsum("tk,tkd->td", bary, posed[corners].astype(np.float32))
+    posed = (view.vertices @ calibration.depth_to_color_R.T + calibration.depth_to_color_t).astype(np.float32)
+    corners_xyz = posed[mesh.faces]
+    face_normal = np.cross(corners_xyz[:, 1] - corners_xyz[:, 0], corners_xyz[:, 2] - corners_xyz[:, 0])
+    towards = -(face_normal * corners_xyz.mean(1)).sum(1)
+    candidates = np.flatnonzero((towards > 0)[texels.face])
+    corners = mesh.faces[texels.face[candidates]]
+    bary = texels.barycentric[candidates]
+    points = np.einsum("tk,tkd->td", bary, posed[corners])
     normals = _vertex_normals(posed, mesh.faces).astype(np.float32)
     normal = np.einsum("tk,tkd->td", bary, normals[corners])
-    distance = np.linalg.norm(points, axis=1)
-    cos = -(normal * points).sum(1) / np.maximum(np.linalg.norm(normal, axis=1) * distance, 1e-9)
+    cos = -(normal * points).sum(1) / np.maximum(np.linalg.norm(normal, axis=1) * np.linalg.norm(points, axis=1), 1e-9)
     facing = np.flatnonzero(cos >= config.min_cos)
     uv, inside = calibration.color.project(points[facing])
-    facing, uv = facing[inside], uv[inside]
+    facing, uv = facing[inside], uv[inside].astype(np.float32)
     depth = zbuffer(posed, mesh.faces, calibration)
-    column, row = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+    column, row = np.rint(uv[:, 0]).astype(np.int32), np.rint(uv[:, 1]).astype(np.int32)
     visible = points[facing, 2] <= depth[row, column] + config.depth_tolerance_m
     facing, uv, row, column = facing[visible], uv[visible], row[visible], column[visible]
-    silhouette = np.isfinite(depth)
-    inner = ndimage.distance_transform_edt(silhouette).astype(np.float32)
+    inner = _inside_distance(np.isfinite(depth))
     edge = np.clip((inner[row, column] - 0.5) / config.edge_ramp_px, 0.0, 1.0)
     colour = np.stack([ndimage.map_coordinates(view.image[..., c], [uv[:, 1], uv[:, 0]], order=1, mode="nearest")
                        for c in range(3)], axis=1).astype(np.float32)
     weight = cos[facing] * edge
     keep = weight > 1e-3
-    return facing[keep], colour[keep], weight[keep].astype(np.float32)
+    return candidates[facing[keep]], colour[keep], weight[keep].astype(np.float32)
+
+
+def _inside_distance(mask: np.ndarray) -> np.ndarray:
+    """(H, W) float32 distance in pixels from each pixel of ``mask`` to the nearest pixel outside it
+    (OpenCV's exact Euclidean transform; 0 outside)."""
+    import cv2
+
+    padded = np.pad(mask, 1).astype(np.uint8)  # the image border counts as outside
+    return cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
 
 
 # ---------------------------------------------------------------------------- blending
@@ -494,7 +527,8 @@ def texture_avatar(avatar, folder: str | Path, recording: str | Path, config: Ap
     folder = Path(folder)
     canonical = folder / "canonical.ply"
     shape = trimesh.load(canonical, process=False) if canonical.is_file() else avatar.canonical_mesh(mesh_resolution)
-    mesh = unwrap(np.asarray(shape.vertices), np.asarray(shape.faces), config.bake_size)
+    vertices, faces = simplified(np.asarray(shape.vertices), np.asarray(shape.faces), config.atlas_faces)
+    mesh = unwrap(vertices, faces, config.bake_size)
     excluded = {int(i) for i in exclude}
     rows = np.array([k for k, index in enumerate(avatar.frame_indices) if int(index) not in excluded], np.int64)
     if rows.size == 0:

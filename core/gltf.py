@@ -207,7 +207,7 @@ class _GlbBuilder:
     _COMPONENT_TYPES = {np.dtype(np.float32): pygltflib.FLOAT, np.dtype(np.uint8): pygltflib.UNSIGNED_BYTE,
                         np.dtype(np.int16): pygltflib.SHORT, np.dtype(np.uint16): pygltflib.UNSIGNED_SHORT,
                         np.dtype(np.uint32): pygltflib.UNSIGNED_INT}
-    _TYPES = {1: pygltflib.SCALAR, 3: pygltflib.VEC3, 4: pygltflib.VEC4, 16: pygltflib.MAT4}
+    _TYPES = {1: pygltflib.SCALAR, 2: pygltflib.VEC2, 3: pygltflib.VEC3, 4: pygltflib.VEC4, 16: pygltflib.MAT4}
 
     def __init__(self) -> None:
         self.gltf = pygltflib.GLTF2(asset=pygltflib.Asset(version="2.0", generator="PINA Studio"))

@@ -449,3 +449,58 @@ def test_an_exported_clip_reimports_as_the_same_motion(avatar, rig, motions, tmp
         assert np.degrees(relative.magnitude()).max() < 1.0
         shift = loaded.trans - motion.trans  # the root node carries the bind pelvis on top of the translation
         np.testing.assert_allclose(shift, np.broadcast_to(shift[:1], shift.shape), atol=1e-5)
+
+
+# ----------------------------------------------------------------------- the texture
+@pytest.fixture(scope="module")
+def textured_rig(rig):
+    """The tiny rig split along an xatlas atlas, with a 256² texture: red above the canonical
+    origin's height (y > 0), blue below, so a viewer's colours can be checked by position."""
+    from core.appearance import rasterize_atlas, unwrap
+
+    mesh = unwrap(rig.vertices, rig.faces, 256)
+    texels = rasterize_atlas(mesh, 256)
+    points = np.einsum("tk,tkd->td", texels.barycentric, rig.vertices[rig.faces[texels.face]])
+    texture = np.full((256, 256, 3), 128, np.uint8)
+    texture[texels.rows, texels.cols] = np.where((points[:, 1] > 0)[:, None], [220, 40, 30], [30, 60, 220])
+    split = mesh.uv_vertex
+    return dataclasses.replace(rig, vertices=rig.vertices[split], faces=mesh.uv_faces, normals=rig.normals[split],
+                               joints=rig.joints[split], weights=rig.weights[split], uv=mesh.uv, texture=texture)
+
+
+@pytest.fixture(scope="module")
+def textured_export(avatar, textured_rig, motions, tmp_path_factory):
+    return export_glb(avatar, tmp_path_factory.mktemp("textured") / "avatar.glb", motions, baked=motions[0],
+                      rig=textured_rig, max_targets=3)
+
+
+def test_textured_glb_has_a_base_colour_texture_and_validates(textured_export, textured_rig, node_tools):
+    gltf = pygltflib.GLTF2().load(str(textured_export))
+    material = gltf.materials[gltf.meshes[0].primitives[0].material]
+    assert material.pbrMetallicRoughness.baseColorTexture.index == 0
+    assert gltf.images[0].mimeType == "image/jpeg" and gltf.images[0].bufferView is not None
+    texcoord = read_accessor(gltf, gltf.meshes[0].primitives[0].attributes.TEXCOORD_0)
+    assert np.allclose(texcoord[:, 1], 1 - textured_rig.uv[:, 1], atol=1e-6)
+    assert len(gltf.skins) == 1 and len(gltf.meshes[0].primitives[0].targets) == 3
+    result = subprocess.run(["node", "validate.mjs", str(textured_export)], cwd=node_tools, capture_output=True,
+                            text=True)
+    report = json.loads(result.stdout)
+    assert report["errors"] == 0 and report["warnings"] == 0, report["messages"]
+
+
+def test_three_js_renders_the_texture_where_it_belongs(textured_export, node_tools, tmp_path):
+    if shutil.which("chromium") is None:
+        pytest.skip("Chromium is not installed (Debian: apt-get install chromium)")
+    result = subprocess.run([sys.executable, str(node_tools / "check.py"), str(textured_export), "--clip",
+                             "arm_raises", "--frame", "0", "--out", str(tmp_path)], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr + result.stdout
+    image = cv2.imread(str(tmp_path / "frame_0.png"))[..., ::-1].astype(int)
+    background = image[0, 0]
+    covered = np.abs(image - background).sum(-1) > 30
+    rows = np.flatnonzero(covered.any(1))
+    top, bottom = rows.min(), rows.max()
+    upper = image[top : top + (bottom - top) // 4][covered[top : top + (bottom - top) // 4]]
+    lower = image[bottom - (bottom - top) // 4 : bottom][covered[bottom - (bottom - top) // 4 : bottom]]
+    assert (upper[:, 0] > upper[:, 2]).mean() > 0.8  # red above
+    assert (lower[:, 2] > lower[:, 0]).mean() > 0.8  # blue below
