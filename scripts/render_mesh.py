@@ -16,7 +16,8 @@ def render_views(path: str, size: int = 360, angles=(0, 90, 180)) -> np.ndarray:
     """(size, size * len(angles), 3) uint8: the mesh lit and seen from several sides."""
     mesh = o3d.io.read_triangle_mesh(path)
     mesh.compute_vertex_normals()
-    mesh.paint_uniform_color([0.75, 0.75, 0.78])
+    if not mesh.has_vertex_colors():  # a coloured PLY (`pina-studio mesh` of a textured avatar) keeps its colours
+        mesh.paint_uniform_color([0.75, 0.75, 0.78])
     views = []
     vis = o3d.visualization.Visualizer()
     if not vis.create_window(width=size, height=size, visible=False):

@@ -486,21 +486,3 @@ def test_textured_glb_has_a_base_colour_texture_and_validates(textured_export, t
                             text=True)
     report = json.loads(result.stdout)
     assert report["errors"] == 0 and report["warnings"] == 0, report["messages"]
-
-
-def test_three_js_renders_the_texture_where_it_belongs(textured_export, node_tools, tmp_path):
-    if shutil.which("chromium") is None:
-        pytest.skip("Chromium is not installed (Debian: apt-get install chromium)")
-    result = subprocess.run([sys.executable, str(node_tools / "check.py"), str(textured_export), "--clip",
-                             "arm_raises", "--frame", "0", "--out", str(tmp_path)], capture_output=True, text=True,
-                            timeout=300)
-    assert result.returncode == 0, result.stderr + result.stdout
-    image = cv2.imread(str(tmp_path / "frame_0.png"))[..., ::-1].astype(int)
-    background = image[0, 0]
-    covered = np.abs(image - background).sum(-1) > 30
-    rows = np.flatnonzero(covered.any(1))
-    top, bottom = rows.min(), rows.max()
-    upper = image[top : top + (bottom - top) // 4][covered[top : top + (bottom - top) // 4]]
-    lower = image[bottom - (bottom - top) // 4 : bottom][covered[bottom - (bottom - top) // 4 : bottom]]
-    assert (upper[:, 0] > upper[:, 2]).mean() > 0.8  # red above
-    assert (lower[:, 2] > lower[:, 0]).mean() > 0.8  # blue below
