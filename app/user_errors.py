@@ -11,7 +11,7 @@ import sys
 from capture.frames import CaptureError
 
 _TORCH_MODULE_ERRORS = (("core.fit", "FitError"), ("core.avatar", "AvatarError"), ("core.motion", "MotionError"),
-                        ("core.gltf", "ExportError"))
+                        ("core.gltf", "ExportError"), ("core.appearance", "AppearanceError"))
 
 
 def user_errors(*extra: type[Exception]) -> tuple[type[Exception], ...]:

@@ -132,3 +132,57 @@ def test_saved_texture_reads_back_and_a_missing_one_says_what_to_do(tmp_path):
     back = load_appearance(tmp_path)
     assert np.array_equal(back.texture, mesh.texture) and np.array_equal(back.uv_faces, mesh.uv_faces)
     assert (back.vertex_colors() == 90).all()
+
+
+# ----------------------------------------------------------------------- bad inputs
+@pytest.fixture(scope="module")
+def plain_avatar(tmp_path_factory):
+    """A saved tiny avatar from before textures (no texture.png), untrained networks."""
+    import types
+
+    import torch
+
+    from core.avatar import Avatar
+    from core.body import BodyModel
+    from core.fit import PRESETS, FitData, build_model
+    from core.pina import canonical_body
+
+    body_model = BodyModel.load()
+    data = FitData(types.SimpleNamespace(frame_indices=np.arange(2)), np.arange(2), torch.zeros(2, 24, 3),
+                   torch.zeros(2, 3), canonical_body(body_model, body_model.default_phenotype()))
+    torch.manual_seed(0)
+    folder = tmp_path_factory.mktemp("plain_avatar")
+    Avatar.save(build_model(data, PRESETS["tiny"], body_model), data, PRESETS["tiny"], folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def colourless_recording(tmp_path_factory):
+    """A two-frame recording with a depth track only."""
+    from capture.recording import record
+    from capture.subjects import BodySubject
+    from capture.synthetic import SyntheticSource
+
+    path = tmp_path_factory.mktemp("depth_only") / "depth_only.mkv"
+    with SyntheticSource(BodySubject("turn", num_frames=2), num_frames=2, render_color=False) as source:
+        record(source, path)
+    return path
+
+
+def test_a_recording_without_colour_is_one_sentence_and_the_shape_stays(plain_avatar, colourless_recording, capsys):
+    from app.cli import main
+
+    before = sorted(p.name for p in plain_avatar.iterdir())
+    assert main(["texture", str(plain_avatar), str(colourless_recording), "--quiet"]) == 2
+    error = capsys.readouterr().err
+    assert "no colour track" in error and "Traceback" not in error and error.count("\n") == 1
+    assert sorted(p.name for p in plain_avatar.iterdir()) == before  # nothing written, nothing lost
+
+
+def test_an_avatar_from_before_textures_still_exports_its_shape(plain_avatar, tmp_path, capsys):
+    from app.cli import main
+
+    assert main(["export", str(plain_avatar), "--resolution", "24", "--out", str(tmp_path / "a.glb"), "--quiet"]) == 0
+    assert "no texture" in capsys.readouterr().out
+    assert main(["mesh", str(plain_avatar), "--resolution", "24", "--out", str(tmp_path / "a.ply")]) == 0
+    assert (tmp_path / "a.ply").stat().st_size > 0
