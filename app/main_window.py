@@ -793,7 +793,8 @@ class MainWindow(QMainWindow):
         if mesh is None:
             return
         if textured is not None and self.colour_action.isChecked():
-            self.viewport.show_mesh(canonical_to_view(textured.vertices), textured.faces, textured.vertex_colors())
+            vertices, faces, colours = textured
+            self.viewport.show_mesh(canonical_to_view(vertices), faces, colours)
         else:
             self.viewport.show_mesh(canonical_to_view(mesh.vertices), mesh.faces)
 
@@ -1094,15 +1095,16 @@ def run_gui(recording: str | Path | None = None, settings_path: str | Path | Non
 
 
 def _textured_mesh(folder: Path | None):
-    """The textured canonical mesh of the avatar in ``folder`` (:func:`core.appearance.load_appearance`),
-    or None when there is none or it cannot be read (the grey mesh is shown then)."""
+    """The textured canonical mesh of the avatar in ``folder`` as (vertices, faces, colours) for the
+    viewport (:func:`core.appearance.display_mesh`), or None when there is none or it cannot be
+    read (the grey mesh is shown then)."""
     if folder is None:
         return None
-    from core.appearance import AppearanceError, has_appearance, load_appearance
+    from core.appearance import AppearanceError, display_mesh, has_appearance, load_appearance
 
     if not has_appearance(folder):
         return None
     try:
-        return load_appearance(folder)
+        return display_mesh(load_appearance(folder))
     except AppearanceError:
         return None

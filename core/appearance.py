@@ -107,6 +107,23 @@ class TexturedMesh:
         return np.clip(np.rint(sums / np.maximum(counts, 1)), 0, 255).astype(np.uint8)
 
 
+def display_mesh(mesh: TexturedMesh, levels: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The textured mesh for a vertex-coloured viewer: split along the seams, each triangle cut
+    into 4^``levels`` (midpoints, UVs with them), and the texture sampled at every vertex, so
+    that prints and the face stay legible where the 20k-triangle mesh's own vertices (~1 cm
+    apart) would blur them. Returns vertices (N, 3) float32 canonical metres, faces (M, 3)
+    int64 and colours (N, 3) uint8."""
+    import trimesh
+
+    data = np.concatenate([mesh.vertices[mesh.uv_vertex], mesh.uv], axis=1)
+    faces = mesh.uv_faces
+    for _ in range(levels):
+        data, faces = trimesh.remesh.subdivide(data, faces)
+    finer = TexturedMesh(data[:, :3].astype(np.float32), faces, np.arange(len(data)), data[:, 3:].astype(np.float32),
+                         faces, mesh.texture)
+    return finer.vertices, faces, finer.vertex_colors()
+
+
 @dataclasses.dataclass
 class BakeReport:
     """What a bake did: frames used, texels seen / filled, the per-frame gains (N, 3), seconds."""
