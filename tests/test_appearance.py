@@ -186,3 +186,22 @@ def test_an_avatar_from_before_textures_still_exports_its_shape(plain_avatar, tm
     assert "no texture" in capsys.readouterr().out
     assert main(["mesh", str(plain_avatar), "--resolution", "24", "--out", str(tmp_path / "a.ply")]) == 0
     assert (tmp_path / "a.ply").stat().st_size > 0
+
+
+def test_textured_mesh_files_carry_the_colour(tmp_path):
+    import trimesh
+
+    from core.appearance import write_textured_mesh
+
+    vertices, faces, uv = _grid(-0.2, 0.2, -0.2, 0.2, 1.0, n=4)
+    mesh = _plane_mesh(vertices, faces, uv)
+    mesh.texture = np.zeros((32, 32, 3), np.uint8)
+    mesh.texture[:, 16:] = (200, 30, 40)  # the right half (u > 0.5) red
+    paths = write_textured_mesh(mesh, tmp_path / "m.obj")
+    assert [p.name for p in paths] == ["m.obj", "m.mtl", "m.png"]
+    loaded = trimesh.load(tmp_path / "m.obj", process=False)
+    assert loaded.visual.uv.shape == (len(vertices), 2) and loaded.visual.material.image.size == (32, 32)
+    write_textured_mesh(mesh, tmp_path / "m.ply")
+    colours = trimesh.load(tmp_path / "m.ply", process=False).visual.vertex_colors[:, :3]
+    right = vertices[:, 0] > 0.05
+    assert (colours[right] == (200, 30, 40)).all() and (colours[vertices[:, 0] < -0.05] == 0).all()
