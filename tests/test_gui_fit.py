@@ -85,7 +85,7 @@ def test_monitor_of_a_fit_with_a_polish_shows_it_after_the_fit_and_continues_the
     assert "polish" not in fit_stages(draft=True)
     monitor = FitMonitor(stage_iterations={"pretrain": 2, "fit": 3, "polish": 4},
                          names=fit_stages(draft=False, polish=True))
-    assert monitor.names[-3:] == ("fit", "polish", "mesh")
+    assert monitor.names[-4:] == ("fit", "polish", "mesh", "texture")
     monitor.add(_progress("fit", 3, 3, elapsed_s=1.0, eta_s=2.0, sdf=0.2))
     monitor.add(_progress("polish", 1, 4, elapsed_s=2.0, eta_s=1.0, sdf=0.1))
     assert monitor.stages["fit"].fraction == 1.0 and monitor.stages["polish"].label("polish") == "Polish poses 1 / 4   ETA 0:01"
