@@ -400,6 +400,39 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    """Fit, mesh and export many recordings, one Ray task each (:mod:`app.batch`); exit 1 when any failed."""
+    from app.batch import BatchEngineError, run_batch
+    from app.batch_plan import TABLE_CSV, TABLE_JSON, BatchInputError, BatchSettings, plan_batch, summary
+    from app.batch_progress import BatchView
+
+    settings = BatchSettings(preset=args.preset, motions=_batch_motions(args.motion), resolution=args.resolution,
+                             eval_frames=args.eval_frames, eval_resolution=args.eval_resolution,
+                             cpus_per_fit=args.cpus_per_fit, gpus_per_fit=args.gpus_per_fit,
+                             keypoints=not args.no_keypoints)
+    try:
+        jobs = plan_batch(args.recordings, args.out, settings)
+        results = run_batch(jobs, jobs[0].folder.parent, address=args.address, local_cpus=args.local_cpus,
+                            view=BatchView(jobs, quiet=args.quiet))
+    except (BatchInputError, BatchEngineError) as error:
+        raise UsageError(str(error).rstrip(".") + ".") from None
+    out = jobs[0].folder.parent
+    print(summary(results))
+    print(f"results table: {out / TABLE_CSV} and {out / TABLE_JSON}")
+    return 0 if all(result.status == "done" for result in results) else 1
+
+
+def _batch_motions(motions: list[str]) -> tuple[str, ...]:
+    """The ``--motion`` values, each loaded once here so that a bad one stops the batch before it
+    starts (MotionError); files as absolute paths, which every worker can open."""
+    from core.motion import load_motion
+
+    for motion in motions:
+        load_motion(motion)
+    return tuple(str(Path(m).absolute()) if Path(m).suffix.lower() in (".bvh", ".npz", ".glb", ".gltf") else m
+                 for m in motions)
+
+
 def cmd_gui(args: argparse.Namespace) -> int:
     """Open the PINA Studio window, replaying FILE when given."""
     from app.main_window import run_gui
@@ -518,6 +551,31 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--device", default="cpu")
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(run=cmd_demo)
+
+    batch = sub.add_parser("batch", help="fit, mesh and export many recordings, one Ray task each (docs/batch.md)")
+    batch.add_argument("recordings", nargs="+", type=check.input_path("recording or folder"), metavar="RECORDING",
+                       help="k4a .mkv recordings, or folders of them")
+    batch.add_argument("--out", type=check.output_folder, required=True,
+                       help="batch folder: OUT/<recording name>/ per recording, OUT/batch.csv and .json")
+    batch.add_argument("--preset", choices=("fast", "standard", "best", "tiny"), default="standard")
+    batch.add_argument("--motion", action="append", default=[], type=check.motion,
+                       help="a clip of the exported .glb (as for export); repeatable")
+    batch.add_argument("--address", default=None,
+                       help="auto (the Ray cluster this machine belongs to) or ray://HOST:10001; "
+                            "default: a Ray on this machine, started and stopped by this command")
+    batch.add_argument("--cpus-per-fit", type=check.integer(1), default=1, help="CPUs Ray reserves for each fit")
+    batch.add_argument("--gpus-per-fit", type=check.non_negative_float(64), default=0.0,
+                       help="GPUs Ray reserves for each fit (then fitted on cuda; 0.5: two fits share one)")
+    batch.add_argument("--local-cpus", type=check.integer(1), default=None,
+                       help="CPUs of this machine the local Ray may use (default: all)")
+    batch.add_argument("--resolution", type=check.resolution, default=256, help="grid of the canonical mesh and .glb")
+    batch.add_argument("--eval-frames", type=check.integer(1), default=10,
+                       help="frames scored where a recording has a ground truth (F_gt/)")
+    batch.add_argument("--eval-resolution", type=check.resolution, default=128)
+    batch.add_argument("--no-keypoints", action="store_true",
+                       help="track the poses on depth alone, without the colour frames' 2-D keypoints")
+    batch.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    batch.set_defaults(run=cmd_batch)
 
     gui = sub.add_parser("gui", help="open the PINA Studio window")
     gui.add_argument("file", type=check.input_file("recording"), nargs="?", help="a k4a .mkv recording to replay")

@@ -11,7 +11,7 @@ in its ``add_argument`` calls:
 * outputs: :func:`output_file` (allowed suffixes, a writable folder), :func:`output_folder`
   (a folder that may not exist yet, under a writable one);
 * numbers: :func:`integer` (a closed range), :func:`positive_float` (:data:`seconds`,
-  :data:`frame_rate`), :func:`resolution`.
+  :data:`frame_rate`), :func:`non_negative_float`, :func:`resolution`.
 
 Nothing here imports torch, so a bad argument is answered at once.
 """
@@ -152,6 +152,19 @@ def positive_float(largest: float) -> Check:
             raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
         if not (math.isfinite(value) and 0 < value <= largest):
             raise argparse.ArgumentTypeError(f"must be above 0 and at most {largest:g}, not {text}")
+        return value
+    return _named("number", check)
+
+
+def non_negative_float(largest: float) -> Check:
+    """A number from 0 to ``largest`` (a share of a GPU per task: 0 none, 0.5 two tasks on one)."""
+    def check(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and 0 <= value <= largest):
+            raise argparse.ArgumentTypeError(f"must be between 0 and {largest:g}, not {text}")
         return value
     return _named("number", check)
 
