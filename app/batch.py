@@ -22,6 +22,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import secrets
+import signal
+import threading
 import uuid
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -119,6 +122,12 @@ def _run_tasks(ray, jobs: list[BatchJob], run_id: str, results: dict[str, Record
     except KeyboardInterrupt:
         for ref in pending:
             ray.cancel(ref, force=True)
+        for job in jobs:
+            if job.name not in results:
+                results[job.name] = RecordingResult(
+                    str(job.recording), job.name, status="interrupted", preset=job.settings.preset,
+                    reason="interrupted; its finished stages and its fit's checkpoint are kept, and a rerun goes on")
+        table.write({})
         raise
 
 
@@ -158,10 +167,31 @@ def ray_session(address: str | None, local_cpus: int | None = None) -> Iterator[
     if ray.is_initialized():
         yield ray
         return
+    sigterm = signal.getsignal(signal.SIGTERM)  # ray.init replaces it; put back once Ray is gone
+    added = []
+    if address is None:
+        # A private Ray for this command: nothing sent anywhere (usage statistics), and its
+        # authentication token kept in the environment rather than written to ~/.ray.
+        for name, value in (("RAY_USAGE_STATS_ENABLED", "0"), ("RAY_AUTH_TOKEN", secrets.token_hex(16))):
+            if name not in os.environ:
+                os.environ[name] = value
+                added.append(name)
+    try:
+        _connect(ray, address, local_cpus)
+        yield ray
+    finally:
+        ray.shutdown()
+        for name in added:
+            os.environ.pop(name, None)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, sigterm)
+
+
+def _connect(ray, address: str | None, local_cpus: int | None) -> None:
+    """``ray.init`` for a local Ray (``address`` None) or a cluster; its failures as one sentence."""
     try:
         if address is None:
-            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # nothing sent anywhere from a local run
-            ray.init(num_cpus=local_cpus, include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=local_cpus, include_dashboard=False, log_to_driver=False, logging_level="warning")
         else:
             ray.init(address=address, log_to_driver=False)
     except ConnectionError as error:
@@ -170,10 +200,6 @@ def ray_session(address: str | None, local_cpus: int | None = None) -> Iterator[
     except ImportError as error:
         raise BatchEngineError(f"connecting to {address} needs Ray Client ({error}); install it with "
                                f'pip install "ray[client]".') from None
-    try:
-        yield ray
-    finally:
-        ray.shutdown()
 
 
 def check_resources(ray, settings: BatchSettings) -> None:

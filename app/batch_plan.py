@@ -87,7 +87,7 @@ class RecordingResult:
     """What one recording's task did (``DIR/<stem>/result.json``, a row of the batch table).
 
     ``status``: ``queued``, ``running``, ``done`` or ``failed``; ``reason``: the failure's one
-    sentence; ``kind``: ``input`` (bad input: a rerun skips it while the recording is unchanged),
+    sentence (``interrupted``: only in the table of a run stopped by Ctrl-C); ``kind``: ``input`` (bad input: a rerun skips it while the recording is unchanged),
     ``internal`` (a bug, its traceback in ``batch.log``) or ``worker`` (the worker died more often
     than Ray retries); ``attempts``: tasks started for it in the run that wrote this (2 or more:
     Ray retried a dead worker); ``stages``: per stage ``{"seconds", "key"}`` of the run that did it;

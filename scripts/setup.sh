@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Create .venv and install PINA Studio into it; `setup.sh dev` adds the test tools.
+# Create .venv and install PINA Studio into it; `setup.sh dev` adds the test tools and Ray (the batch extra).
 #
 # Missing Debian packages are installed with apt-get (as root, or with sudo).
 # torch is pinned to the CPU build for machines without a GPU; on a CUDA machine,
@@ -35,7 +35,7 @@ install_system_packages() {
 }
 
 extras=""
-[ "${1:-}" = "dev" ] && extras="[dev]"
+[ "${1:-}" = "dev" ] && extras="[dev,batch]"  # batch: Ray, so that tests/test_batch.py runs
 if [ -n "$extras" ]; then install_system_packages $RUNTIME_PACKAGES $TEST_PACKAGES; else install_system_packages $RUNTIME_PACKAGES; fi
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}" -e ".${extras}"

@@ -1,0 +1,153 @@
+"""``pina-studio batch``: many recordings on a local Ray, one failing alone, a killed worker retried.
+
+One batch runs for the whole module (Ray's start-up and the fits cost most of a minute on 2
+cores): three recordings of 4 frames with the ``tiny`` preset, ``c`` corrupt, and ``b``'s first
+attempt killing its own worker (SIGKILL) at the first stage-2 iteration of its fit. Ray's
+temporary files go to a short folder under the module's tmp dir (``RAY_TMPDIR``), its
+authentication token comes from the environment (nothing under ``~/.ray``).
+"""
+
+import contextlib
+import csv
+import importlib.util
+import io
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from app.batch_plan import BatchInputError, BatchSettings, plan_batch
+from app.cli import main
+
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                               reason='Ray is not installed (pip install -e ".[batch]")')
+FLAGS = ["--preset", "tiny", "--resolution", "32", "--eval-frames", "1", "--eval-resolution", "32",
+         "--motion", "walk_in_place", "--no-keypoints", "--local-cpus", "2"]
+
+
+def run_main(args: list[str]) -> tuple[int, str, str]:
+    """``main(args)`` with its stdout and stderr captured."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(args)
+    return code, out.getvalue(), err.getvalue()
+
+
+def table(out: Path) -> dict[str, dict[str, str]]:
+    with open(out / "batch.csv", newline="") as file:
+        return {Path(row["recording"]).stem: row for row in csv.DictReader(file)}
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    """The recordings folder, the batch folder and (exit code, stdout, stderr) of the first run."""
+    from capture.synthetic import write_synthetic_capture
+
+    root = tmp_path_factory.mktemp("batch")
+    recordings = root / "recordings"
+    recordings.mkdir()
+    for name, seed in (("a", 1), ("b", 2)):
+        write_synthetic_capture(recordings / f"{name}.mkv", subject="body", motion="turn", num_frames=4, fps=15,
+                                seed=seed, resolution=64)
+    (recordings / "c.mkv").write_bytes(os.urandom(3000))  # corrupt: not Matroska
+    ray_tmp = Path("/tmp") / f"ray-{root.name}-{os.getpid()}"  # short: Ray's socket paths must stay < 108 bytes
+    token = Path.home() / ".ray" / "auth_token"
+    token_before = token.stat().st_mtime_ns if token.exists() else None
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("RAY_TMPDIR", str(ray_tmp))
+        patch.setenv("RAY_AUTH_TOKEN", "a" * 32)
+        patch.setenv("PINA_BATCH_KILL_AT", "b:fit:1")
+        first = run_main(["batch", str(recordings), "--out", str(root / "out"), *FLAGS])
+    yield {"recordings": recordings, "out": root / "out", "first": first, "ray_tmp": ray_tmp,
+           "token_before": token_before}
+    import shutil
+
+    shutil.rmtree(ray_tmp, ignore_errors=True)
+
+
+@needs_ray
+def test_two_avatars_are_written_and_the_corrupt_recording_fails_alone(batch):
+    import pygltflib
+
+    code, stdout, _ = batch["first"]
+    assert code == 1
+    assert "2 of 3 recordings done, 1 failed:" in stdout
+    rows = table(batch["out"])
+    assert [rows[name]["status"] for name in "abc"] == ["done", "done", "failed"]
+    reason = rows["c"]["reason"]
+    assert str(batch["recordings"] / "c.mkv") in reason and "not a Matroska" in reason, "the reader's one sentence"
+    assert f"c: {reason}" in stdout
+    for name in "ab":
+        glb = pygltflib.GLTF2().load(rows[name]["glb"])
+        assert len(glb.skins[0].joints) == 24 and glb.animations[0].name == "walk_in_place"
+        assert Path(rows[name]["mesh"]).is_file()
+        assert float(rows[name]["fit_s"]) > 0 and rows[name]["iou"] != "", "timed, and scored against its F_gt/"
+    document = json.loads((batch["out"] / "batch.json").read_text())
+    assert [row["status"] for row in document["rows"]] == ["done", "done", "failed"]
+    assert not (batch["recordings"] / "a.poses.npz").exists(), "caches go to the batch folder, not the recordings'"
+
+
+@needs_ray
+def test_a_worker_killed_mid_fit_is_retried_and_its_fit_resumes(batch):
+    rows = table(batch["out"])
+    assert rows["b"]["attempts"] == "2" and rows["a"]["attempts"] == "1"
+    assert rows["b"]["ran"].split() == ["fit", "mesh", "export", "quality"], "the retry skips the poses it had done"
+    log = (batch["out"] / "b" / "batch.log").read_text()
+    assert "killing this worker" in log
+    assert "resuming the fit from" in log and "stage fit, iteration 1 of 2" in log
+
+
+@needs_ray
+def test_ray_leaves_no_process_and_no_file_outside_tmp(batch):
+    import psutil
+    import ray
+
+    assert not ray.is_initialized()
+    leftover = [p.pid for p in psutil.process_iter(["cmdline"]) if str(batch["ray_tmp"]) in " ".join(p.info["cmdline"] or [])]
+    assert leftover == [], "every Ray process has ended"
+    token = Path.home() / ".ray" / "auth_token"
+    assert (token.stat().st_mtime_ns if token.exists() else None) == batch["token_before"], "nothing under ~/.ray"
+
+
+@needs_ray
+def test_a_rerun_does_nothing(batch, monkeypatch):
+    import app.batch
+
+    def no_ray(*args, **kwargs):
+        raise AssertionError("a rerun with nothing to do starts no Ray")
+
+    monkeypatch.setattr(app.batch, "ray_session", no_ray)
+    glb = batch["out"] / "a" / "avatar.glb"
+    written = glb.stat().st_mtime_ns
+    code, stdout, _ = run_main(["batch", str(batch["recordings"]), "--out", str(batch["out"]), *FLAGS])
+    assert code == 1 and "c: " in stdout, "the unchanged corrupt recording is not retried, and still reported"
+    (batch["recordings"] / "c.mkv").unlink()
+    code, stdout, _ = run_main(["batch", str(batch["recordings"]), "--out", str(batch["out"]), *FLAGS])
+    assert code == 0 and "2 of 2 recordings done." in stdout
+    assert glb.stat().st_mtime_ns == written
+    assert [row["ran"] for row in table(batch["out"]).values()] == ["", ""]
+
+
+def test_a_batch_without_ray_says_how_to_install_it(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray → ImportError
+    (tmp_path / "x.mkv").write_bytes(b"not yet fitted")
+    code, _, stderr = run_main(["batch", str(tmp_path / "x.mkv"), "--out", str(tmp_path / "out")])
+    assert code == 2 and "Traceback" not in stderr
+    assert 'pip install -e ".[batch]"' in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_recordings_that_would_share_a_folder_are_refused(tmp_path):
+    for folder in ("one", "two"):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "take.mkv").write_bytes(b"x")
+    with pytest.raises(BatchInputError, match="would both be written to"):
+        plan_batch([tmp_path / "one", tmp_path / "two"], tmp_path / "out", BatchSettings())
+    code, _, stderr = run_main(["batch", str(tmp_path / "one"), str(tmp_path / "two" / "take.mkv"),
+                                "--out", str(tmp_path / "out")])
+    assert code == 2 and "rename one" in stderr and len(stderr.strip().splitlines()) == 1
+    (tmp_path / "empty").mkdir()
+    code, _, stderr = run_main(["batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out")])
+    assert code == 2 and "holds no .mkv recording" in stderr
