@@ -36,6 +36,7 @@ from app.batch_work import attempts_of, process_recording
 MAX_RETRIES = 3  # Ray's retries of a task whose worker died (so at most 4 attempts)
 POLL_S = 1.0  # seconds between looks at the tasks' progress
 KILL_HOOK_ENV = "PINA_BATCH_KILL_AT"  # test hook "NAME:STAGE:ITERATION": NAME's first attempt kills its worker there
+_LOCAL_TOKEN = secrets.token_hex(16)  # one per process: Ray's token loader keeps the first it reads
 RAY_MISSING = ('batch fitting runs on Ray, which is not installed here; install it with pip install -e ".[batch]" '
                '(or pip install "ray>=2.9").')
 
@@ -172,7 +173,7 @@ def ray_session(address: str | None, local_cpus: int | None = None) -> Iterator[
     if address is None:
         # A private Ray for this command: nothing sent anywhere (usage statistics), and its
         # authentication token kept in the environment rather than written to ~/.ray.
-        for name, value in (("RAY_USAGE_STATS_ENABLED", "0"), ("RAY_AUTH_TOKEN", secrets.token_hex(16))):
+        for name, value in (("RAY_USAGE_STATS_ENABLED", "0"), ("RAY_AUTH_TOKEN", _LOCAL_TOKEN)):
             if name not in os.environ:
                 os.environ[name] = value
                 added.append(name)

@@ -86,11 +86,11 @@ class BatchJob:
 class RecordingResult:
     """What one recording's task did (``DIR/<stem>/result.json``, a row of the batch table).
 
-    ``status``: ``queued``, ``running``, ``done`` or ``failed``; ``reason``: the failure's one
-    sentence (``interrupted``: only in the table of a run stopped by Ctrl-C); ``kind``: ``input`` (bad input: a rerun skips it while the recording is unchanged),
-    ``internal`` (a bug, its traceback in ``batch.log``) or ``worker`` (the worker died more often
-    than Ray retries); ``attempts``: tasks started for it in the run that wrote this (2 or more:
-    Ray retried a dead worker); ``stages``: per stage ``{"seconds", "key"}`` of the run that did it;
+    ``status``: ``queued``, ``running``, ``done``, ``failed`` (or ``interrupted``, only in the table
+    of a run stopped by Ctrl-C); ``reason``: the failure's one sentence; ``kind``: ``input`` (bad
+    input: a rerun skips it while the recording is unchanged), ``internal`` (a bug, its traceback
+    in ``batch.log``) or ``worker`` (the worker died more often than Ray retries); ``attempts``:
+    tasks started for it in the run that wrote this (2 or more: Ray retried a dead worker); ``stages``: per stage ``{"seconds", "key"}`` of the run that did it;
     ``ran``: the stages run by the last run (none: all were done); ``quality``: IoU,
     Chamfer-L2 (cm), normal consistency and volume ratio where the recording has a ground truth;
     ``outputs``: the avatar folder, canonical mesh and glTF paths; ``peak_rss_mb``: the task's peak
@@ -131,7 +131,8 @@ def find_recordings(inputs: Sequence[Path]) -> list[Path]:
         if path.is_dir():
             inside = sorted(p for p in path.glob("*.mkv") if p.is_file())
             if not inside:
-                raise BatchInputError(f"The folder {path} holds no .mkv recording; give recordings or a folder of them.")
+                raise BatchInputError(f"The folder {path} holds no .mkv recording; "
+                                      "give recordings or a folder of them.")
             found.extend(inside)
         elif not path.exists():
             raise BatchInputError(f"The recording {path} does not exist.")
@@ -166,16 +167,20 @@ def recording_stamp(path: Path) -> list[int]:
     return [info.st_size, info.st_mtime_ns]
 
 
+STAGE_INPUTS = {"poses": None, "fit": "poses", "mesh": "fit", "export": "mesh", "quality": "fit"}  # whose output each reads
+
+
 def stage_keys(job: BatchJob, stamp: Sequence[int]) -> dict[str, str]:
-    """A short key per stage of what decides its output; each includes the keys before it, so
-    a refitted avatar is meshed and exported again. A stage whose saved key matches is skipped."""
+    """A short key per stage of what decides its output, including the key of the stage whose
+    output it reads (:data:`STAGE_INPUTS`), so that a refitted avatar is meshed, exported and
+    scored again, while new motions only re-export. A stage whose saved key matches is skipped."""
     s = job.settings
     parts = {"poses": [list(stamp)], "fit": [s.preset], "mesh": [s.resolution],
              "export": [list(s.motions), s.resolution], "quality": [s.eval_frames, s.eval_resolution]}
-    keys, chain = {}, ""
+    keys: dict[str, str] = {}
     for stage in STAGES:
-        chain = hashlib.sha256(json.dumps([chain, parts[stage]]).encode()).hexdigest()[:16]
-        keys[stage] = chain
+        before = keys[STAGE_INPUTS[stage]] if STAGE_INPUTS[stage] else ""
+        keys[stage] = hashlib.sha256(json.dumps([before, parts[stage]]).encode()).hexdigest()[:16]
     return keys
 
 

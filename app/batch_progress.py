@@ -9,6 +9,7 @@ recording changes stage or ends, so a log stays readable.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from typing import TextIO
@@ -29,7 +30,7 @@ def read_status(job: BatchJob, run_id: str) -> dict | None:
 
 def duration(seconds: float | None) -> str:
     """``1:02:03``, ``2:03`` or ``?``: a time for a progress line."""
-    if seconds is None or not seconds == seconds or seconds < 0:
+    if seconds is None or math.isnan(seconds) or seconds < 0:
         return "?"
     minutes, secs = divmod(int(round(seconds)), 60)
     hours, minutes = divmod(minutes, 60)

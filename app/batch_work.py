@@ -23,6 +23,7 @@ result; it is not raised, so Ray does not retry what would fail again.
 from __future__ import annotations
 
 import json
+import math
 import os
 import resource
 import signal
@@ -117,7 +118,7 @@ def _failed(result: RecordingResult, error: Exception, job: BatchJob, log: Calla
     from app.user_errors import user_errors
 
     result.status = "failed"
-    if isinstance(error, user_errors()) or isinstance(error, FileNotFoundError):
+    if isinstance(error, (*user_errors(), FileNotFoundError)):
         link = str(job.folder / f"{job.name}.mkv")  # the sentence names the recording, not its link
         result.kind, result.reason = "input", str(error).replace(link, str(job.recording))
     else:
@@ -279,11 +280,11 @@ class _Status:
         if stage != self.stage_name:
             self.stage_name, self.stage_started = stage, now
         self._maybe_die(stage, iteration)
-        if not eta_s == eta_s and iteration > 0:  # NaN: estimate from this stage's pace
+        if math.isnan(eta_s) and iteration > 0:  # no estimate of the fit's own: from this stage's pace
             eta_s = (now - self.stage_started) / iteration * max(0, total - iteration)
         if now - self.written >= STATUS_EVERY_S or iteration == 0:
             self._write({"stage": stage, "iteration": iteration, "total": total,
-                         "eta_s": eta_s if eta_s == eta_s else None})
+                         "eta_s": None if math.isnan(eta_s) else eta_s})
             self.written = now
 
     def finish(self, status: str) -> None:

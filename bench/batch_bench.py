@@ -11,9 +11,12 @@ output folder so that nothing is reused:
   ``--cpus-per-fit`` CPUs, so one fit runs at a time;
 * ``ray x2``: the same on a local Ray of twice that, two fits at a time.
 
-For each it prints the wall time, the throughput (recordings per hour), the engine's overhead
-against ``sequential`` (the extra wall time, in per cent: Ray's start, a fresh worker process
-per task with its imports and body model, the polling), the peak memory of the whole process
+For each it prints the wall time, the sum of the recordings' stage times (what the tasks spent in
+their stages; with one fit at a time, the wall time beyond it is the engine's: Ray's start, a
+fresh worker process per task with its imports, the polling), the throughput (recordings per
+hour), the wall time against ``sequential`` (in per cent: above 0 the engine's overhead, below
+0 its speed-up from fits side by side; a fresh process per task also loads torch and the body
+model again, which the sequential run does once), the peak memory of the whole process
 tree (this process, Ray's and its workers, sampled every 0.2 s) and of the largest single task,
 and the mean IoU, so the three are seen to do the same work.
 
@@ -126,7 +129,7 @@ def main() -> None:
                              eval_frames=4, eval_resolution=64, cpus_per_fit=args.cpus_per_fit)
     print(f"{args.count} recordings of {args.frames} frames, preset {args.preset}, {args.cpus_per_fit} CPU per fit, "
           f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start")
-    print(f"{'way':<11} {'fits at once':>12} {'wall s':>8} {'rec/hour':>9} {'overhead':>9} "
+    print(f"{'way':<11} {'fits at once':>12} {'wall s':>8} {'stages s':>9} {'rec/hour':>9} {'vs seq':>7} "
           f"{'peak GiB':>9} {'task GiB':>9} {'mean IoU':>9}  failed")
     baseline = None
     for mode in args.modes:
@@ -134,9 +137,10 @@ def main() -> None:
         wall, peak, results = run_mode(mode, recordings, args.work / "out" / mode.replace(" ", "-"), settings, at_once)
         baseline = wall if mode == "sequential" else baseline
         overhead = f"{100 * (wall / baseline - 1):+.0f}%" if baseline and mode != "sequential" else "-"
+        stages = sum(stage.get("seconds") or 0.0 for r in results for stage in r.stages.values())
         task_peak = max((r.peak_rss_mb for r in results if math.isfinite(r.peak_rss_mb)), default=float("nan"))
         failed = [f"{r.name}: {r.reason}" for r in results if r.status != "done"]
-        print(f"{mode:<11} {at_once:>12} {wall:>8.1f} {3600 * len(recordings) / wall:>9.1f} {overhead:>9} "
+        print(f"{mode:<11} {at_once:>12} {wall:>8.1f} {stages:>9.1f} {3600 * len(recordings) / wall:>9.1f} {overhead:>7} "
               f"{peak / 2**30:>9.2f} {task_peak / 1024:>9.2f} {mean([r.quality.get('iou') for r in results]):>9.3f}"
               f"  {'; '.join(failed) or '-'}", flush=True)
     print(f"load average {os.getloadavg()[0]:.1f} at the end")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from app.batch_plan import BatchInputError, BatchSettings, plan_batch
+from app.batch_plan import BatchInputError, BatchJob, BatchSettings, plan_batch
 from app.cli import main
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
@@ -104,7 +104,8 @@ def test_ray_leaves_no_process_and_no_file_outside_tmp(batch):
     import ray
 
     assert not ray.is_initialized()
-    leftover = [p.pid for p in psutil.process_iter(["cmdline"]) if str(batch["ray_tmp"]) in " ".join(p.info["cmdline"] or [])]
+    leftover = [p.pid for p in psutil.process_iter(["cmdline"])
+                if p.pid != os.getpid() and str(batch["ray_tmp"]) in " ".join(p.info["cmdline"] or [])]
     assert leftover == [], "every Ray process has ended"
     token = Path.home() / ".ray" / "auth_token"
     assert (token.stat().st_mtime_ns if token.exists() else None) == batch["token_before"], "nothing under ~/.ray"
@@ -151,3 +152,45 @@ def test_recordings_that_would_share_a_folder_are_refused(tmp_path):
     (tmp_path / "empty").mkdir()
     code, _, stderr = run_main(["batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out")])
     assert code == 2 and "holds no .mkv recording" in stderr
+
+
+def test_new_motions_export_again_without_refitting(tmp_path):
+    """What a rerun skips, read from DIR/<name>/result.json alone (no fit needed to check it)."""
+    from app.batch_plan import (STAGES, RecordingResult, needs_work, output_paths, recording_stamp, save_result,
+                                stage_done, stage_keys)
+
+    (tmp_path / "take.mkv").write_bytes(b"a recording")
+    job = plan_batch([tmp_path / "take.mkv"], tmp_path / "out", BatchSettings(preset="fast"))[0]
+    assert needs_work(job)[0], "nothing done yet"
+    keys = stage_keys(job, recording_stamp(job.recording))
+    for path in (output_paths(job)["avatar"] / "avatar.pt", output_paths(job)["mesh"], output_paths(job)["glb"]):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"x")
+    save_result(job, RecordingResult(str(job.recording), job.name, status="done", preset="fast",
+                                     stages={stage: {"seconds": 1.0, "key": keys[stage]} for stage in STAGES}))
+    assert not needs_work(job)[0], "every stage done with the same inputs"
+    again = plan_batch([tmp_path / "take.mkv"], tmp_path / "out", BatchSettings(preset="fast", motions=("squat",)))[0]
+    saved = needs_work(again)[1]
+    new_keys = stage_keys(again, recording_stamp(again.recording))
+    assert needs_work(again)[0]
+    assert [stage_done(again, saved, stage, new_keys) for stage in STAGES] == [True, True, True, False, True]
+    output_paths(job)["glb"].unlink()
+    assert needs_work(job)[0], "a deleted output is made again"
+
+
+def test_progress_into_a_log_prints_a_line_per_change_of_stage():
+    from app.batch_plan import RecordingResult
+    from app.batch_progress import BatchView
+
+    a, b = (BatchJob(Path(f"/r/{n}.mkv"), Path(f"/o/{n}"), BatchSettings()) for n in "ab")
+    stream = io.StringIO()
+    view = BatchView([a, b], stream=stream)
+    fit = {"stage": "fit", "iteration": 10, "total": 500, "eta_s": 125.0, "attempt": 2}
+    view.show({}, {"a": fit, "b": None})
+    view.show({}, {"a": {**fit, "iteration": 20}, "b": None})
+    view.show({"a": RecordingResult("/r/a.mkv", "a", status="failed", reason="It is broken.")}, {"b": None})
+    lines = stream.getvalue().splitlines()
+    assert lines[0].split() == ["a", "fit", "10/500", "ETA", "2:05", "(attempt", "2)"]
+    assert lines[1].split() == ["b", "queued"]
+    assert lines[2].split()[:3] == ["a", "failed:", "It"] and "1/2 finished (1 failed)" in lines[3]
+    assert len(lines) == 4, "an iteration alone prints nothing"
