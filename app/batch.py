@@ -198,9 +198,12 @@ def _connect(ray, address: str | None, local_cpus: int | None) -> None:
     except ConnectionError as error:
         raise BatchEngineError(f"cannot reach the Ray cluster at {address} ({error}); start it with "
                                f"`ray start --head` on its head machine, or give its address to --address.") from None
-    except ImportError as error:
-        raise BatchEngineError(f"connecting to {address} needs Ray Client ({error}); install it with "
-                               f'pip install "ray[client]".') from None
+    except (ImportError, ValueError) as error:
+        if str(address).startswith("ray://") and "client" in str(error).lower():
+            raise BatchEngineError(f'connecting to {address} needs Ray Client; install it with pip install '
+                                   '"ray[client]" here and on the machines of the cluster.') from None
+        raise BatchEngineError(f"--address {address} cannot be used ({error}); give auto, HOST:6379 or "
+                               f"ray://HOST:PORT.") from None
 
 
 def check_resources(ray, settings: BatchSettings) -> None:

@@ -3,8 +3,8 @@
 One batch runs for the whole module (Ray's start-up and the fits cost most of a minute on 2
 cores): three recordings of 4 frames with the ``tiny`` preset, ``c`` corrupt, and ``b``'s first
 attempt killing its own worker (SIGKILL) at the first stage-2 iteration of its fit. Ray's
-temporary files go to a short folder under the module's tmp dir (``RAY_TMPDIR``), its
-authentication token comes from the environment (nothing under ``~/.ray``).
+temporary files go to a short folder under /tmp (``RAY_TMPDIR``), and the command keeps its
+authentication token in the environment (nothing under ``~/.ray``).
 """
 
 import contextlib
@@ -56,7 +56,6 @@ def batch(tmp_path_factory):
     token_before = token.stat().st_mtime_ns if token.exists() else None
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("RAY_TMPDIR", str(ray_tmp))
-        patch.setenv("RAY_AUTH_TOKEN", "a" * 32)
         patch.setenv("PINA_BATCH_KILL_AT", "b:fit:1")
         first = run_main(["batch", str(recordings), "--out", str(root / "out"), *FLAGS])
     yield {"recordings": recordings, "out": root / "out", "first": first, "ray_tmp": ray_tmp,
