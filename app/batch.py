@@ -9,8 +9,9 @@ resource request (``num_cpus``, ``num_gpus``), and collects the results as they 
 Fault tolerance is Ray's: a task whose worker process dies is retried up to :data:`MAX_RETRIES`
 times (``max_retries``), and the retried fit resumes from its checkpoint; exceptions are not
 retried (``retry_exceptions=False``: :func:`~app.batch_work.process_recording` returns bad input
-as a failed result, it does not raise it). Each task runs in a fresh worker process
-(``max_calls=1``), so its memory (and a GPU's) is freed when it ends and its peak is its own.
+as a failed result, it does not raise it). Ray reuses a CPU worker process for the next task,
+which then finds torch and the body model loaded (Ray gives each GPU task a fresh process, so
+that its GPU memory is freed); ``fresh_workers`` starts a process per task for CPU tasks too.
 
 Without an address, a local Ray is started on this machine and stopped at the end (no dashboard,
 no usage statistics); ``address="auto"`` joins the cluster this machine is part of and
@@ -55,12 +56,13 @@ def import_ray():
 
 
 def run_batch(jobs: list[BatchJob], out: Path, *, address: str | None = None, local_cpus: int | None = None,
-              view: BatchView | None = None) -> list[RecordingResult]:
+              view: BatchView | None = None, fresh_workers: bool = False) -> list[RecordingResult]:
     """Run every job not yet done on Ray; returns one result per job, in the jobs' order.
 
     ``out``: the batch folder (its table is written there as results come in); ``address``:
-    None (a local Ray of ``local_cpus`` CPUs, default all), ``"auto"`` or ``"ray://HOST:PORT"``.
-    Raises BatchEngineError (no Ray, no cluster, a resource request no machine can meet).
+    None (a local Ray of ``local_cpus`` CPUs, default all), ``"auto"`` or ``"ray://HOST:PORT"``;
+    ``fresh_workers``: a new worker process for every task (``max_calls=1``). Raises
+    BatchEngineError (no Ray, no cluster, a resource request no machine can meet).
     """
     view = view or BatchView(jobs, quiet=True)
     results: dict[str, RecordingResult] = {}
@@ -77,7 +79,7 @@ def run_batch(jobs: list[BatchJob], out: Path, *, address: str | None = None, lo
     if todo:
         with ray_session(address, local_cpus) as ray:
             check_resources(ray, jobs[0].settings)
-            _run_tasks(ray, todo, uuid.uuid4().hex[:12], results, view, table)
+            _run_tasks(ray, todo, uuid.uuid4().hex[:12], results, view, table, fresh_workers)
     view.show(results, {})
     return table.rows({})
 
@@ -103,10 +105,11 @@ class _Table:
 
 
 def _run_tasks(ray, jobs: list[BatchJob], run_id: str, results: dict[str, RecordingResult], view: BatchView,
-               table: _Table) -> None:
+               table: _Table, fresh_workers: bool) -> None:
     """Submit one task per job, then collect results and show progress until every task has ended."""
     settings = jobs[0].settings
-    task = ray.remote(max_calls=1, max_retries=MAX_RETRIES, retry_exceptions=False)(process_recording)
+    reuse = {"max_calls": 1} if fresh_workers else {}
+    task = ray.remote(max_retries=MAX_RETRIES, retry_exceptions=False, **reuse)(process_recording)
     kills = _kill_hooks()
     refs = {task.options(num_cpus=settings.cpus_per_fit, num_gpus=settings.gpus_per_fit,
                          name=f"pina-batch {job.name}").remote(job, run_id, kill_at=kills.get(job.name)): job

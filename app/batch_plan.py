@@ -93,8 +93,8 @@ class RecordingResult:
     tasks started for it in the run that wrote this (2 or more: Ray retried a dead worker); ``stages``: per stage ``{"seconds", "key"}`` of the run that did it;
     ``ran``: the stages run by the last run (none: all were done); ``quality``: IoU,
     Chamfer-L2 (cm), normal consistency and volume ratio where the recording has a ground truth;
-    ``outputs``: the avatar folder, canonical mesh and glTF paths; ``peak_rss_mb``: the task's peak
-    resident memory (MiB).
+    ``outputs``: the avatar folder, canonical mesh and glTF paths; ``peak_rss_mb``: the peak resident
+    memory (MiB) of the task's process so far (Ray may have run other tasks in it before).
     """
 
     recording: str

@@ -11,12 +11,15 @@ output folder so that nothing is reused:
   ``--cpus-per-fit`` CPUs, so one fit runs at a time;
 * ``ray x2``: the same on a local Ray of twice that, two fits at a time.
 
+``--fresh-workers`` gives every Ray task a new worker process (``max_calls=1``), which then
+imports torch and loads the body model again; by default Ray reuses its workers.
+
 For each it prints the wall time, the sum of the recordings' stage times (what the tasks spent in
-their stages; with one fit at a time, the wall time beyond it is the engine's: Ray's start, a
-fresh worker process per task with its imports, the polling), the throughput (recordings per
+their stages; with one fit at a time, the wall time beyond it is the engine's: Ray's start, its
+worker processes starting and importing the project, the polling), the throughput (recordings per
 hour), the wall time against ``sequential`` (in per cent: above 0 the engine's overhead, below
-0 its speed-up from fits side by side; a fresh process per task also loads torch and the body
-model again, which the sequential run does once), the peak memory of the whole process
+0 its speed-up from fits side by side; a new worker process loads torch and the body model
+again, which the sequential run does once), the peak memory of the whole process
 tree (this process, Ray's and its workers, sampled every 0.2 s) and of the largest single task,
 and the mean IoU, so the three are seen to do the same work.
 
@@ -92,7 +95,7 @@ def captures(work: Path, count: int, frames: int) -> list[Path]:
 
 
 def run_mode(mode: str, recordings: list[Path], out: Path, settings: BatchSettings,
-             fits_at_once: int) -> tuple[float, int, list[RecordingResult]]:
+             fits_at_once: int, fresh_workers: bool) -> tuple[float, int, list[RecordingResult]]:
     """Process every recording into a fresh ``out`` one way; (wall seconds, peak bytes, results)."""
     shutil.rmtree(out, ignore_errors=True)
     jobs = plan_batch(recordings, out, settings)
@@ -105,7 +108,8 @@ def run_mode(mode: str, recordings: list[Path], out: Path, settings: BatchSettin
             results = run_sequentially(jobs)
         else:
             cpus = int(settings.cpus_per_fit) * fits_at_once
-            results = run_batch(jobs, out, local_cpus=cpus, view=BatchView(jobs, quiet=True))
+            results = run_batch(jobs, out, local_cpus=cpus, view=BatchView(jobs, quiet=True),
+                                fresh_workers=fresh_workers)
     return time.perf_counter() - started, memory.peak, results
 
 
@@ -122,19 +126,22 @@ def main() -> None:
     parser.add_argument("--cpus-per-fit", type=int, default=1)
     parser.add_argument("--resolution", type=int, default=128, help="grid of the canonical mesh and the .glb")
     parser.add_argument("--modes", nargs="+", default=["sequential", "ray x1", "ray x2"])
+    parser.add_argument("--fresh-workers", action="store_true", help="a new Ray worker process per task")
     parser.add_argument("--work", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "pina-batch-bench")
     args = parser.parse_args()
     recordings = captures(args.work, args.count, args.frames)
     settings = BatchSettings(preset=args.preset, motions=("walk_in_place",), resolution=args.resolution,
                              eval_frames=4, eval_resolution=64, cpus_per_fit=args.cpus_per_fit)
     print(f"{args.count} recordings of {args.frames} frames, preset {args.preset}, {args.cpus_per_fit} CPU per fit, "
+          f"{'a fresh' if args.fresh_workers else 'a reused'} worker process per Ray task, "
           f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start")
     print(f"{'way':<11} {'fits at once':>12} {'wall s':>8} {'stages s':>9} {'rec/hour':>9} {'vs seq':>7} "
           f"{'peak GiB':>9} {'task GiB':>9} {'mean IoU':>9}  failed")
     baseline = None
     for mode in args.modes:
         at_once = 2 if mode == "ray x2" else 1
-        wall, peak, results = run_mode(mode, recordings, args.work / "out" / mode.replace(" ", "-"), settings, at_once)
+        wall, peak, results = run_mode(mode, recordings, args.work / "out" / mode.replace(" ", "-"), settings, at_once,
+                                       args.fresh_workers)
         baseline = wall if mode == "sequential" else baseline
         overhead = f"{100 * (wall / baseline - 1):+.0f}%" if baseline and mode != "sequential" else "-"
         stages = sum(stage.get("seconds") or 0.0 for r in results for stage in r.stages.values())
