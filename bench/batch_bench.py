@@ -19,8 +19,9 @@ their stages; with one fit at a time, the wall time beyond it is the engine's: R
 worker processes starting and importing the project, the polling), the throughput (recordings per
 hour), the wall time against ``sequential`` (in per cent: above 0 the engine's overhead, below
 0 its speed-up from fits side by side; a new worker process loads torch and the body model
-again, which the sequential run does once), the peak memory of the whole process
-tree (this process, Ray's and its workers, sampled every 0.2 s) and of the largest single task,
+again, which the sequential run does once), the peak memory (sampled every 0.2 s) of
+the sequential run's process, or of Ray's processes and workers (the driver, this process, left
+out), and the largest single task's process,
 and the mean IoU, so the three are seen to do the same work.
 
     .venv/bin/python bench/batch_bench.py                            # 4 fast fits of 300 frames
@@ -50,17 +51,19 @@ SUBJECTS = ("trousers", "top", "skirt", "body")
 
 
 class PeakMemory:
-    """The peak resident memory (bytes) of this process and all its descendants, sampled in a thread."""
+    """The peak resident memory (bytes), sampled in a thread, of this process (``children=False``)
+    or of all its descendants (Ray's processes and workers; this process, which ran the sequential
+    fits before, left out)."""
 
-    def __init__(self, every_s: float = 0.2) -> None:
-        self.every_s, self.peak, self._stop = every_s, 0, threading.Event()
+    def __init__(self, children: bool, every_s: float = 0.2) -> None:
+        self.children, self.every_s, self.peak, self._stop = children, every_s, 0, threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         me = psutil.Process()
         while not self._stop.is_set():
             total = 0
-            for process in [me, *me.children(recursive=True)]:
+            for process in me.children(recursive=True) if self.children else [me]:
                 try:
                     total += process.memory_info().rss
                 except psutil.Error:
@@ -100,7 +103,7 @@ def run_mode(mode: str, recordings: list[Path], out: Path, settings: BatchSettin
     shutil.rmtree(out, ignore_errors=True)
     jobs = plan_batch(recordings, out, settings)
     started = time.perf_counter()
-    with PeakMemory() as memory:
+    with PeakMemory(children=mode != "sequential") as memory:
         if mode == "sequential":
             import torch
 
