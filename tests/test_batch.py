@@ -193,3 +193,14 @@ def test_progress_into_a_log_prints_a_line_per_change_of_stage():
     assert lines[1].split() == ["b", "queued"]
     assert lines[2].split()[:3] == ["a", "failed:", "It"] and "1/2 finished (1 failed)" in lines[3]
     assert len(lines) == 4, "an iteration alone prints nothing"
+
+
+def test_the_batch_modules_import_neither_ray_nor_torch():
+    """Planning, the table and a finished batch's rerun need neither (Ray is imported when a task runs)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, app.batch, app.batch_plan, app.batch_progress, app.batch_work; "
+            "print(sorted({'ray', 'torch'} & set(sys.modules)))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
