@@ -28,32 +28,35 @@ class UsageError(Exception):
 
 # ----------------------------------------------------------------------- commands
 def cmd_info(args: argparse.Namespace) -> int:
-    """Print what a k4a recording holds: tracks, modes, frame count, duration, intrinsics."""
-    from capture.mkv_reader import MkvReader
+    """Print what a recording holds: format, tracks, modes, frame count, duration, intrinsics."""
+    from capture.source import open_recording
 
-    with MkvReader(args.file) as reader:
+    with open_recording(args.file) as reader:
         print(describe_recording(reader))
     return 0
 
 
 def describe_recording(reader) -> str:
-    """A human-readable summary of an open :class:`capture.mkv_reader.MkvReader`."""
-    lines = [f"{reader.path}"]
-    for track in reader.tracks:
+    """A human-readable summary of an open recording (:func:`capture.source.open_recording`)."""
+    calibration = reader.calibration
+    lines = [f"{reader.path}", f"  format       {getattr(reader, 'kind', 'k4a .mkv')}, {calibration.sensor}"]
+    for track in getattr(reader, "tracks", []):
         fourcc = f" {track.fourcc}" if track.fourcc else ""
         mode = f"  mode {track.mode}" if track.mode else ""
         lines.append(f"  track {track.name:<6} {track.codec}{fourcc}  {track.width}x{track.height}{mode}")
     lines.append(f"  depth mode   {reader.depth_mode}")
     lines.append(f"  colour mode  {reader.color_mode or 'none'}")
+    scale = getattr(reader, "depth_scale_m", 0.001)
+    lines.append(f"  depth unit   {scale * 1000:.4g} mm")
     lines.append(f"  frames       {reader.frame_count} at {reader.fps} fps, {reader.duration_s:.2f} s")
-    if reader.truncation is not None:
+    if getattr(reader, "truncation", None) is not None:
         lines.append(f"  cut short    it {reader.truncation.describe()}; only the whole frames above play")
-    serial = reader.tags.get("K4A_DEVICE_SERIAL_NUMBER")
+    serial = getattr(reader, "tags", {}).get("K4A_DEVICE_SERIAL_NUMBER")
     if serial:
         lines.append(f"  device       serial {serial}")
-    for name, cam in (("depth", reader.calibration.depth), ("colour", reader.calibration.color)):
+    for name, cam in (("depth", calibration.depth), ("colour", calibration.color)):
         lines.append(f"  {name:<6} intrinsics {cam.width}x{cam.height}  fx {cam.fx:.2f}  fy {cam.fy:.2f}  "
-                     f"cx {cam.cx:.2f}  cy {cam.cy:.2f}")
+                     f"cx {cam.cx:.2f}  cy {cam.cy:.2f}  {cam.model}")
     return "\n".join(lines)
 
 
@@ -88,11 +91,11 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 def cmd_points(args: argparse.Namespace) -> int:
     """Write the segmented person of one frame as a coloured point cloud with normals."""
-    from capture.mkv_reader import MkvReader
+    from capture.source import open_recording
     from core.files import replace_atomic
     from core.pointcloud import person_cloud, save_ply
 
-    with MkvReader(args.file) as reader:
+    with open_recording(args.file) as reader:
         count = reader.frame_count
         if not 0 <= args.frame < count:
             raise UsageError(f"{reader.path} has {plural(count, 'frame')}; --frame must be between 0 and {count - 1}.")
@@ -412,8 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = check.Parser(prog="pina-studio", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    info = sub.add_parser("info", help="describe a k4a .mkv recording")
-    info.add_argument("file", type=check.input_file("recording"))
+    info = sub.add_parser("info", help="describe a recording (.mkv, .bag or RGB-D folder)")
+    info.add_argument("file", type=check.recording, help=RECORDING_HELP)
     info.set_defaults(run=cmd_info)
 
     rec = sub.add_parser("record", help="record RGB-D frames to a k4a .mkv")
@@ -426,13 +429,13 @@ def build_parser() -> argparse.ArgumentParser:
     rec.set_defaults(run=cmd_record)
 
     pts = sub.add_parser("points", help="write one frame's segmented person as a .ply point cloud")
-    pts.add_argument("file", type=check.input_file("recording"))
+    pts.add_argument("file", type=check.recording, help=RECORDING_HELP)
     pts.add_argument("--frame", type=check.integer(0), default=0)
     pts.add_argument("--out", type=check.output_file(".ply"), required=True)
     pts.set_defaults(run=cmd_points)
 
     poses = sub.add_parser("poses", help="fit the body pose of every frame of a recording (saved beside it)")
-    poses.add_argument("file", type=check.input_file("recording"))
+    poses.add_argument("file", type=check.recording, help=RECORDING_HELP)
     poses.add_argument("--device", default="cpu", help="cpu or cuda")
     poses.add_argument("--refit", action="store_true", help="ignore poses saved by an earlier run")
     poses.add_argument("--no-keypoints", action="store_true",
@@ -453,7 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth.set_defaults(run=cmd_synth)
 
     fit_cmd = sub.add_parser("fit", help="fit a PINA avatar to a recording")
-    fit_cmd.add_argument("file", type=check.input_file("recording"))
+    fit_cmd.add_argument("file", type=check.recording, help=RECORDING_HELP)
     fit_cmd.add_argument("--preset", choices=("fast", "standard", "best", "tiny"), default="standard")
     fit_cmd.add_argument("--out", type=check.output_folder, required=True, help="avatar folder")
     fit_cmd.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -525,6 +528,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+RECORDING_HELP = ("a k4a .mkv (Azure Kinect, Femto), a RealSense .bag, or an RGB-D image folder "
+                  "(TUM, Open3D, pina_rgbd.json; docs/sensors.md)")
 JOINT_MAP_HELP = ('JSON {"source joint": "our joint", ...} placing a .bvh/.glb skeleton\'s joints where the '
                   "guessed mapping is wrong (our joints: pelvis, left_hip, ..., see docs/retargeting.md)")
 

@@ -5,7 +5,7 @@ raises ``argparse.ArgumentTypeError`` with the end of a sentence; :class:`Parser
 that as one line and exits with code 2. A new subcommand gets the checks by naming them
 in its ``add_argument`` calls:
 
-* inputs: :func:`input_file` (a recording, a ground truth .mkv), :func:`input_path` (an
+* inputs: :func:`recording` (a .mkv, a .bag or an RGB-D folder), :func:`input_file` (a ground truth .mkv), :func:`input_path` (an
   avatar folder or its ``avatar.pt``, a ground-truth folder), :func:`motion` (a shipped
   motion's name, or a .bvh/.npz file);
 * outputs: :func:`output_file` (allowed suffixes, a writable folder), :func:`output_folder`
@@ -65,6 +65,20 @@ def input_file(what: str = "file") -> Check:
             raise argparse.ArgumentTypeError(f"the {what} {path} cannot be read (permission denied)")
         return path
     return _named(what, check)
+
+
+def recording(text: str) -> Path:
+    """An existing recording: a readable file (``.mkv``, ``.bag``) or an RGB-D image folder
+    (what it holds is checked when it is opened)."""
+    path = _plain(Path(text))
+    if not path.exists():
+        raise argparse.ArgumentTypeError(f"the recording {path} does not exist")
+    if not os.access(path, os.R_OK):
+        raise argparse.ArgumentTypeError(f"the recording {path} cannot be read (permission denied)")
+    return path
+
+
+recording.__name__ = "recording"
 
 
 def input_path(what: str) -> Check:

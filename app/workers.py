@@ -39,7 +39,7 @@ from app.models import POLISH_STAGE, RecordingInfo, SkeletonTrack
 from app.user_errors import user_errors
 from capture.calibration import Calibration
 from capture.frames import CaptureError, RGBDFrame
-from capture.mkv_reader import MkvReader
+from capture.source import Recording, open_recording
 from capture.recording import RecordingSummary, record
 from capture.source import FrameSource
 from core.pointcloud import PointCloud, person_cloud
@@ -315,7 +315,7 @@ class RecordTask(Task):
 
 
 class ReplayTask(Task):
-    """Replay a k4a ``.mkv``: open it, then decode frames on request (seek) or in time (play).
+    """Replay a recording (``.mkv``, ``.bag``, RGB-D folder): open it, then decode frames on request (seek) or in time (play).
 
     Commands from the GUI thread (:meth:`seek`, :meth:`play`, :meth:`pause`) queue up and
     are coalesced, so dragging the scrub slider decodes only the latest position. Playing
@@ -353,7 +353,7 @@ class ReplayTask(Task):
 
     # ------------------------------------------------------------------ worker thread
     def work(self) -> None:
-        with MkvReader(self.path) as reader:
+        with open_recording(self.path) as reader:
             count = reader.frame_count
             if count == 0:
                 raise CaptureError(f"{self.path} holds no complete depth frames to replay.")
@@ -361,7 +361,7 @@ class ReplayTask(Task):
                                            reader.depth_mode, reader.color_mode))
             self._serve(reader, count, max(reader.fps, 1))
 
-    def _serve(self, reader: MkvReader, count: int, fps: int) -> None:
+    def _serve(self, reader: Recording, count: int, fps: int) -> None:
         """Answer commands until cancelled. ``clock`` = (start time s, start index) while playing."""
         index, shown = 0, -1
         clock: tuple[float, int] | None = None
@@ -409,7 +409,7 @@ class ReplayTask(Task):
                 play = name == "play"
         return seek, play
 
-    def _publish(self, reader: MkvReader, index: int) -> None:
+    def _publish(self, reader: Recording, index: int) -> None:
         frame = reader.frame(index)
         self.position.emit(index)
         if self.slot.put(FramePacket(frame, reader.calibration)):

@@ -88,6 +88,12 @@ class CameraIntrinsics:
     ``fx, fy, cx, cy`` in pixels; ``k1..k6`` radial (rational), ``p1, p2`` tangential,
     ``codx, cody`` centre of distortion (normalised coordinates); ``metric_radius`` the
     largest normalised radius the model is valid for.
+
+    ``inverse_brown_conrady``: the coefficients map *distorted* normalised coordinates to
+    undistorted ones (librealsense's ``RS2_DISTORTION_INVERSE_BROWN_CONRADY``, the D400
+    colour camera's model), so unprojection is the closed form and projection the
+    iterative inverse; otherwise (k4a, OpenCV, librealsense ``BROWN_CONRADY``) the
+    other way round. Both read the same formula (:meth:`_distort_with_jacobian`).
     """
 
     width: int
@@ -103,6 +109,16 @@ class CameraIntrinsics:
     cody: float = 0.0
     metric_radius: float = _DEFAULT_METRIC_RADIUS
     rational_6kt: bool = False
+    inverse_brown_conrady: bool = False
+
+    @property
+    def model(self) -> str:
+        """The distortion model's name, as ``info`` prints it."""
+        if not self.has_distortion:
+            return "pinhole"
+        if self.inverse_brown_conrady:
+            return "inverse Brown-Conrady"
+        return "rational 6KT" if self.rational_6kt else "Brown-Conrady"
 
     @property
     def matrix(self) -> np.ndarray:
@@ -115,6 +131,12 @@ class CameraIntrinsics:
 
     def distort(self, xy: np.ndarray) -> np.ndarray:
         """Undistorted normalised coordinates ``(..., 2)`` (x/z, y/z) → distorted ones."""
+        if self.inverse_brown_conrady and self.has_distortion:
+            return self._invert_formula(np.asarray(xy, dtype=np.float64), 20)
+        return self._formula(xy)
+
+    def _formula(self, xy: np.ndarray) -> np.ndarray:
+        """The Brown–Conrady formula on normalised coordinates ``(..., 2)``."""
         k1, k2, k3, k4, k5, k6 = self.k
         xp = xy[..., 0] - self.codx
         yp = xy[..., 1] - self.cody
@@ -185,6 +207,17 @@ class CameraIntrinsics:
         target = (uv - [self.cx, self.cy]) / [self.fx, self.fy]
         if not self.has_distortion:
             return target, self._within_radius(target)
+        if self.inverse_brown_conrady:
+            xy = self._formula(target)
+            return xy, np.isfinite(xy).all(axis=-1) & self._within_radius(xy)
+        xy = self._invert_formula(target, iterations)
+        error_px = np.linalg.norm((self._formula(xy) - target) * [self.fx, self.fy], axis=-1)
+        valid = np.isfinite(error_px) & (error_px < 1e-3) & self._within_radius(xy)
+        return xy, valid
+
+    def _invert_formula(self, target: np.ndarray, iterations: int) -> np.ndarray:
+        """The normalised ``xy`` whose :meth:`_formula` is ``target`` ``(..., 2)``: Gauss–Newton
+        from ``target``, each point stopping once its step is below 1e-12."""
         target_x, target_y = target[..., 0].ravel(), target[..., 1].ravel()
         x, y = target_x.copy(), target_y.copy()
         active = np.arange(x.size)
@@ -201,10 +234,7 @@ class CameraIntrinsics:
             active = active[np.isfinite(step) & (step > 1e-12)]
             if active.size == 0:
                 break
-        xy = np.stack([x, y], axis=-1).reshape(target.shape)
-        error_px = np.linalg.norm((self.distort(xy) - target) * [self.fx, self.fy], axis=-1)
-        valid = np.isfinite(error_px) & (error_px < 1e-3) & self._within_radius(xy)
-        return xy, valid
+        return np.stack([x, y], axis=-1).reshape(target.shape)
 
     def unproject(self, uv: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels ``(N, 2)`` and depths along z ``(N,)`` in metres → points ``(N, 3)``, valid."""
@@ -231,6 +261,9 @@ class Calibration:
     ``depth_to_color_R`` (3×3) and ``depth_to_color_t`` (3,, metres) map depth-camera
     points into the colour camera frame. ``raw_json`` keeps the device's own
     ``calibration.json`` bytes when there is one, so a re-recording stores them unchanged.
+    ``depth_mode``/``color_mode`` are k4a mode names for the Azure Kinect and the Femto
+    (whose modes are the same); other sensors name theirs ``WIDTHxHEIGHT`` (e.g.
+    ``848x480``, ``RGB_1280x720``). ``sensor`` names the camera for ``info`` and the GUI.
     """
 
     depth: CameraIntrinsics
@@ -240,6 +273,17 @@ class Calibration:
     depth_mode: str = "NFOV_UNBINNED"
     color_mode: str = "MJPG_720P"
     raw_json: bytes | None = field(default=None, repr=False, compare=False)
+    sensor: str = "Azure Kinect"
+
+    @property
+    def is_k4a(self) -> bool:
+        """True when both modes are k4a modes, so :meth:`to_k4a_json` can write the
+        calibration into a k4a-layout ``.mkv``."""
+        try:
+            color_resolution_of(self.color_mode)
+        except CaptureError:
+            return False
+        return self.depth_mode in DEPTH_MODES
 
     def depth_to_color(self, points: np.ndarray) -> np.ndarray:
         """Depth-camera points ``(N, 3)`` (m) → colour-camera points ``(N, 3)`` (m)."""

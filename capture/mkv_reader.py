@@ -114,6 +114,9 @@ class MkvReader:
         start_offset_ns: ``K4A_START_OFFSET_NS``, device time of block time 0.
     """
 
+    kind = "k4a .mkv"
+    depth_scale_m = 0.001
+
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         _check_is_matroska(self.path)

@@ -128,8 +128,10 @@ def frameset_path(recording: str | Path) -> Path:
 
 def recording_key(recording: str | Path, **params: object) -> dict[str, str]:
     """What a cache derived from a recording depends on: its size, mtime and parameters."""
-    stat = Path(recording).stat()
-    return {"size": str(stat.st_size), "mtime_ns": str(stat.st_mtime_ns),
+    from capture.source import recording_stamp
+
+    size, mtime_ns = recording_stamp(recording)
+    return {"size": str(size), "mtime_ns": str(mtime_ns),
             **{name: str(value) for name, value in params.items()}}
 
 
@@ -147,21 +149,21 @@ def load_cached_frameset(path: Path, key: dict[str, str]) -> FrameSet | None:
 def frameset_for_recording(recording: str | Path, *, frames: Sequence[int] | None = None, max_points: int = 4000,
                            reuse: bool = True, progress: Callable[[int, int | None], None] | None = None,
                            should_stop: Callable[[], bool] | None = None) -> FrameSet:
-    """The FrameSet of a k4a recording's ``frames`` (indices, ascending; default every frame),
-    from its cache when still valid.
+    """The FrameSet of a recording's ``frames`` (indices, ascending; default every frame),
+    from its cache when still valid; any recording :func:`capture.source.open_recording` reads.
 
     The cache (``NAME.frames.npz``) is rebuilt when the recording, the frames or
     ``max_points`` change. Raises CaptureError for unreadable recordings, frames outside
     the recording and when none of the frames shows a person.
     """
-    from capture.mkv_reader import MkvReader
+    from capture.source import open_recording
 
     path = Path(recording)
     key = recording_key(path, max_points=max_points, normal_window=NORMAL_WINDOW, frames=_frames_key(frames))
     cached = load_cached_frameset(frameset_path(path), key) if reuse else None
     if cached is not None:
         return cached
-    with MkvReader(path) as reader:
+    with open_recording(path) as reader:
         chosen = reader if frames is None else (reader.frame(int(index)) for index in frames)
         total = reader.frame_count if frames is None else len(frames)
         frameset = build_frameset(chosen, reader.calibration, max_points=max_points, total=total,

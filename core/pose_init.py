@@ -176,8 +176,9 @@ def load_cached(recording: str | os.PathLike, frames: range | None = None) -> Po
 
 
 def _file_stamp(path: Path) -> tuple[int, int]:
-    info = path.stat()
-    return info.st_size, info.st_mtime_ns
+    from capture.source import recording_stamp
+
+    return recording_stamp(path)
 
 
 # ---------------------------------------------------------------------------- fitting
@@ -186,7 +187,8 @@ def fit_recording_poses(path: str | os.PathLike, *, device: str | torch.device =
                         should_stop: Callable[[], bool] | None = None, reuse: bool = True,
                         options: PoseFitOptions | None = None, keypoints: KeypointSource | None = None,
                         detect_keypoints: bool = True) -> PoseTrack:
-    """Fit (or reuse) the poses of a k4a recording and save them as ``F.poses.npz`` beside it.
+    """Fit (or reuse) the poses of a recording and save them as ``F.poses.npz`` beside it
+    (any recording :func:`capture.source.open_recording` reads: ``.mkv``, ``.bag``, a folder).
 
     ``frames``: which frames (default all); ``progress(done, total)`` after each batch;
     ``should_stop()`` polled between batches: True ends early and returns the frames done so
@@ -195,12 +197,12 @@ def fit_recording_poses(path: str | os.PathLike, *, device: str | torch.device =
     frames' 2-D keypoints lifted by depth (:func:`core.keypoints.keypoint_source`, where installed).
     Raises :class:`PoseInitError` (a CaptureError) when no frame can be fitted.
     """
-    from capture.mkv_reader import MkvReader
+    from capture.source import open_recording
 
     path = Path(path)
-    if not path.is_file():
-        raise PoseInitError(f"{path} does not exist; give the path of a .mkv recording.")
-    with MkvReader(path) as reader:
+    if not path.exists():
+        raise PoseInitError(f"{path} does not exist; give the path of a .mkv or .bag recording or an RGB-D folder.")
+    with open_recording(path) as reader:
         selected = _checked_frames(frames, reader.frame_count, path)
         if reuse and (cached := load_cached(path, selected)) is not None:
             return cached
@@ -221,10 +223,10 @@ def recording_observations(path: str | os.PathLike, frame_indices: Sequence[int]
                            options: PoseFitOptions | None = None) -> list[Observation | None]:
     """The pose fit's observations of the given frames of a k4a recording (None where a frame
     shows no person), each frame's points subsampled as the tracker's forward pass did."""
-    from capture.mkv_reader import MkvReader
+    from capture.source import open_recording
 
     options = options or PoseFitOptions()
-    with MkvReader(Path(path)) as reader:
+    with open_recording(Path(path)) as reader:
         return [_observe((reader.frame(int(index)), reader.calibration), int(index), options, torch.device(device),
                          None, None)[0] for index in frame_indices]
 
