@@ -1,4 +1,4 @@
-"""Record any frame source to an Azure Kinect ``.mkv``, safely.
+"""Record any frame source to an Azure Kinect ``.mkv`` (or a RealSense ``.bag``), safely.
 
 :func:`record` streams frames from a :class:`~capture.source.FrameSource` into an
 :class:`~capture.mkv_writer.MkvWriter` (MJPG colour, the source's calibration), one frame
@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from capture.frames import RGBDFrame
+from capture.frames import CaptureError, RGBDFrame
 from capture.mkv_writer import MkvWriter
 from capture.source import FrameSource
 
@@ -74,6 +74,9 @@ def record(source: FrameSource, path: str | os.PathLike, *, seconds: float | Non
     """Record ``source`` to ``path`` until a limit, a stop request or its end.
 
     Args:
+        path: a ``.mkv`` (k4a layout; the source's modes must be k4a modes: Azure Kinect,
+            Femto) or a ``.bag`` (RealSense layout; any sensor whose distortion is
+            Brown-Conrady or none).
         seconds: recording length in device time (``round(seconds * fps)`` frames when
             none are dropped).
         max_frames: stop after this many frames.
@@ -84,22 +87,37 @@ def record(source: FrameSource, path: str | os.PathLike, *, seconds: float | Non
     The source's ``tags`` (when it has them, e.g. a replayed recording) are carried over.
     The source is not closed here: whoever opened it closes it.
     """
-    tags = getattr(source, "tags", None)
     drops = _DropCounter(source.fps)
+    written = [0]
+
+    def frames():
+        for frame in source:
+            if should_stop is not None and should_stop():
+                return
+            if seconds is not None and drops.reached(frame.timestamp_us, seconds):
+                return
+            yield frame
+            written[0] += 1
+            drops.add(frame.timestamp_us)
+            if on_frame is not None:
+                on_frame(frame, written[0])
+            if max_frames is not None and written[0] >= max_frames:
+                return
+
+    if Path(path).suffix.lower() == ".bag":
+        from capture.realsense_bag import write_realsense_bag
+
+        write_realsense_bag(path, source.calibration, frames(), fps=source.fps, device_name=source.calibration.sensor)
+        return RecordingSummary(Path(path), written[0], drops.dropped, drops.duration_s())
+    if not source.calibration.is_k4a:
+        raise CaptureError(f"A {source.calibration.sensor} records {source.calibration.depth_mode} depth, which is "
+                           f"not an Azure Kinect mode; record it to a .bag instead of {Path(path).name}.")
+    tags = getattr(source, "tags", None)
     writer = MkvWriter(path, source.calibration, source.fps, color_format="MJPG", write_ir=True,
                        tags=dict(tags) if isinstance(tags, dict) else None)
     try:
-        for frame in source:
-            if should_stop is not None and should_stop():
-                break
-            if seconds is not None and drops.reached(frame.timestamp_us, seconds):
-                break
+        for frame in frames():
             writer.write(frame)
-            drops.add(frame.timestamp_us)
-            if on_frame is not None:
-                on_frame(frame, writer.frames_written)
-            if max_frames is not None and writer.frames_written >= max_frames:
-                break
     finally:
         writer.close()
     return RecordingSummary(Path(path), writer.frames_written, drops.dropped, drops.duration_s())

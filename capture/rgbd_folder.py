@@ -114,7 +114,7 @@ class RGBDFolder(IndexedRecording):
 def to_millimetres(raw: np.ndarray, depth_scale_m: float) -> np.ndarray:
     """Raw depth units → uint16 mm (rounded; beyond 65.535 m or non-finite → 0). Exact when
     the unit is already 1 mm."""
-    if abs(depth_scale_m - 0.001) < 1e-12:
+    if abs(depth_scale_m - 0.001) < 1e-9:
         return np.ascontiguousarray(raw, np.uint16)
     mm = np.rint(raw.astype(np.float64) * (depth_scale_m * 1000.0))
     mm[~np.isfinite(mm) | (mm > 65535) | (mm < 0)] = 0
