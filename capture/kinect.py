@@ -14,6 +14,7 @@ Modes are named as in k4arecorder files and our calibration tables (``NFOV_UNBIN
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from types import ModuleType
 from typing import Callable, Iterator
@@ -54,7 +55,19 @@ def kinect_status() -> tuple[bool, str]:
     count = pyk4a.connected_device_count()
     if count < 1:
         return False, PLUG_IN_HINT
+    if k4a_device_name() != "Azure Kinect":
+        return True, f"{count} Femto{'s are' if count > 1 else ' is'} connected through Orbbec's K4A wrapper."
     return True, f"{count} Azure Kinect{'s are' if count > 1 else ' is'} connected."
+
+
+def k4a_device_name() -> str:
+    """What pyk4a drives: ``Azure Kinect``, or ``Femto (Orbbec K4A wrapper)`` when the k4a
+    library it loaded is Orbbec's wrapper (:func:`capture.orbbec.k4a_backend`). We never call
+    the k4a transformation functions (which fail through the wrapper): points, registration
+    and undistortion come from the raw calibration, the same code for both."""
+    from capture.orbbec import ORBBEC_WRAPPER, k4a_backend
+
+    return "Femto (Orbbec K4A wrapper)" if k4a_backend() == ORBBEC_WRAPPER else "Azure Kinect"
 
 
 def kinect_config(pyk4a: ModuleType, depth_mode: str, color_mode: str, fps: int):
@@ -143,7 +156,8 @@ class KinectSource:
         self._color_format = color_mode.rsplit("_", 1)[0]
         self._device = _open_device(self._pyk4a, config, device_id)
         try:
-            self.calibration = Calibration.from_k4a_json(self._device.calibration_raw, depth_mode, color_mode)
+            self.calibration = replace(Calibration.from_k4a_json(self._device.calibration_raw, depth_mode, color_mode),
+                                       sensor=k4a_device_name())
         except (CaptureError, self._pyk4a.K4AException) as error:
             self.close()
             raise CaptureError(f"Could not read the calibration of Azure Kinect {device_id} ({error}).") from None
