@@ -149,7 +149,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
             bar.refresh()
 
         summary = write_synthetic_capture(args.out, subject=args.subject, motion=motion, num_frames=frames,
-                                          fps=args.fps, seed=args.seed, noise=not args.clean, progress=progress)
+                                          fps=args.fps, seed=args.seed, noise=not args.clean, progress=progress,
+                                          sensor=args.sensor)
     print(f"wrote {summary.path} ({summary.frames} frames, {summary.duration_s:.2f} s) "
           f"and its ground truth in {summary.ground_truth}")
     return 0
@@ -451,7 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--fps", type=int, choices=(5, 15, 30), default=30)
     synth.add_argument("--seed", type=check.integer(0, 2**32 - 1), default=0)
     synth.add_argument("--clean", action="store_true", help="no sensor noise")
-    synth.add_argument("--out", type=check.output_file(".mkv"), required=True)
+    synth.add_argument("--sensor", choices=("kinect", "femto_bolt", "d435"), default="kinect",
+                       help="the camera imitated: its resolution, intrinsics and noise (d435 writes a .bag)")
+    synth.add_argument("--out", type=check.output_file(".mkv", ".bag"), required=True)
     synth.add_argument("--quiet", action="store_true")
     synth.set_defaults(run=cmd_synth)
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterator
 
@@ -42,6 +42,7 @@ import open3d as o3d
 
 from capture.calibration import Calibration, CameraIntrinsics, kinect_like_calibration
 from capture.frames import CaptureError, RGBDFrame
+from capture.sensors import sensor_model
 from capture.subjects import BodyPose, BodySubject, MeshSequence, SubjectMesh, garments_for
 from capture.synthetic_noise import SensorNoise, noisy_color, noisy_depth_mm
 from core.motion import Motion
@@ -491,8 +492,12 @@ def ground_truth_folder(recording: str | os.PathLike) -> Path:
 def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", motion: str | Motion = "turn", *,
                             num_frames: int | None = None, fps: int = 30, seed: int = 0, noise: bool = True,
                             phenotype: dict[str, float] | None = None, resolution: int = 256,
-                            progress: Callable[[int, int], None] | None = None) -> SynthSummary:
+                            progress: Callable[[int, int], None] | None = None,
+                            sensor: str = "kinect") -> SynthSummary:
     """Render a synthetic capture to ``out_mkv`` (Azure Kinect layout) and its ground truth.
+
+    ``sensor``: the camera imitated (:data:`capture.sensors.SENSORS`: ``kinect``, ``femto_bolt``
+    to a k4a ``.mkv``; ``d435`` to a RealSense ``.bag``; the path's suffix must match).
 
     ``subject``: a name of :data:`capture.subjects.SUBJECTS` (``body``, ``skirt``, ``top``,
     ``trousers``, ``outfit``); ``motion``: a shipped motion, ``"routine"`` (turning while
@@ -509,9 +514,21 @@ def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", 
     out = Path(out_mkv)
     if not out.parent.is_dir():
         raise CaptureError(f"Cannot write {out}: the folder {out.parent} does not exist.")
+    model = sensor_model(sensor)
+    if out.suffix.lower() != model.suffix:
+        raise CaptureError(f"A synthetic {model.title} capture is written as a {model.suffix}; "
+                           f"name it {out.stem}{model.suffix} instead of {out.name}.")
     body = BodySubject(motion, phenotype, garments_for(subject), num_frames, fps, seed, resolution)
-    source = SyntheticSource(body, fps=fps, seed=seed, noise=None if noise else SensorNoise.none())
+    if sensor == "kinect":  # exactly the renderer's defaults, so Kinect captures stay bit-identical
+        source = SyntheticSource(body, fps=fps, seed=seed, noise=None if noise else SensorNoise.none())
+    else:
+        sensor_noise = model.noise()
+        clean = replace(SensorNoise.none(), min_range_m=sensor_noise.min_range_m, max_range_m=sensor_noise.max_range_m)
+        source = SyntheticSource(body, fps=fps, seed=seed, noise=sensor_noise if noise else clean,
+                                 calibration=model.calibration())
     writer = _GroundTruthWriter(ground_truth_folder(out), source, subject, motion)
+    if sensor != "kinect":
+        writer.meta["sensor"] = sensor
     total = len(source)
 
     def on_frame(frame: RGBDFrame, written: int) -> None:
@@ -572,7 +589,7 @@ class _GroundTruthWriter:
 def load_ground_truth(folder: str | os.PathLike) -> GroundTruthSequence:
     """Read a ground-truth folder written by :func:`write_synthetic_capture` (``F_gt/`` or ``F.mkv``)."""
     folder = Path(folder)
-    if folder.suffix.lower() == ".mkv":
+    if folder.suffix.lower() in (".mkv", ".bag"):
         folder = ground_truth_folder(folder)
     needed = [folder / name for name in ("poses.npz", "faces.npy", "vertices.npy", "meta.json")]
     missing = [path.name for path in needed if not path.is_file()]

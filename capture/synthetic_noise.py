@@ -12,6 +12,14 @@ The model follows what an Azure Kinect's depth images show (NFOV unbinned):
 * depth quantised to whole millimetres (uint16, 0 = no measurement);
 * mild Gaussian noise on the colour image.
 
+An active-stereo camera (RealSense D400) is the same model with its own terms switched
+on (:meth:`SensorNoise.d435`, reasons in ``docs/sensors.md``): σ = z² σ_d / (f B) from a
+sub-pixel disparity error σ_d, spatially correlated over the matching window
+(``correlation_px``), depth quantised in disparity steps (``disparity_step_px``), and the
+occlusion band left of every foreground edge that the second imager, ``baseline_m`` to the
+right, cannot see. With those terms at 0 (the default) nothing else changes and no extra
+random number is drawn: ToF renders stay bit-identical.
+
 Every random draw comes from the generator the caller passes in, in a fixed order, so
 the same seed gives bit-identical frames.
 """
@@ -58,6 +66,32 @@ class SensorNoise:
     min_range_m: float = 0.5
     max_range_m: float = 3.86
     color_sigma: float = 2.0
+    baseline_m: float = 0.0
+    """Stereo baseline to the second imager, +x (m); 0: no occlusion band (ToF)."""
+    focal_px: float = 0.0
+    """The depth camera's focal length (px) for the disparity terms."""
+    disparity_step_px: float = 0.0
+    """Depth quantised to this disparity step (px; D400: 1/32 sub-pixel); 0: off."""
+    correlation_px: float = 0.0
+    """σ (px) of the Gaussian blur that correlates the depth noise over the stereo
+    matching window; 0: independent per pixel."""
+
+    @staticmethod
+    def d435(focal_px: float) -> SensorNoise:
+        """An Intel RealSense D435 at 848×480 (active IR stereo, 50 mm baseline): σ_d = 0.08 px,
+        so σ = z² · 0.08 / (f · 0.05 m) (≈ 3.8 mm at 1 m for f = 426 px), little dependence on
+        the incidence angle, fewer mixed pixels than ToF, 0.28–10 m."""
+        sigma_at_1m_mm = 1000.0 * 0.08 / (focal_px * 0.050)
+        return SensorNoise(sigma_at_1m_mm=sigma_at_1m_mm, sigma_distance_exponent=2.0, incidence_noise=0.25,
+                           grazing_start_deg=75.0, grazing_end_deg=88.0, edge_dropout=0.2, flying_pixel=0.1,
+                           random_dropout=0.004, min_range_m=0.28, max_range_m=10.0, color_sigma=2.0,
+                           baseline_m=0.050, focal_px=focal_px, disparity_step_px=1 / 32, correlation_px=1.5)
+
+    @staticmethod
+    def femto_bolt() -> SensorNoise:
+        """An Orbbec Femto Bolt, NFOV unbinned: the Azure Kinect's ToF noise (the same depth
+        module and specification) with its longer range, 0.25–5.46 m."""
+        return SensorNoise(min_range_m=0.25, max_range_m=5.46)
 
     @staticmethod
     def none() -> SensorNoise:
@@ -100,15 +134,53 @@ def noisy_depth_mm(z_m: np.ndarray, cos_incidence: np.ndarray, ray_length: np.nd
     flying = edge & np.isfinite(far) & (edge_draw >= noise.edge_dropout) & (
         edge_draw < noise.edge_dropout + noise.flying_pixel)
     z[flying] = near[flying] + mix[flying] * (far[flying] - near[flying])
+    if noise.correlation_px > 0:
+        gaussian = _correlated_normal(z_m.shape, noise.correlation_px, rng).ravel()[pixels]
     z += _sigma_m(z, cos, noise) * gaussian / ray_length.ravel()[pixels]
+    if noise.disparity_step_px > 0 and noise.focal_px > 0 and noise.baseline_m > 0:
+        z = _disparity_quantised(z, noise)
 
     missing = edge & (edge_draw < noise.edge_dropout)
+    if noise.baseline_m > 0 and noise.focal_px > 0:
+        missing |= _stereo_occluded(z_m, noise).ravel()[pixels]
     missing |= grazing_draw < _grazing_dropout_probability(cos, noise)
     missing |= dropout_draw < noise.random_dropout
     missing |= (z < noise.min_range_m) | (z > noise.max_range_m)
     depth_mm = np.zeros(z_m.size, np.uint16)
     depth_mm[pixels[~missing]] = np.rint(z[~missing] * 1000.0)  # within range, so within uint16
     return depth_mm.reshape(z_m.shape)
+
+
+def _correlated_normal(shape: tuple[int, int], sigma_px: float, rng: np.random.Generator) -> np.ndarray:
+    """``shape`` standard normal noise correlated over ``sigma_px`` pixels (unit variance kept:
+    the blurred field is divided by the blur kernel's L2 norm)."""
+    field = ndimage.gaussian_filter(rng.standard_normal(shape), sigma_px, mode="nearest")
+    radius = int(4 * sigma_px + 0.5)
+    kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_px) ** 2)
+    kernel /= kernel.sum()
+    return field / np.sum(kernel**2)  # 2-D kernel norm = (1-D norm)², so this is the 2-D std
+
+
+def _disparity_quantised(z: np.ndarray, noise: SensorNoise) -> np.ndarray:
+    """Depth ``z`` (m) rounded to the nearest whole disparity step: z = f B / d."""
+    fb = noise.focal_px * noise.baseline_m
+    steps = np.maximum(np.rint(fb / np.maximum(z, 1e-6) / noise.disparity_step_px), 1.0)
+    return fb / (steps * noise.disparity_step_px)
+
+
+def _stereo_occluded(z_m: np.ndarray, noise: SensorNoise) -> np.ndarray:
+    """Pixels the second imager (``baseline_m`` along +x) cannot see: ``(h, w)`` bool.
+
+    A point at column u and depth z lands at ``u − f B / z`` in the second image; when a pixel
+    further right lands at or left of it, that nearer surface hides it. This is the band of
+    missing depth left of every foreground edge of a D400 (width f B (1/z_near − 1/z_far) px).
+    """
+    u = np.arange(z_m.shape[1], dtype=np.float64)[None, :]
+    with np.errstate(divide="ignore"):
+        x_right = u - noise.focal_px * noise.baseline_m / np.where(np.isfinite(z_m), z_m, np.inf)
+    after = np.minimum.accumulate(x_right[:, ::-1], axis=1)[:, ::-1]  # min over columns ≥ u
+    right_of = np.concatenate([after[:, 1:], np.full((z_m.shape[0], 1), np.inf)], axis=1)
+    return np.isfinite(z_m) & (right_of < x_right - 0.25)
 
 
 def _discontinuities(z: np.ndarray, jump_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
