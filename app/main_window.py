@@ -41,6 +41,7 @@ from app.views.viewport import Open3DViewport
 from app.workers import (AnimateTask, CallTask, CloudTask, ExportTask, FitResult, FitTask, FramePacket, FrameStream, PoseTask,
                          RecordTask, ReplayTask, SourceFactory, Task)
 from capture.kinect import kinect_status
+from capture.source import RECORDING_SUFFIXES
 from capture.recording import RecordingSummary
 
 if TYPE_CHECKING:  # core.fit loads torch: the fit worker imports it, the window never needs to
@@ -65,12 +66,45 @@ def synthetic_factory(num_frames: int, fps: int) -> SourceFactory:
 
 
 def kinect_factory(fps: int) -> SourceFactory:
-    """Opens the first Azure Kinect in NFOV unbinned depth and 720p MJPG colour."""
+    """Opens the first Azure Kinect (or Femto through Orbbec's K4A wrapper) in NFOV unbinned
+    depth and 720p MJPG colour."""
     def open_source():
         from capture.kinect import KinectSource
 
         return KinectSource(fps=fps)
     return open_source
+
+
+def orbbec_factory(fps: int) -> SourceFactory:
+    """Opens the first Femto through pyorbbecsdk in NFOV unbinned depth and 720p colour."""
+    def open_source():
+        from capture.orbbec import OrbbecSource
+
+        return OrbbecSource(fps=fps)
+    return open_source
+
+
+def realsense_factory(fps: int) -> SourceFactory:
+    """Opens the first RealSense at 848×480 depth and 720p colour."""
+    def open_source():
+        from capture.realsense import RealSenseSource
+
+        return RealSenseSource(fps=fps)
+    return open_source
+
+
+LIVE_FACTORIES: dict[SourceKind, Callable[[int], SourceFactory]] = {
+    SourceKind.KINECT: kinect_factory, SourceKind.ORBBEC: orbbec_factory, SourceKind.REALSENSE: realsense_factory}
+CAMERA_TITLES = {SourceKind.ORBBEC: "Orbbec Femto (live)", SourceKind.REALSENSE: "Intel RealSense (live)"}
+
+
+def camera_statuses() -> list[tuple[str, str, bool, str]]:
+    """The live cameras besides the Kinect for the source picker: ``(name, label, available, reason)``."""
+    from capture.orbbec import orbbec_status
+    from capture.realsense import realsense_status
+
+    return [(SourceKind.ORBBEC.value, CAMERA_TITLES[SourceKind.ORBBEC], *orbbec_status()),
+            (SourceKind.REALSENSE.value, CAMERA_TITLES[SourceKind.REALSENSE], *realsense_status())]
 
 
 class MessageBanner(QFrame):
@@ -184,7 +218,8 @@ class MainWindow(QMainWindow):
     # ------------------------------------------------------------------ construction
     def _build_views(self) -> None:
         available, reason = kinect_status()
-        self.source_panel = SourcePanel(available, reason)
+        label = "Femto via K4A wrapper (live)" if "K4A wrapper" in reason else "Azure Kinect (live)"
+        self.source_panel = SourcePanel(available, reason, cameras=camera_statuses(), kinect_label=label)
         self.record_panel = RecordPanel()
         self.pose_panel = PosePanel()
         self.fit_panel = FitPanel()
@@ -231,7 +266,9 @@ class MainWindow(QMainWindow):
 
         self.source_panel.synthetic_requested.connect(self.start_synthetic)
         self.source_panel.kinect_requested.connect(self.start_kinect)
+        self.source_panel.camera_requested.connect(lambda name: self.start_camera(SourceKind(name)))
         self.source_panel.open_requested.connect(self.choose_recording)
+        self.source_panel.folder_requested.connect(self.choose_folder)
         self.source_panel.recent_requested.connect(self.open_recording)
         self.record_panel.record_requested.connect(self.start_recording)
         self.record_panel.stop_requested.connect(self.stop_recording)
@@ -295,15 +332,27 @@ class MainWindow(QMainWindow):
         self._replace_stream(lambda: FrameStream(kinect_factory(self.record_panel.selected_fps())),
                              SourceKind.KINECT, "Azure Kinect (live).")
 
+    def start_camera(self, kind: SourceKind) -> None:
+        """Live preview of a Femto (pyorbbecsdk) or a RealSense (pyrealsense2)."""
+        self._replace_stream(lambda: FrameStream(LIVE_FACTORIES[kind](self.record_panel.selected_fps())),
+                             kind, f"{CAMERA_TITLES[kind]}.")
+
     def choose_recording(self) -> None:
-        """Ask for a ``.mkv`` with the file dialog, then open it."""
-        path, _ = QFileDialog.getOpenFileName(self, "Open an Azure Kinect recording", str(self.settings.last_open_folder),
-                                              "Azure Kinect recordings (*.mkv);;All files (*)")
+        """Ask for a ``.mkv`` or ``.bag`` with the file dialog, then open it."""
+        path, _ = QFileDialog.getOpenFileName(self, "Open a recording", str(self.settings.last_open_folder),
+                                              "RGB-D recordings (*.mkv *.bag);;All files (*)")
+        if path:
+            self.open_recording(path)
+
+    def choose_folder(self) -> None:
+        """Ask for an RGB-D image folder (TUM, Open3D, pina_rgbd.json), then open it."""
+        path = QFileDialog.getExistingDirectory(self, "Open an RGB-D image folder", str(self.settings.last_open_folder))
         if path:
             self.open_recording(path)
 
     def open_recording(self, path: str | Path) -> None:
-        """Replay a k4a ``.mkv``; problems with the file appear in the error banner."""
+        """Replay a recording (``.mkv``, ``.bag`` or an RGB-D folder); problems with it appear
+        in the error banner."""
         path = Path(path)
         self.settings.last_open_folder = path.parent
         self._replace_stream(lambda: ReplayTask(path), SourceKind.RECORDING, f"Opening {path.name}…")
@@ -497,11 +546,11 @@ class MainWindow(QMainWindow):
 
     def _start_recorder(self) -> None:
         seconds, fps = self.settings.record_seconds, self.settings.record_fps
-        if self.source_kind == SourceKind.KINECT:
-            factory = kinect_factory(fps)
+        if self.source_kind in LIVE_FACTORIES:
+            factory = LIVE_FACTORIES[self.source_kind](fps)
         else:
             factory = synthetic_factory(max(1, round(seconds * fps)), fps)
-        path = _new_recording_path(self.settings.recordings_folder)
+        path = _new_recording_path(self.settings.recordings_folder, self.source_kind.recording_suffix)
         self._progress = RecordingProgress(fps, seconds)
         self._recorder = RecordTask(factory, path, seconds)
         self._recorder.progress.connect(self._on_record_progress)
@@ -1048,19 +1097,21 @@ def _shipped_motions(_cancelled: Callable[[], bool]) -> list[str]:
 
 
 def _dropped_recording(event: QDragEnterEvent | QDropEvent) -> Path | None:
-    """The first local ``.mkv`` among the dragged URLs, if any."""
+    """The first local ``.mkv``, ``.bag`` or folder (an RGB-D sequence) among the dragged URLs, if any."""
     for url in event.mimeData().urls():
-        if url.isLocalFile() and url.toLocalFile().lower().endswith(".mkv"):
-            return Path(url.toLocalFile())
+        if url.isLocalFile():
+            path = Path(url.toLocalFile())
+            if path.suffix.lower() in RECORDING_SUFFIXES or path.is_dir():
+                return path
     return None
 
 
-def _new_recording_path(folder: Path) -> Path:
-    """``folder/capture-YYYYmmdd-HHMMSS.mkv``, with ``-2``, ``-3``… when that name is taken."""
+def _new_recording_path(folder: Path, suffix: str = ".mkv") -> Path:
+    """``folder/capture-YYYYmmdd-HHMMSS.mkv`` (or ``.bag``), with ``-2``, ``-3``… when that name is taken."""
     stem = time.strftime("capture-%Y%m%d-%H%M%S")
-    path, n = folder / f"{stem}.mkv", 2
+    path, n = folder / f"{stem}{suffix}", 2
     while path.exists():
-        path, n = folder / f"{stem}-{n}.mkv", n + 1
+        path, n = folder / f"{stem}-{n}{suffix}", n + 1
     return path
 
 

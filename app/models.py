@@ -33,12 +33,20 @@ class SourceKind(enum.Enum):
     NONE = "none"
     SYNTHETIC = "synthetic"
     KINECT = "kinect"
+    ORBBEC = "orbbec"
+    REALSENSE = "realsense"
     RECORDING = "recording"
 
     @property
     def is_live(self) -> bool:
         """Live sources can be recorded; a recording can only be replayed."""
-        return self in (SourceKind.SYNTHETIC, SourceKind.KINECT)
+        return self in (SourceKind.SYNTHETIC, SourceKind.KINECT, SourceKind.ORBBEC, SourceKind.REALSENSE)
+
+    @property
+    def recording_suffix(self) -> str:
+        """What a recording of this source is written as: a RealSense's modes are not k4a
+        modes, so it records to a ``.bag``; every other source to a k4a ``.mkv``."""
+        return ".bag" if self is SourceKind.REALSENSE else ".mkv"
 
 
 def add_recent(recent: list[str], path: str | Path, limit: int = MAX_RECENT_FILES) -> list[str]:
