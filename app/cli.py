@@ -61,11 +61,20 @@ def describe_recording(reader) -> str:
 
 
 def open_live_source(name: str, *, seconds: float, fps: int, seed: int):
-    """The frame source behind ``record --source``: the synthetic renderer or a Kinect."""
+    """The frame source behind ``record --source``: the synthetic renderer, a Kinect (or a Femto
+    through Orbbec's K4A wrapper), a Femto through pyorbbecsdk, or a RealSense."""
     if name == "synthetic":
         from capture.synthetic import SyntheticSource
 
         return SyntheticSource(num_frames=max(1, round(seconds * fps)), fps=fps, seed=seed)
+    if name == "orbbec":
+        from capture.orbbec import OrbbecSource
+
+        return OrbbecSource(fps=fps)
+    if name == "realsense":
+        from capture.realsense import RealSenseSource
+
+        return RealSenseSource(fps=fps)
     from capture.kinect import KinectSource, kinect_status
 
     available, reason = kinect_status()
@@ -391,7 +400,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"reusing {recording}")
     else:
         cmd_synth(argparse.Namespace(subject=args.subject, motion="routine", seconds=args.seconds, fps=args.fps,
-                                     seed=0, clean=False, out=recording, quiet=args.quiet, joint_map=None))
+                                     seed=0, clean=False, out=recording, quiet=args.quiet, joint_map=None, sensor="kinect"))
     code = cmd_fit(argparse.Namespace(file=recording, out=avatar, preset=args.preset, no_pose_opt=False,
                                       restart=False, **common))
     if code != 0:  # interrupted: the rest needs the avatar
@@ -420,12 +429,12 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("file", type=check.recording, help=RECORDING_HELP)
     info.set_defaults(run=cmd_info)
 
-    rec = sub.add_parser("record", help="record RGB-D frames to a k4a .mkv")
-    rec.add_argument("--source", choices=("synthetic", "kinect"), default="synthetic")
+    rec = sub.add_parser("record", help="record RGB-D frames to a k4a .mkv (a RealSense: to a .bag)")
+    rec.add_argument("--source", choices=("synthetic", "kinect", "orbbec", "realsense"), default="synthetic")
     rec.add_argument("--seconds", type=check.seconds, default=5.0)
     rec.add_argument("--fps", type=int, choices=(5, 15, 30), default=30)
     rec.add_argument("--seed", type=check.integer(0, 2**32 - 1), default=0, help="noise seed of the synthetic source")
-    rec.add_argument("--out", type=check.output_file(".mkv"), required=True)
+    rec.add_argument("--out", type=check.output_file(".mkv", ".bag"), required=True)
     rec.add_argument("--quiet", action="store_true", help="no progress bar")
     rec.set_defaults(run=cmd_record)
 
@@ -526,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(run=cmd_demo)
 
     gui = sub.add_parser("gui", help="open the PINA Studio window")
-    gui.add_argument("file", type=check.input_file("recording"), nargs="?", help="a k4a .mkv recording to replay")
+    gui.add_argument("file", type=check.recording, nargs="?", help="a recording to replay: " + RECORDING_HELP)
     gui.set_defaults(run=cmd_gui)
     return parser
 

@@ -323,3 +323,15 @@ def test_realsense_status_without_camera_or_library(fake_rs, monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)
     available, reason = realsense_status()
     assert not available and "pip install pina-studio[realsense]" in reason
+
+
+def test_cli_records_a_live_realsense_to_a_bag(fake_rs, tmp_path, capsys):
+    from app.cli import main
+
+    fake_rs([frameset(i) for i in range(40)])
+    out = tmp_path / "live.bag"
+    assert main(["record", "--source", "realsense", "--seconds", "0.5", "--out", str(out), "--quiet"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    with open_recording(out) as rec:
+        assert rec.frame_count == 15 and rec.calibration.color.inverse_brown_conrady
+        assert int(rec.frame(3).depth[0, 0]) == 1503

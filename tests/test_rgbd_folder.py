@@ -153,3 +153,17 @@ def test_an_rgbdframe_from_a_folder_is_the_common_type(tmp_path):
     write_open3d(tmp_path / "o3d", frames=1)
     assert isinstance(open_recording(tmp_path / "o3d").frame(0), RGBDFrame)
     assert kinect_like_calibration().is_k4a and not open_recording(tmp_path / "o3d").calibration.is_k4a
+
+
+def test_a_folders_stamp_changes_when_an_image_in_it_changes(tmp_path):
+    """Cached poses and FrameSets of a folder recording go stale when any image changes."""
+    import os
+
+    from capture.source import recording_stamp
+
+    write_open3d(tmp_path / "o3d", frames=2)
+    before = recording_stamp(tmp_path / "o3d")
+    image = tmp_path / "o3d" / "depth" / "000001.png"
+    cv2.imwrite(str(image), plane_depth_mm(z_mm=900))
+    os.utime(image, ns=(before[1] + 10**9, before[1] + 10**9))
+    assert recording_stamp(tmp_path / "o3d") != before
