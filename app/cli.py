@@ -400,7 +400,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"reusing {recording}")
     else:
         cmd_synth(argparse.Namespace(subject=args.subject, motion="routine", seconds=args.seconds, fps=args.fps,
-                                     seed=0, clean=False, out=recording, quiet=args.quiet, joint_map=None, sensor="kinect"))
+                                     seed=0, clean=False, out=recording, quiet=args.quiet, joint_map=None,
+                                     sensor="kinect"))
     code = cmd_fit(argparse.Namespace(file=recording, out=avatar, preset=args.preset, no_pose_opt=False,
                                       restart=False, **common))
     if code != 0:  # interrupted: the rest needs the avatar
