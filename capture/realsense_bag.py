@@ -93,7 +93,8 @@ class BagRecording(IndexedRecording):
             raise
         except Exception as error:  # a message that does not deserialise as its type says
             self._reader.close()
-            raise CaptureError(f"{self.path} has a damaged RealSense header ({type(error).__name__}: {error}).") from None
+            raise CaptureError(f"{self.path} has a damaged RealSense header "
+                               f"({type(error).__name__}: {error}).") from None
 
     # ----------------------------------------------------------------- layout
     def _one(self, topic: str):
@@ -104,7 +105,8 @@ class BagRecording(IndexedRecording):
         return None
 
     def _stream_prefix(self, kind: str) -> str | None:
-        found = sorted(m.group(0) for c in self._reader.connections if (m := _IMAGE.match(c.topic)) and m.group(3) == kind)
+        found = sorted(m.group(0) for c in self._reader.connections
+                       if (m := _IMAGE.match(c.topic)) and m.group(3) == kind)
         return found[0][: -len("/image/data")] if found else None
 
     def _read_layout(self) -> None:
@@ -124,7 +126,8 @@ class BagRecording(IndexedRecording):
         if not (np.isfinite(self.depth_scale_m) and self.depth_scale_m > 0):
             raise CaptureError(f"{self.path} says its depth units are {self.depth_scale_m} m; they must be positive.")
         self._depth_topic = [c for c in self._reader.connections if c.topic == depth_prefix + "/image/data"]
-        self._color_topic = [c for c in self._reader.connections if color_prefix and c.topic == color_prefix + "/image/data"]
+        self._color_topic = [c for c in self._reader.connections
+                             if color_prefix and c.topic == color_prefix + "/image/data"]
         self._depth_times = [time for _c, time, _raw in self._reader.messages(connections=self._depth_topic)]
         self._color_times = np.array([time for _c, time, _raw in self._reader.messages(connections=self._color_topic)],
                                      np.int64)
@@ -195,7 +198,8 @@ class BagRecording(IndexedRecording):
         time_ns = self._depth_times[index]
         message = self._image_at(self._depth_topic, time_ns)
         cam = self.calibration.depth
-        if message.encoding.lower() not in ("mono16", "16uc1", "z16") or (message.width, message.height) != (cam.width, cam.height):
+        size_ok = (message.width, message.height) == (cam.width, cam.height)
+        if message.encoding.lower() not in ("mono16", "16uc1", "z16") or not size_ok:
             raise CaptureError(f"Depth image {index} of {self.path} is {message.width}x{message.height} "
                                f"{message.encoding}, not {cam.width}x{cam.height} mono16.")
         data = np.asarray(message.data, np.uint8)
@@ -303,7 +307,8 @@ def _camera_info(types, cam: CameraIntrinsics, header):
     if any(cam.k[3:]) or cam.rational_6kt or cam.codx or cam.cody:
         raise CaptureError("A RealSense .bag stores five Brown-Conrady coefficients; this camera's rational "
                            "model cannot be written.")
-    model = "none" if not cam.has_distortion else ("inverse_brown_conrady" if cam.inverse_brown_conrady else "brown_conrady")
+    model = "none" if not cam.has_distortion else (
+        "inverse_brown_conrady" if cam.inverse_brown_conrady else "brown_conrady")
     K = np.array([cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1], np.float64)
     P = np.array([cam.fx, 0, cam.cx, 0, 0, cam.fy, cam.cy, 0, 0, 0, 1, 0], np.float64)
     roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)

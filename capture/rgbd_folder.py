@@ -272,7 +272,8 @@ def _open3d(folder: Path) -> RGBDFolder:
     intrinsics = brown_conrady(width, height, matrix[0, 0], matrix[1, 1], matrix[0, 2], matrix[1, 2])
     calibration = Calibration(intrinsics, intrinsics, np.eye(3), np.zeros(3), f"{width}x{height}",
                               f"RGB_{width}x{height}", sensor="RGB-D camera")
-    color_dir = next((folder / name for name in ("color", "image", "rgb") if (folder / name).is_dir()), folder / "color")
+    color_dir = next((folder / name for name in ("color", "image", "rgb") if (folder / name).is_dir()),
+                     folder / "color")
     fps = _fps(doc if "fps" in doc else None, json_path)
     frames = _paired_by_order(folder, _images(folder / "depth"), _images(color_dir), fps)
     scale = 1.0 / _number(doc, "depth_scale", json_path, 1000.0)

@@ -58,7 +58,8 @@ def d435_calibration() -> Calibration:
 
 SENSORS: dict[str, SensorModel] = {
     "kinect": SensorModel("kinect", "Azure Kinect", kinect_like_calibration, SensorNoise, ".mkv"),
-    "femto_bolt": SensorModel("femto_bolt", "Orbbec Femto Bolt", femto_bolt_calibration, SensorNoise.femto_bolt, ".mkv"),
+    "femto_bolt": SensorModel("femto_bolt", "Orbbec Femto Bolt", femto_bolt_calibration, SensorNoise.femto_bolt,
+                              ".mkv"),
     "d435": SensorModel("d435", "Intel RealSense D435", d435_calibration,
                         lambda: SensorNoise.d435(D435_DEPTH_FOCAL_PX), ".bag"),
 }
