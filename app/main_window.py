@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QCloseEvent, QDragEnterEvent, QDropEvent, QKeySequence
 from PySide6.QtWidgets import (QApplication, QFileDialog, QFrame, QHBoxLayout, QLabel, QMainWindow, QPushButton,
-                               QSplitter, QTabWidget, QVBoxLayout, QWidget)
+                               QScrollArea, QSplitter, QTabWidget, QVBoxLayout, QWidget)
 
 from app.models import (USER_PRESETS, AnimationClip, Countdown, FitFolderState, FitMonitor, RateMeter, RecordingInfo,
                         RecordingProgress, ReplayState, SkeletonTrack, SourceKind, canonical_to_view, color_pixels,
@@ -240,7 +240,11 @@ class MainWindow(QMainWindow):
         capture_layout.addWidget(self.pose_panel)
         capture_layout.addStretch(1)
         self.side_tabs = QTabWidget()
-        self.side_tabs.addTab(capture_tab, "Capture")
+        capture_scroll = QScrollArea()  # the cameras' reasons take room: scroll rather than clip them
+        capture_scroll.setWidget(capture_tab)
+        capture_scroll.setWidgetResizable(True)
+        capture_scroll.setFrameShape(QFrame.Shape.NoFrame)
+        self.side_tabs.addTab(capture_scroll, "Capture")
         self.side_tabs.addTab(self.fit_panel, "Fit")
         self.side_tabs.addTab(self.animate_panel, "Animate")
         self.side_tabs.addTab(self.export_panel, "Export")
