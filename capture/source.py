@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Iterator, Protocol, runtime_checkable
 
 from capture.calibration import Calibration
-from capture.frames import CaptureError, RGBDFrame
+from capture.frames import CaptureError, RGBDFrame, plural
 
 RECORDING_SUFFIXES = (".mkv", ".bag")
 """File suffixes :func:`open_recording` reads (besides folders)."""
@@ -108,8 +108,6 @@ class IndexedRecording:
         return 0.0 if not times else (times[-1] - times[0]) / 1e6 + 1.0 / max(self.fps, 1)
 
     def _check_index(self, index: int) -> None:
-        from capture.frames import plural
-
         if not 0 <= index < self.frame_count:
             raise CaptureError(f"{self.path} has {plural(self.frame_count, 'frame')}; there is no frame {index}.")
 
