@@ -31,7 +31,7 @@ import bisect
 import os
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import av
@@ -195,7 +195,8 @@ class MkvReader:
         # Without a colour track any colour mode will do; 720P keeps the calibration complete.
         color_mode = self.color_mode or "MJPG_720P"
         try:
-            return Calibration.from_k4a_json(bytes(attachment.data), self.depth_mode, color_mode)
+            calibration = Calibration.from_k4a_json(bytes(attachment.data), self.depth_mode, color_mode)
+            return replace(calibration, sensor=self.tags.get("PINA_SENSOR", calibration.sensor))
         except CaptureError as error:
             raise CaptureError(f"{str(error).rstrip('.')} in {self.path}.") from None
 

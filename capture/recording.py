@@ -23,6 +23,8 @@ from capture.frames import CaptureError, RGBDFrame
 from capture.mkv_writer import MkvWriter
 from capture.source import FrameSource
 
+SENSOR_TAG = "PINA_SENSOR"
+"""Global tag naming a recording's camera when it is not an Azure Kinect (e.g. ``Femto Bolt``)."""
 DROP_GAP_PERIODS = 1.5
 """A gap between consecutive timestamps longer than this many frame periods means frames
 were dropped; ``round(gap / period) - 1`` of them."""
@@ -112,9 +114,10 @@ def record(source: FrameSource, path: str | os.PathLike, *, seconds: float | Non
     if not source.calibration.is_k4a:
         raise CaptureError(f"A {source.calibration.sensor} records {source.calibration.depth_mode} depth, which is "
                            f"not an Azure Kinect mode; record it to a .bag instead of {Path(path).name}.")
-    tags = getattr(source, "tags", None)
-    writer = MkvWriter(path, source.calibration, source.fps, color_format="MJPG", write_ir=True,
-                       tags=dict(tags) if isinstance(tags, dict) else None)
+    tags = dict(getattr(source, "tags", None) or {})
+    if source.calibration.sensor != "Azure Kinect":  # a Femto: replay names it again (k4a tools ignore the tag)
+        tags[SENSOR_TAG] = source.calibration.sensor
+    writer = MkvWriter(path, source.calibration, source.fps, color_format="MJPG", write_ir=True, tags=tags or None)
     try:
         for frame in frames():
             writer.write(frame)

@@ -203,7 +203,7 @@ def test_femto_recording_replays_as_a_k4a_mkv(fake_ob, tmp_path):
         calibration = source.calibration
     assert summary.frames == 3
     with open_recording(path) as rec:
-        assert rec.frame_count == 3 and rec.depth_mode == "NFOV_UNBINNED"
+        assert rec.frame_count == 3 and rec.depth_mode == "NFOV_UNBINNED" and rec.calibration.sensor == "Femto Bolt"
         assert int(rec.frame(2).depth[10, 10]) == 1202
         for ours, back in ((calibration.depth, rec.calibration.depth), (calibration.color, rec.calibration.color)):
             assert (back.fx, back.fy, back.cx, back.cy) == pytest.approx((ours.fx, ours.fy, ours.cx, ours.cy), abs=1e-3)
