@@ -107,7 +107,7 @@ def test_own_json_round_trips_a_synthetic_capture_and_points_match(tmp_path, cap
 
 
 @pytest.mark.parametrize("breakage, words", [
-    ("empty", "not an RGB-D sequence folder"),
+    ("empty", "is a folder but not an RGB-D sequence"),
     ("no_intrinsics", "no camera_intrinsic.json"),
     ("bad_json", "not readable JSON"),
     ("count_mismatch", "3 depth images but 2 colour images"),
