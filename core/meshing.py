@@ -17,8 +17,12 @@ dense marching cubes at the same resolution wherever the band criterion holds.
 
 Grid: ``resolution`` cells per axis over ``bounds`` (so ``resolution + 1`` points, voxel =
 extent / resolution per axis); the mesh comes back in the frame and units of ``bounds``
-(metres) with outward faces. A surface that touches the box gives an open mesh: leave a
-margin of a few voxels. Memory: the finest grid is held densely, ``5 (resolution + 1)³``
+(metres) with outward faces. The mesh is always closed: where the field is inside (≤ 0) on
+the box's faces, the volume is padded by one outside layer before marching cubes, so the
+surface is capped half a voxel beyond the box instead of left open there (leave a margin of a
+few voxels all the same, or the cap is flat). Exact zeros are nudged outside, so that no
+surface passes through a grid point (a pinch there would join two sheets by a vertex).
+:func:`check_closed` says whether a mesh is closed and manifold. Memory: the finest grid is held densely, ``5 (resolution + 1)³``
 bytes (85 MB at 256, 675 MB at 512), plus a cell mask of ``resolution³`` bytes; a
 sphere filling the box peaks at 1.7 GB of memory and 11 s at 512³ on a 2-core CPU
 (4.8M of 135M points evaluated, 1.6M faces).
@@ -51,11 +55,62 @@ _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)],
 # mesh at 256^3 took 11-12 s in chunks of 32,768 points, 18-19 s in chunks of 262,144 (same values;
 # 1.3M points evaluated, one core), its posed mesh at 256^3 4.3-4.5 s instead of 5.1. A GPU wants large calls.
 CPU_CHUNK, CUDA_CHUNK = 32_768, 262_144
+MERGE_M = 1e-8  # vertices closer than this are one when checking a mesh (trimesh's merge tolerance)
+ZERO_NUDGE = 1e-3  # exact zeros of the field become this fraction of a voxel: vertices stay ≫ MERGE_M apart
 
 
 def default_chunk(device: torch.device | str) -> int:
     """SDF points per call on ``device`` (see ``CPU_CHUNK``)."""
     return CPU_CHUNK if torch.device(device).type == "cpu" else CUDA_CHUNK
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfaceCheck:
+    """Whether a triangle mesh bounds a volume, after merging vertices at the same position:
+    edges used by one face (``boundary_edges``: holes) or by more than two (``nonmanifold_edges``),
+    and the count of connected ``components``."""
+
+    boundary_edges: int
+    nonmanifold_edges: int
+    components: int
+
+    @property
+    def closed(self) -> bool:
+        """Watertight and edge-manifold: every edge is shared by exactly two faces."""
+        return self.boundary_edges == 0 and self.nonmanifold_edges == 0
+
+    def summary(self) -> str:
+        return (f"{self.boundary_edges} boundary edges, {self.nonmanifold_edges} non-manifold edges, "
+                f"{self.components} component{'s' if self.components != 1 else ''}")
+
+
+def check_closed(vertices: np.ndarray, faces: np.ndarray) -> SurfaceCheck:
+    """Check that the mesh (V, 3) metres, (F, 3) faces is closed and manifold: vertices at the
+    same position (to ``MERGE_M``, as trimesh's ``merge_vertices`` does) are merged first, as a
+    viewer or slicer would, and faces that merging collapses are dropped."""
+    vertices, faces = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0:
+        return SurfaceCheck(0, 0, 0)
+    faces = _merged_vertices(vertices)[faces]
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])]
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    count = int(faces.max()) + 1
+    _, uses = np.unique(edges[:, 0] * count + edges[:, 1], return_counts=True)
+    adjacency = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
+    labels = scipy.sparse.csgraph.connected_components(adjacency, directed=False)[1]
+    return SurfaceCheck(int((uses == 1).sum()), int((uses > 2).sum()), len(np.unique(labels[faces[:, 0]])))
+
+
+def _merged_vertices(vertices: np.ndarray) -> np.ndarray:
+    """(V,) for each vertex the index of its group of vertices at the same position (rounded to
+    ``MERGE_M``), by one lexicographic sort of the rounded coordinates."""
+    cells = np.round(vertices / MERGE_M).astype(np.int64)
+    order = np.lexsort(cells.T[::-1])
+    new_group = np.ones(len(order), dtype=bool)
+    new_group[1:] = (np.diff(cells[order], axis=0) != 0).any(axis=1)
+    groups = np.empty(len(order), dtype=np.int64)
+    groups[order] = np.cumsum(new_group) - 1
+    return groups
 
 
 @dataclasses.dataclass(frozen=True)
@@ -402,8 +457,23 @@ def _marching_cubes(volume: np.ndarray, origin: np.ndarray, voxel: np.ndarray) -
     """Zero-level triangles of the field (metres, outward faces) as float64 vertices and int64 faces."""
     if not (volume.min() < 0.0 < volume.max()):
         raise ValueError("the SDF has no zero level inside the bounds (it does not change sign on the grid)")
+    volume, origin = _closed_volume(volume, origin, voxel)
     vertices, faces, _, _ = skimage.measure.marching_cubes(volume, level=0.0, spacing=tuple(voxel))
     return vertices.astype(np.float64) + origin, faces.astype(np.int64)
+
+
+def _closed_volume(volume: np.ndarray, origin: np.ndarray, voxel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The field ready for a closed zero level, and its origin (metres): exact zeros nudged
+    outside, and, when some point on the box's faces is inside, one layer of outside values
+    around the box (origin one voxel lower), so the surface closes there. A field outside on
+    all the box's faces is returned as it is (its mesh does not change)."""
+    nudge = np.float32(ZERO_NUDGE * float(voxel.min()))
+    if (volume == 0.0).any():
+        volume = np.where(volume == 0.0, nudge, volume)
+    faces = (volume[0], volume[-1], volume[:, 0], volume[:, -1], volume[:, :, 0], volume[:, :, -1])
+    if min(float(face.min()) for face in faces) > 0.0:
+        return volume, origin
+    return np.pad(volume, 1, constant_values=np.float32(voxel.min())), origin - voxel
 
 
 def _gradient_normals(gradient: Gradient, vertices: np.ndarray, chunk: int, device: torch.device) -> np.ndarray:

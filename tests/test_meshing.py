@@ -13,7 +13,8 @@ import pytest
 import torch
 import trimesh
 
-from core.meshing import MiseStats, autograd_gradient, extract_mesh, extract_mesh_near, largest_component
+from core.meshing import (MiseStats, autograd_gradient, check_closed, extract_mesh, extract_mesh_near,
+                          largest_component)
 
 BOX = ((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5))
 RESOLUTION = 128
@@ -215,3 +216,37 @@ def test_a_gap_in_the_band_is_closed_not_flooded() -> None:
     gapped = extract_mesh_near(sdf, BOX, holed, resolution=RESOLUTION, dilation=0)
     assert len(gapped.faces) == len(whole.faces) and gapped.is_watertight
     assert gapped.metadata["mise"].evaluations < 1.2 * whole.metadata["mise"].evaluations
+
+
+def test_a_surface_leaving_the_box_is_closed_at_its_faces() -> None:
+    """A ball bulging out of the box's +x face (and one crossing all six faces) is
+    capped there instead of left open."""
+    for sdf in (sphere(0.3, (0.4, 0.0, 0.0)), sphere(0.55)):
+        mesh = extract_mesh(sdf, BOX, resolution=64)
+        check = check_closed(mesh.vertices, mesh.faces)
+        assert check.closed and check.components == 1, check.summary()
+        assert mesh.volume > 0 and mesh.vertices.max() <= 0.5 + 1.01 / 64
+    near = extract_mesh_near(sphere(0.3, (0.4, 0.0, 0.0)), BOX, sphere_points() * 0.75 + [0.4, 0.0, 0.0],
+                             resolution=64, dilation=1)
+    assert check_closed(near.vertices, near.faces).closed
+
+
+def test_exact_zeros_on_grid_points_do_not_pinch_the_surface() -> None:
+    """Two boxes touching along a face that lies on grid points: the shared zeros are nudged
+    outside, so no edge joins more than two faces."""
+    a, b = box((0.125, 0.125, 0.125), (-0.125, 0.0, 0.0)), box((0.125, 0.125, 0.125), (0.125, 0.0, 0.0))
+    mesh = extract_mesh(lambda p: torch.minimum(a(p), b(p)), BOX, resolution=32, keep_largest=False)
+    assert check_closed(mesh.vertices, mesh.faces).closed
+
+
+def test_check_closed_counts_holes_and_shared_edges() -> None:
+    ball = trimesh.creation.icosphere(subdivisions=2)
+    assert check_closed(ball.vertices, ball.faces).closed
+    opened = check_closed(ball.vertices, ball.faces[1:])
+    assert opened.boundary_edges == 3 and not opened.closed
+    split = ball.vertices[ball.faces].reshape(-1, 3)  # every face with vertices of its own: merged back
+    assert check_closed(split, np.arange(len(split)).reshape(-1, 3)).closed
+    fin = np.vstack([ball.faces, [[ball.faces[0, 0], ball.faces[0, 1], 0 if ball.faces[0, 0] and ball.faces[0, 1] else 5]]])
+    assert check_closed(ball.vertices, fin).nonmanifold_edges >= 1
+    two = check_closed(np.vstack([ball.vertices, ball.vertices + 3]), np.vstack([ball.faces, ball.faces + len(ball.vertices)]))
+    assert two.closed and two.components == 2
