@@ -8,6 +8,13 @@ lowest vertex of Anny's average body touches the floor y = 0 in every frame):
 - ``arm_raises``: 6 s, arms raised from the sides to overhead and back, twice.
 - ``squat``: 6 s, two squats with the arms coming forward; the feet stay put.
 - ``turn``: 12 s, one slow 360° turn about the vertical in an A-pose (the capture routine).
+- ``stride``: 4 s, long walking strides on the spot: one thigh 0.6 rad forward while the other
+  goes 0.45 rad back, then the other way round (held-out motion for loose garments).
+- ``high_knee``: 4 s, each knee in turn raised to hip height (thigh 1.6 rad forward).
+- ``sit``: 6 s, down into a sitting pose (thighs 1.45 rad forward, knees 1.6 bent, no chair) and
+  up again, twice; the feet stay put.
+
+``--only NAME ...`` writes just those (the others stay byte for byte as they are).
 """
 
 from __future__ import annotations
@@ -94,6 +101,40 @@ def squat() -> np.ndarray:
     return poses
 
 
+def stride() -> np.ndarray:
+    t = times(4.0)
+    swing = np.sin(2 * np.pi * 0.5 * t)  # one stride each way per second
+    poses = np.zeros((len(t), NUM_JOINTS, 3))
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        forward = np.maximum(0.0, sign * swing)
+        back = np.maximum(0.0, -sign * swing)
+        set_legs(poses, side, -0.6 * forward + 0.45 * back, 0.25 * forward + 0.5 * back, -0.1 * forward)
+    set_arms(poses, np.full_like(t, 1.25), -0.5 * swing, 0.5 * swing)
+    return poses
+
+
+def high_knee() -> np.ndarray:
+    t = times(4.0)
+    phase = 2 * np.pi * 0.5 * t
+    poses = np.zeros((len(t), NUM_JOINTS, 3))
+    for side, shift in (("left", 0.0), ("right", np.pi)):
+        lift = np.maximum(0.0, np.sin(phase + shift)) ** 1.5
+        set_legs(poses, side, -1.6 * lift, 1.8 * lift, -0.2 * lift)
+    set_arms(poses, np.full_like(t, 1.2), 0.3 * np.sin(phase), -0.3 * np.sin(phase))
+    return poses
+
+
+def sit() -> np.ndarray:
+    t = times(6.0)
+    depth = (1 - np.cos(2 * np.pi * t / 3.0)) / 2
+    poses = np.zeros((len(t), NUM_JOINTS, 3))
+    for side in ("left", "right"):
+        set_legs(poses, side, -1.45 * depth, 1.6 * depth, -0.1 * depth)
+    set_joint(poses, "spine1", rx(0.15 * depth))
+    set_arms(poses, np.full_like(t, A_POSE_DROP + 0.4 * depth), 0.5 * depth, 0.5 * depth)
+    return poses
+
+
 def turn() -> np.ndarray:
     t = times(12.0)
     poses = np.zeros((len(t), NUM_JOINTS, 3))
@@ -118,11 +159,15 @@ def grounded_trans(body: BodyModel, poses: np.ndarray, keep_feet: bool) -> np.nd
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=MOTIONS_DIR)
+    parser.add_argument("--only", nargs="+", default=None, help="write only these motions")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     body = BodyModel.load()
     for name, make, keep_feet in (("walk_in_place", walk_in_place, False), ("arm_raises", arm_raises, False),
-                                  ("squat", squat, True), ("turn", turn, False)):
+                                  ("squat", squat, True), ("turn", turn, False), ("stride", stride, False),
+                                  ("high_knee", high_knee, False), ("sit", sit, True)):
+        if args.only and name not in args.only:
+            continue
         poses = make()
         motion = Motion(poses, grounded_trans(body, poses, keep_feet), FPS, name)
         motion.save_npz(args.out / f"{name}.npz")

@@ -43,6 +43,7 @@ from scipy.spatial.transform import Rotation
 from core.body_sdf import BodySDF
 from core.files import write_atomic
 from core.frameset import FrameSet
+from core.loose import body_distance, garment_weights, looseness
 from core.pina import CanonicalBody, ModelConfig, PinaModel
 from core.pointcloud import SegmentationOptions
 
@@ -74,6 +75,7 @@ class LossWeights:
     top 0.879 → 0.881 → 0.874. Free 4 (:func:`_free_space_pools`): about what the points under
     a skirt's hem weighed when they were a share of the off-surface pool; 10 scored the same.
     Sole 30 (:func:`_sole_pool`): the off-surface term's weight, as its targets are the same body SDF.
+    Loose 10 (:mod:`core.loose`): the skinning regulariser's, as it is the same term away from the body.
     """
 
     sdf: float = 100.0
@@ -83,6 +85,7 @@ class LossWeights:
     sole: float = 30.0
     eikonal: float = 1.0
     skinning: float = 10.0
+    loose: float = 10.0
     smooth: float = 10.0
     depth: float = 3000.0
 
@@ -300,7 +303,18 @@ class _Sampler:
             "eik_points": self.canonical["uniform"][eik],
             "sole_points": self.sole_points[sole_rows], "sole_sdf": self.sole_sdf[sole_rows],
             "body_points": self.canonical["surface"][body], "body_weights": self.canonical["surface_weights"][body],
+            **self._loose_batch(body),
         }
+
+    def _loose_batch(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Canonical points away from the body with their target weights and looseness (for the
+        ``loose`` term), drawn by reusing the body rows (the random stream stays as it was)."""
+        pool = self.canonical["loose"]
+        if len(pool) == 0:
+            return {}
+        picked = rows % len(pool)
+        return {"loose_points": pool[picked], "loose_weights": self.canonical["loose_weights"][picked],
+                "looseness": self.canonical["looseness"][picked]}
 
     def state(self) -> torch.Tensor:
         return self.generator.get_state()
@@ -585,8 +599,9 @@ def _under_overhang(observed: np.ndarray, points: np.ndarray, up: np.ndarray,
 def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
                     generator: torch.Generator) -> dict[str, torch.Tensor]:
     """Canonical-space samples for pretraining and regularisers: near-surface and uniform
-    points with the body's SDF and diffused skinning weights (:func:`diffused_weights`);
-    surface points with the body's own weights. (Pretraining on the clothed body of the pose
+    points with the body's SDF and target skinning weights (:func:`core.loose.garment_weights`:
+    diffused near the body, smooth and body-wide away from it); surface points with the body's
+    own weights; the points away from the body (``loose``) with their targets and looseness. (Pretraining on the clothed body of the pose
     tracker instead, as the off-surface targets are, was worse: fast top 0.879 -> 0.868 IoU,
     trousers 0.841 -> 0.832.)"""
     vertices, faces, weights = body.vertices.cpu(), body.faces.cpu(), body.weights.cpu()
@@ -598,9 +613,12 @@ def _canonical_pool(body: CanonicalBody, model: PinaModel, count: int,
     uniform = low + (high - low) * torch.rand(count // 2, 3, generator=generator)
     points = torch.cat([near, uniform])
     sdf_scene = BodySDF(vertices, faces)
-    return {"points": points, "sdf": sdf_scene.signed_distance(points),
-            "weights": diffused_weights(points, vertices, weights),
-            "uniform": uniform, "surface": surface, "surface_weights": weights[surface_rows]}
+    targets = garment_weights(points, vertices, weights)
+    strength = torch.from_numpy(looseness(body_distance(points.numpy(), vertices.numpy()))).to(weights.dtype)
+    loose = strength > 0
+    return {"points": points, "sdf": sdf_scene.signed_distance(points), "weights": targets,
+            "uniform": uniform, "surface": surface, "surface_weights": weights[surface_rows],
+            "loose": points[loose], "loose_weights": targets[loose], "looseness": strength[loose]}
 
 
 def diffused_weights(points: torch.Tensor, vertices: torch.Tensor, vertex_weights: torch.Tensor, *,

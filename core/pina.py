@@ -19,6 +19,9 @@ eq. 9–12, per frame i):
   frame sees (not in the paper; see :func:`core.fit._sole_pool`),
 * ``eikonal``  ``(‖∇f_sdf(x_c)‖ − 1)²`` in canonical space,
 * ``skinning`` ``‖f_w(v) − w_body(v)‖²`` at the body's canonical surface (early only),
+* ``loose``    ``β(x) ‖f_w(x) − w_garment(x)‖²`` on canonical points away from the body, all
+  through stage 2: smooth, body-wide skinning where loose garments are (SkiRT's regulariser;
+  :mod:`core.loose`, not in the paper),
 * ``smooth``   ``‖δ_i − δ_{i+1}‖²`` between consecutive frames' pose corrections,
 * ``depth``    ``((J_j(θ_i + δ_i) − J_j(θ_i)) · r̂_j)²``: the corrected joints' drift from the
   tracked ones along their camera rays (not in the paper; see :meth:`PinaModel.depth_drift`).
@@ -144,7 +147,9 @@ class PinaModel(nn.Module):
         free space under hems, ``free_real`` (B, Q) bool those that are real; ``eik_points`` (K, 3)
         canonical samples; ``sole_points`` (S, 3) and ``sole_sdf`` (S,) canonical samples around the
         soles with their body SDF; ``body_points`` (L, 3), ``body_weights`` (L, 24) canonical body
-        surface samples with the body model's weights.
+        surface samples with the body model's weights; optionally ``loose_points`` (L, 3),
+        ``loose_weights`` (L, 24) and ``looseness`` (L,) canonical points away from the body with
+        their target weights (:func:`core.loose.garment_weights`) and how loose they are.
         """
         pose, trans = self.poses(batch["frames"])
         tfs = self.transforms(pose, trans)
@@ -173,6 +178,9 @@ class PinaModel(nn.Module):
             losses["sole"] = (sdf[len(eik_points):] - batch["sole_sdf"]).abs().mean()
             weights = self.skinning(batch["body_points"])
             losses["skinning"] = ((weights - batch["body_weights"]) ** 2).sum(-1).mean()
+            if "loose_points" in batch:
+                loose = self.skinning(batch["loose_points"])
+                losses["loose"] = (batch["looseness"] * ((loose - batch["loose_weights"]) ** 2).sum(-1)).mean()
         losses["smooth"] = self.smoothness()
         losses["depth"] = self.depth_drift(batch["frames"], pose, trans)
         return losses
