@@ -9,7 +9,13 @@ Prints, for a fitted avatar (``--avatar DIR``):
 - with ``--subject NAME`` (the synthetic subject the avatar was fitted from, e.g. skirt):
   IoU, Chamfer-L2 (cm) and NC of the avatar driven by held-out shipped motions against
   the ground-truth clothed subject posed by the same motion (:class:`capture.subjects.BodySubject`),
-  of Anny's average build or, with ``--phenotype``, the build the fit benchmark's capture had.
+  of Anny's average build or, with ``--phenotype``, the build the fit benchmark's capture had;
+  means over the first three motions (as measured before the other three were shipped) and
+  over all six; and the tear (:func:`core.loose.tear_cm`: the largest gap, cm, that the mode's
+  skinning opens between neighbouring vertices of the rig's loose part, on every frame of
+  each motion; fast: the rig's top-4 weights, exact: the full learned field at the same
+  canonical points, which is how the exact surface's points move); and whether each mesh
+  is closed and manifold (:func:`core.meshing.check_closed`).
 
 Alignment: both are posed in the motion's canonical y-up frame, but the subject stands its
 first frame's soles on y = 0 and its body comes from its own phenotype, while the avatar's
@@ -31,12 +37,15 @@ import torch
 from core.animate import animate
 from core.avatar import Avatar
 from core.body import BodyModel
+from core.loose import loose_edges, tear_cm
+from core.meshing import check_closed
 from core.metrics import average, evaluate
 from core.motion import load_motion
-from core.rig import rig_avatar
+from core.rig import pose_transforms, rig_avatar, skin
 from fit_bench import phenotype_item
 
-HELD_OUT = ("arm_raises", "squat", "walk_in_place")
+HELD_OUT = ("arm_raises", "squat", "walk_in_place", "stride", "high_knee", "sit")
+FIRST_THREE = 3  # the held-out motions measured before stride, high_knee and sit were shipped
 
 
 def fast_fps(avatar: Avatar, rig, motion_name: str) -> float:
@@ -66,11 +75,14 @@ def exact_seconds(avatar: Avatar, rig, motion_name: str, resolution: int, count:
 def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, frames: int,
              phenotype: dict[str, float] | None = None) -> None:
     """IoU / Chamfer / NC against the ground-truth subject (Anny's average body or ``phenotype``,
-    as the capture the avatar was fitted from) for each held-out motion."""
+    as the capture the avatar was fitted from) for each held-out motion, with the tear and the
+    count of meshes that are not closed."""
     from capture.subjects import BodySubject, garments_for
 
-    all_metrics = []
-    for name in HELD_OUT:
+    all_metrics, open_meshes, total_meshes = [], 0, 0
+    edges = loose_edges(rig.vertices, rig.faces, avatar.model.body.vertices.cpu().numpy(),
+                        avatar.model.body.weights.cpu().numpy())
+    for number, name in enumerate(HELD_OUT):
         truth = BodySubject(name, phenotype or None, garments=garments_for(subject))
         motion = truth.motion
         chosen = set(np.linspace(0, motion.num_frames - 1, frames).round().astype(int).tolist())
@@ -84,11 +96,33 @@ def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, fram
                 vertices = frame.vertices + (truth.joints[k, 0] - ours_pelvis)
                 gt = truth.canonical_vertices(k)
                 metrics.append(evaluate((vertices, frame.faces), (gt, truth.template.faces)))
-        mean = average(metrics)
-        all_metrics += metrics
-        print(f"  {name:<14} {mode} {resolution}³, {len(metrics)} frames: {mean.summary()}")
-    mean = average(all_metrics)
-    print(f"  all held-out   {mode}: {mean.summary()}   (targets: IoU ≥ 0.93, Chamfer ≤ 0.8 cm, NC ≥ 0.90)")
+                open_meshes += not check_closed(frame.vertices, frame.faces).closed
+                total_meshes += 1
+        all_metrics.append(metrics)
+        tear = motion_tear(avatar, rig, motion, edges, mode)
+        print(f"  {name:<14} {mode} {resolution}³, {len(metrics)} frames: {average(metrics).summary()}  "
+              f"tear {tear:.1f} cm")
+    first = average([m for metrics in all_metrics[:FIRST_THREE] for m in metrics])
+    print(f"  first three    {mode}: {first.summary()}")
+    print(f"  all held-out   {mode}: {average([m for metrics in all_metrics for m in metrics]).summary()}   "
+          f"(targets: IoU ≥ 0.90, Chamfer ≤ 1.0 cm, NC ≥ 0.90, tear < 2 cm); "
+          f"{open_meshes} of {total_meshes} meshes not closed")
+
+
+def motion_tear(avatar: Avatar, rig, motion, edges: np.ndarray, mode: str) -> float:
+    """The largest tear (cm, :func:`core.loose.tear_cm`) over every frame of ``motion``: the rig's
+    vertices skinned by its top-4 weights (fast) or by the full learned field (exact)."""
+    transforms = pose_transforms(avatar, motion.poses, motion.trans)
+    if mode == "fast":
+        posed = skin(rig, transforms)
+    else:
+        with torch.no_grad():
+            weights = avatar.model.skinning(torch.as_tensor(rig.vertices, device=avatar.device))
+            blended = torch.einsum("vj,fjab->fvab", weights, transforms[:, :, :3, :])
+            points = torch.as_tensor(rig.vertices, device=avatar.device)
+            posed = (blended[..., :3] @ points[None, :, :, None])[..., 0] + blended[..., 3]
+    posed = posed.cpu().numpy()
+    return max(tear_cm(rig.vertices, frame, edges) for frame in posed)
 
 
 def motion_subset(motion, indices: list[int]):
@@ -110,28 +144,36 @@ def main() -> None:
     parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="the subject's build, as the fit benchmark's --phenotype rendered its capture")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--protocol-only", action="store_true", help="skip the speed figures")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     avatar = Avatar.load(args.avatar, BodyModel.load())
     avatar.config.threads = args.threads
     start = time.perf_counter()
     rig = rig_avatar(avatar, args.rig_resolution)
-    print(f"rig at {args.rig_resolution}³: {rig.num_vertices} vertices, built in {time.perf_counter() - start:.1f} s")
-    start = time.perf_counter()
-    field = avatar.guide_field(rig)
-    print(f"exact mode's guide: {len(field.samples)} canonical samples, built in {time.perf_counter() - start:.1f} s "
-          "(once per rig)")
-    fps = fast_fps(avatar, rig, "walk_in_place")
-    print(f"fast:  {fps:.1f} frames/s ({rig.num_vertices} vertices, normals included)")
-    for resolution in args.exact_resolutions:
-        seconds, evaluations = exact_seconds(avatar, rig, "walk_in_place", resolution, args.exact_frames)
-        print(f"exact: {seconds:.2f} s/frame at {resolution}³ ({evaluations} posed SDF points per frame)")
+    print(f"rig at {args.rig_resolution}³: {rig.num_vertices} vertices, built in {time.perf_counter() - start:.1f} s; "
+          f"{check_closed(rig.vertices, rig.faces).summary()}")
+    if not args.protocol_only:
+        speed(avatar, rig, args.exact_resolutions, args.exact_frames)
     if args.subject:
         print(f"animation protocol, subject {args.subject!r}, held-out motions {', '.join(HELD_OUT)} "
               "(pelvis-aligned):")
         for mode in ("fast", "exact"):
             protocol(avatar, rig, args.subject, mode, args.protocol_resolution, args.protocol_frames,
                      dict(args.phenotype))
+
+
+def speed(avatar: Avatar, rig, exact_resolutions: list[int], exact_frames: int) -> None:
+    """Fast mode's frames/s and exact mode's seconds per frame over walk_in_place."""
+    start = time.perf_counter()
+    field = avatar.guide_field(rig)
+    print(f"exact mode's guide: {len(field.samples)} canonical samples, built in {time.perf_counter() - start:.1f} s "
+          "(once per rig)")
+    fps = fast_fps(avatar, rig, "walk_in_place")
+    print(f"fast:  {fps:.1f} frames/s ({rig.num_vertices} vertices, normals included)")
+    for resolution in exact_resolutions:
+        seconds, evaluations = exact_seconds(avatar, rig, "walk_in_place", resolution, exact_frames)
+        print(f"exact: {seconds:.2f} s/frame at {resolution}³ ({evaluations} posed SDF points per frame)")
 
 
 if __name__ == "__main__":

@@ -94,10 +94,15 @@ def garment_weights(points: torch.Tensor, vertices: torch.Tensor, vertex_weights
     return torch.from_numpy(near).to(vertex_weights.dtype)
 
 
-def loose_edges(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray) -> np.ndarray:
-    """(E, 2) the distinct edges of a canonical mesh whose two ends both lie beyond
-    ``LOOSE_FROM_M`` of the body: the garment's loose part, where :func:`tear_cm` looks."""
-    loose = body_distance(vertices, body_vertices) > LOOSE_FROM_M
+def loose_edges(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
+                body_weights: np.ndarray) -> np.ndarray:
+    """(E, 2) the distinct edges of a canonical mesh (V, 3), (F, 3) whose two ends both lie
+    beyond ``LOOSE_FROM_M`` of the body (V_b, 3) and nearest a body vertex whose weights
+    (V_b, 24) are mostly the lower body's: the part of a skirt or dress that hangs free, where
+    :func:`tear_cm` looks (webbing under the arms is another matter)."""
+    distance, nearest = scipy.spatial.cKDTree(np.asarray(body_vertices)).query(np.asarray(vertices), k=1)
+    lower = np.asarray(body_weights)[nearest][:, list(LOWER_BODY)].sum(1) > 0.5
+    loose = (distance > LOOSE_FROM_M) & lower
     edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
     return edges[loose[edges[:, 0]] & loose[edges[:, 1]]]
 
