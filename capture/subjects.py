@@ -559,11 +559,14 @@ class _SkirtMotion:
     Flute ripples whose amplitude and phase follow the legs' mean direction in the pelvis
     frame; the hem swung by 35 % of that direction's change (the hip weights carry the rest);
     a lag twist of ``-0.3 s · turn rate`` and a centrifugal flare of ``0.15 s² · rate²`` at the hem.
-    After skinning, skirt vertices closer than 1 cm to the posed thighs and shins (capsules
-    fitted to the body) are pushed out to 1 cm: the skirt drapes over a raised knee.
+    After skinning, the front drapes over a thigh lifted well forward (squat, high knee, sitting:
+    :meth:`drape_over_raised_legs`), then skirt vertices closer than 1 cm to the posed thighs and
+    shins (capsules fitted to the body) are pushed out to 1 cm.
     """
 
     CLEARANCE_M = 0.01
+    DRAPE_FROM_RAD = 0.5  # a thigh lifted less than this from hanging leaves the skirt as skinning put it
+    DRAPE_FULL_RAD = 1.2
     LAG_S = 0.3
     FLARE_S2 = 0.15
 
@@ -579,6 +582,9 @@ class _SkirtMotion:
         self.around = np.arctan2(points[:, 2] - self.centre_z, points[:, 0])
         self.amplitude = amplitude
         self.rest_legs = self.mean_leg_direction(template.reference_joints, np.eye(3))
+        self.left = 1.0 / (1.0 + np.exp(-points[:, 0] / 0.06))  # as _skirt_weights shares the hips
+        self.front = _smoothstep((points[:, 2] - self.centre_z) / 0.10 + 0.3)
+        self.below_waist = _smoothstep(np.sqrt(self.hem) / 0.3)  # 0 at the waist, 1 from 30 % down
 
     @staticmethod
     def mean_leg_direction(joints: np.ndarray, pelvis_rotation: np.ndarray) -> np.ndarray:
@@ -607,6 +613,34 @@ class _SkirtMotion:
         points[:, 0] = cos * x + sin * z + 0.35 * self.length * self.hem * change[0]
         points[:, 2] = -sin * x + cos * z + self.centre_z + 0.35 * self.length * self.hem * change[2]
         vertices[self.indices] = points
+
+    def drape_over_raised_legs(self, posed: np.ndarray, build: np.ndarray, transforms: np.ndarray,
+                               joints: np.ndarray) -> None:
+        """Lay the skirt's front over each thigh raised beyond ``DRAPE_FROM_RAD`` from hanging
+        (in place, posed canonical frame): towards full lift (``DRAPE_FULL_RAD``) the front's
+        vertices follow that thigh rigidly instead of half of it, and what reaches past the
+        knee along the thigh folds down there, hanging under gravity (−y). ``build`` (C, 3) the
+        template after :meth:`displace`, ``transforms`` (24, 4, 4) build → posed, ``joints``
+        (24, 3) posed. A thigh within ``DRAPE_FROM_RAD`` (the capture routine's reach 0.32 rad)
+        changes nothing."""
+        down = np.array([0.0, -1.0, 0.0])
+        pelvis_down = transforms[J["pelvis"], :3, :3] @ down
+        points = posed[self.indices]
+        rest = build[self.indices]
+        for side, share in (("left", self.left), ("right", 1.0 - self.left)):
+            hip, knee = joints[J[f"{side}_hip"]], joints[J[f"{side}_knee"]]
+            thigh = (knee - hip) / np.linalg.norm(knee - hip)
+            lift = float(np.arccos(np.clip(thigh @ pelvis_down, -1.0, 1.0)))
+            active = _smoothstep(np.array((lift - self.DRAPE_FROM_RAD) / (self.DRAPE_FULL_RAD - self.DRAPE_FROM_RAD)))
+            if active <= 0.0:
+                continue
+            amount = active * share * self.front * self.below_waist
+            rigid = transforms[J[f"{side}_hip"]]
+            follow = rest @ rigid[:3, :3].T + rigid[:3, 3]
+            points += amount[:, None] * (follow - points)
+            past_knee = np.maximum((points - knee) @ thigh, 0.0)
+            points += (amount * past_knee)[:, None] * (down - thigh)
+        posed[self.indices] = points
 
     def push_out_of_legs(self, posed: np.ndarray, joints: np.ndarray) -> None:
         """Push posed skirt vertices (in place) to 1 cm outside the posed legs' capsules."""
@@ -801,8 +835,10 @@ class BodySubject:
             vertices += self._folds.displacement(pose)[:, None] * self.normals
         if deform and self._skirt is not None:
             self._skirt.displace(vertices, joints, transforms[0, :3, :3], turn_rate)
-        posed = self._skin(vertices, transforms @ self._from_reference)
+        to_posed = transforms @ self._from_reference
+        posed = self._skin(vertices, to_posed)
         if deform and self._skirt is not None:
+            self._skirt.drape_over_raised_legs(posed, vertices, to_posed, joints)
             self._skirt.push_out_of_legs(posed, joints)
         return posed
 
