@@ -39,9 +39,19 @@ class Rig:
 
 
 def top_k_weights(weights: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V, J) skinning weights → joint indices (V, k) and their weights renormalised (V, k)."""
-    values, indices = torch.topk(weights, k, dim=-1)
-    return indices, values / values.sum(-1, keepdim=True).clamp_min(1e-12)
+    """(V, J) skinning weights → joint indices (V, k) and weights (V, k) summing to one: the
+    k largest less the (k+1)-th, renormalised, so that the result stays continuous across the
+    mesh where the k-th and (k+1)-th joints swap places (plain truncation jumps there by the
+    k-th weight, which tore a skirt's loose part by centimetres under motions that barely
+    touch it; ``docs/loose-garments.md``). Where that leaves nothing, the plain top k."""
+    if k >= weights.shape[-1]:
+        values, indices = torch.topk(weights, k, dim=-1)
+        return indices, values / values.sum(-1, keepdim=True).clamp_min(1e-12)
+    values, indices = torch.topk(weights, k + 1, dim=-1)
+    kept = values[..., :k] - values[..., k:]
+    total = kept.sum(-1, keepdim=True)
+    plain = values[..., :k] / values[..., :k].sum(-1, keepdim=True).clamp_min(1e-12)
+    return indices[..., :k], torch.where(total > 1e-6, kept / total.clamp_min(1e-12), plain)
 
 
 def rig_avatar(avatar, resolution: int = 256, influences: int = DEFAULT_INFLUENCES,
