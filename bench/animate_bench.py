@@ -145,6 +145,7 @@ def main() -> None:
                         help="the subject's build, as the fit benchmark's --phenotype rendered its capture")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--protocol-only", action="store_true", help="skip the speed figures")
+    parser.add_argument("--modes", nargs="+", default=["fast", "exact"], choices=["fast", "exact"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     avatar = Avatar.load(args.avatar, BodyModel.load())
@@ -158,7 +159,7 @@ def main() -> None:
     if args.subject:
         print(f"animation protocol, subject {args.subject!r}, held-out motions {', '.join(HELD_OUT)} "
               "(pelvis-aligned):")
-        for mode in ("fast", "exact"):
+        for mode in args.modes:
             protocol(avatar, rig, args.subject, mode, args.protocol_resolution, args.protocol_frames,
                      dict(args.phenotype))
 
