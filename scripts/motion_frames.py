@@ -14,7 +14,6 @@ import tempfile
 import warnings
 from pathlib import Path
 
-import numpy as np
 import trimesh
 
 from capture.subjects import BodySubject, garments_for

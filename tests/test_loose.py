@@ -10,7 +10,6 @@ a hundred steps on :func:`core.loose.garment_weights`.
 
 from __future__ import annotations
 
-import types
 from dataclasses import replace
 
 import numpy as np
@@ -25,7 +24,14 @@ from core.body import BodyModel
 from core.body_sdf import BodySDF
 from core.fit import PRESETS, cpu_compute, diffused_weights
 from core.gltf import export_glb
-from core.loose import LOOSE_FROM_M, LOWER_BODY, WAIST_SHARE, garment_weights, loose_edges, tear_cm
+from core.loose import (
+    LOOSE_FROM_M,
+    LOWER_BODY,
+    WAIST_SHARE,
+    garment_weights,
+    loose_edges,
+    tear_cm,
+)
 from core.meshing import check_closed
 from core.motion import Motion
 from core.pina import PinaModel, canonical_body
