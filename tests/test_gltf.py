@@ -2,9 +2,10 @@
 baked morph targets are right, its skinning reproduces our fast posed mesh, trimesh and a
 real viewer (three.js in headless Chromium) load it, and the CLI's errors are one sentence.
 
-The avatar is a tiny unfitted one (networks at their initialisation, an open sphere-like
-surface at 32³ with spread-out skinning weights: a harder case for LBS than a body), with
-some pose dependence given to its SDF so that baking has a shape to follow.
+The avatar is a tiny unfitted one (networks at their initialisation, a sphere-like
+surface at 32³, capped where it leaves the canonical box, with spread-out skinning weights:
+a harder case for LBS than a body), with some pose dependence given to its SDF so that
+baking has a shape to follow.
 """
 
 import dataclasses
@@ -200,12 +201,16 @@ def test_baked_targets_follow_each_frames_pose_conditioned_surface(gltf, export,
     assert all(gltf.accessors[target["POSITION"]].count == rig.num_vertices for target in primitive.targets)
     motion = motions[0]
     targets = bake_morph_targets(avatar, rig, motion, MAX_TARGETS)
-    vertices = torch.as_tensor(rig.vertices)
+    # the untrained sphere leaves the canonical box: meshing caps it just outside the box, where
+    # the field has no zero level to land on (core.meshing); the surface proper lies inside
+    inside = ((rig.vertices >= avatar.model.box_min.numpy()) & (rig.vertices <= avatar.model.box_max.numpy())).all(1)
+    vertices = torch.as_tensor(rig.vertices[inside])
     for frame, delta in targets.items():
         condition = avatar.pose_condition(torch.as_tensor(motion.poses[frame], dtype=torch.float32)[None])
         with torch.no_grad():
             before = avatar.model.sdf(vertices, condition.expand(len(vertices), -1)).abs().mean()
-            after = avatar.model.sdf(vertices + torch.as_tensor(delta), condition.expand(len(vertices), -1)).abs()
+            moved = vertices + torch.as_tensor(delta[inside])
+            after = avatar.model.sdf(moved, condition.expand(len(vertices), -1)).abs()
         assert after.mean() < 0.01 * before  # a few Newton steps land on the zero level set
     weights = gltf.animations[0].channels[-1]
     assert weights.target.path == "weights" and weights.target.node == 0
