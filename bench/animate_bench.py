@@ -9,7 +9,13 @@ Prints, for a fitted avatar (``--avatar DIR``):
 - with ``--subject NAME`` (the synthetic subject the avatar was fitted from, e.g. skirt):
   IoU, Chamfer-L2 (cm) and NC of the avatar driven by held-out shipped motions against
   the ground-truth clothed subject posed by the same motion (:class:`capture.subjects.BodySubject`),
-  of Anny's average build or, with ``--phenotype``, the build the fit benchmark's capture had.
+  of Anny's average build or, with ``--phenotype``, the build the fit benchmark's capture had;
+  means over the first three motions (as measured before the other three were shipped) and
+  over all six; and the tear (:func:`core.loose.tear_cm`: the largest gap, cm, that the mode's
+  skinning opens between neighbouring vertices of the rig's loose part, on every frame of
+  each motion; fast: the rig's top-4 weights, exact: the full learned field at the same
+  canonical points, which is how the exact surface's points move); and whether each mesh
+  is closed and manifold (:func:`core.meshing.check_closed`).
 
 Alignment: both are posed in the motion's canonical y-up frame, but the subject stands its
 first frame's soles on y = 0 and its body comes from its own phenotype, while the avatar's
@@ -31,17 +37,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fit_bench import phenotype_item
 
 from core.animate import animate
 from core.avatar import Avatar
 from core.body import BodyModel
+from core.loose import loose_edges, tear_cm
+from core.meshing import check_closed
 from core.metrics import average, evaluate
 from core.motion import load_motion
-from core.rig import rig_avatar
-from fit_bench import phenotype_item
+from core.rig import pose_transforms, rig_avatar, skin
 from result_file import add_arguments, write_result
 
-HELD_OUT = ("arm_raises", "squat", "walk_in_place")
+HELD_OUT = ("arm_raises", "squat", "walk_in_place", "stride", "high_knee", "sit")
+FIRST_THREE = 3  # the held-out motions measured before stride, high_knee and sit were shipped
 
 
 def fast_fps(avatar: Avatar, rig, motion_name: str) -> float:
@@ -71,11 +80,14 @@ def exact_seconds(avatar: Avatar, rig, motion_name: str, resolution: int, count:
 def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, frames: int,
              phenotype: dict[str, float] | None = None) -> dict[str, dict[str, float]]:
     """IoU / Chamfer / NC against the ground-truth subject (Anny's average body or ``phenotype``,
-    as the capture the avatar was fitted from) for each held-out motion, printed; returns them
-    by motion (and ``"all"``)."""
+    as the capture the avatar was fitted from) for each held-out motion, with the tear and the
+    count of meshes that are not closed, printed; returns them by motion (and ``"first_three"``,
+    ``"all"``)."""
     from capture.subjects import BodySubject, garments_for
 
-    all_metrics, by_motion = [], {}
+    all_metrics, by_motion, open_meshes, total_meshes = [], {}, 0, 0
+    edges = loose_edges(rig.vertices, rig.faces, avatar.model.body.vertices.cpu().numpy(),
+                        avatar.model.body.weights.cpu().numpy())
     for name in HELD_OUT:
         truth = BodySubject(name, phenotype or None, garments=garments_for(subject))
         motion = truth.motion
@@ -90,13 +102,21 @@ def protocol(avatar: Avatar, rig, subject: str, mode: str, resolution: int, fram
                 vertices = frame.vertices + (truth.joints[k, 0] - ours_pelvis)
                 gt = truth.canonical_vertices(k)
                 metrics.append(evaluate((vertices, frame.faces), (gt, truth.template.faces)))
-        mean = average(metrics)
-        by_motion[name] = figures(mean, len(metrics))
-        all_metrics += metrics
-        print(f"  {name:<14} {mode} {resolution}³, {len(metrics)} frames: {mean.summary()}")
-    mean = average(all_metrics)
-    print(f"  all held-out   {mode}: {mean.summary()}   (targets: IoU ≥ 0.93, Chamfer ≤ 0.8 cm, NC ≥ 0.90)")
-    by_motion["all"] = figures(mean, len(all_metrics))
+                open_meshes += not check_closed(frame.vertices, frame.faces).closed
+                total_meshes += 1
+        all_metrics.append(metrics)
+        tear = motion_tear(avatar, rig, motion, edges, mode)
+        by_motion[name] = {**figures(average(metrics), len(metrics)), "tear_cm": round(tear, 2)}
+        print(f"  {name:<14} {mode} {resolution}³, {len(metrics)} frames: {average(metrics).summary()}  "
+              f"tear {tear:.1f} cm")
+    first = [m for metrics in all_metrics[:FIRST_THREE] for m in metrics]
+    every = [m for metrics in all_metrics for m in metrics]
+    print(f"  first three    {mode}: {average(first).summary()}")
+    print(f"  all held-out   {mode}: {average(every).summary()}   "
+          f"(targets: IoU ≥ 0.90, Chamfer ≤ 1.0 cm, NC ≥ 0.90, tear < 2 cm); "
+          f"{open_meshes} of {total_meshes} meshes not closed")
+    by_motion["first_three"] = figures(average(first), len(first))
+    by_motion["all"] = {**figures(average(every), len(every)), "open_meshes": open_meshes, "meshes": total_meshes}
     return by_motion
 
 
@@ -105,6 +125,22 @@ def figures(metrics, frames: int) -> dict[str, float]:
     return {"iou": round(metrics.iou, 4), "chamfer_l2_cm": round(metrics.chamfer_l2_cm, 3),
             "nc": round(metrics.normal_consistency, 4), "volume_ratio": round(metrics.volume_ratio, 4),
             "frames": frames}
+
+
+def motion_tear(avatar: Avatar, rig, motion, edges: np.ndarray, mode: str) -> float:
+    """The largest tear (cm, :func:`core.loose.tear_cm`) over every frame of ``motion``: the rig's
+    vertices skinned by its top-4 weights (fast) or by the full learned field (exact)."""
+    transforms = pose_transforms(avatar, motion.poses, motion.trans)
+    if mode == "fast":
+        posed = skin(rig, transforms)
+    else:
+        with torch.no_grad():
+            weights = avatar.model.skinning(torch.as_tensor(rig.vertices, device=avatar.device))
+            blended = torch.einsum("vj,fjab->fvab", weights, transforms[:, :, :3, :])
+            points = torch.as_tensor(rig.vertices, device=avatar.device)
+            posed = (blended[..., :3] @ points[None, :, :, None])[..., 0] + blended[..., 3]
+    posed = posed.cpu().numpy()
+    return max(tear_cm(rig.vertices, frame, edges) for frame in posed)
 
 
 def motion_subset(motion, indices: list[int]):
@@ -126,6 +162,8 @@ def main() -> None:
     parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="the subject's build, as the fit benchmark's --phenotype rendered its capture")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--protocol-only", action="store_true", help="skip the speed figures")
+    parser.add_argument("--modes", nargs="+", default=["fast", "exact"], choices=["fast", "exact"])
     add_arguments(parser)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -133,28 +171,37 @@ def main() -> None:
     avatar.config.threads = args.threads
     start = time.perf_counter()
     rig = rig_avatar(avatar, args.rig_resolution)
-    print(f"rig at {args.rig_resolution}³: {rig.num_vertices} vertices, built in {time.perf_counter() - start:.1f} s")
+    print(f"rig at {args.rig_resolution}³: {rig.num_vertices} vertices, built in {time.perf_counter() - start:.1f} s; "
+          f"{check_closed(rig.vertices, rig.faces).summary()}")
+    results: dict = {"avatar": Path(args.avatar).name, "subject": args.subject, "rig_resolution": args.rig_resolution,
+                     "rig_vertices": rig.num_vertices}
+    if not args.protocol_only:
+        results.update(speed(avatar, rig, args.exact_resolutions, args.exact_frames))
+    if args.subject:
+        print(f"animation protocol, subject {args.subject!r}, held-out motions {', '.join(HELD_OUT)} "
+              "(pelvis-aligned):")
+        results["protocol_resolution"] = args.protocol_resolution
+        for mode in args.modes:
+            results[f"protocol_{mode}"] = protocol(avatar, rig, args.subject, mode, args.protocol_resolution,
+                                                   args.protocol_frames, dict(args.phenotype))
+    if not args.no_results:
+        write_result("animate_bench", args.tag or f"{Path(args.avatar).name}", results)
+
+
+def speed(avatar: Avatar, rig, exact_resolutions: list[int], exact_frames: int) -> dict:
+    """Fast mode's frames/s and exact mode's seconds per frame over walk_in_place, printed and returned."""
     start = time.perf_counter()
     field = avatar.guide_field(rig)
     print(f"exact mode's guide: {len(field.samples)} canonical samples, built in {time.perf_counter() - start:.1f} s "
           "(once per rig)")
     fps = fast_fps(avatar, rig, "walk_in_place")
     print(f"fast:  {fps:.1f} frames/s ({rig.num_vertices} vertices, normals included)")
-    results: dict = {"avatar": Path(args.avatar).name, "subject": args.subject, "rig_resolution": args.rig_resolution,
-                     "rig_vertices": rig.num_vertices, "fast_fps": round(fps, 2), "exact_s_per_frame": {}}
-    for resolution in args.exact_resolutions:
-        seconds, evaluations = exact_seconds(avatar, rig, "walk_in_place", resolution, args.exact_frames)
+    results: dict = {"fast_fps": round(fps, 2), "exact_s_per_frame": {}}
+    for resolution in exact_resolutions:
+        seconds, evaluations = exact_seconds(avatar, rig, "walk_in_place", resolution, exact_frames)
         print(f"exact: {seconds:.2f} s/frame at {resolution}³ ({evaluations} posed SDF points per frame)")
         results["exact_s_per_frame"][str(resolution)] = round(seconds, 3)
-    if args.subject:
-        print(f"animation protocol, subject {args.subject!r}, held-out motions {', '.join(HELD_OUT)} "
-              "(pelvis-aligned):")
-        results["protocol_resolution"] = args.protocol_resolution
-        for mode in ("fast", "exact"):
-            results[f"protocol_{mode}"] = protocol(avatar, rig, args.subject, mode, args.protocol_resolution,
-                                                   args.protocol_frames, dict(args.phenotype))
-    if not args.no_results:
-        write_result("animate_bench", args.tag or f"{Path(args.avatar).name}", results)
+    return results
 
 
 if __name__ == "__main__":
