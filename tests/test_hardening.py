@@ -211,11 +211,12 @@ def test_a_signal_stops_the_fit_with_its_checkpoint_and_says_so(signum, code, sy
         return None
 
     monkeypatch.setattr(core.pipeline, "fit_recording", fake_fit)
+    before = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}  # SIG_IGN in a background job
     assert main(["fit", str(synthetic), "--out", str(tmp_path / "avatar"), "--quiet"]) == code
     assert polled == [True]
     err = capsys.readouterr().err
     assert "interrupted" in err and "resumes it" in err and "--restart" in err
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert {number: signal.getsignal(number) for number in before} == before  # handlers restored
 
 
 def test_a_second_signal_stops_at_once():
