@@ -122,22 +122,26 @@ class RecordingResult:
 
 
 # ---------------------------------------------------------------------- planning
+RECORDING_SUFFIXES = (".mkv", ".bag")  # the recording files a batch takes: k4a .mkv, RealSense .bag
+
+
 def find_recordings(inputs: Sequence[Path]) -> list[Path]:
-    """The ``.mkv`` recordings named by ``inputs`` (files, or folders whose ``*.mkv`` files are
-    taken, not their subfolders'), absolute, in the order given (a folder's sorted by name)."""
+    """The ``.mkv`` and ``.bag`` recordings named by ``inputs`` (files, or folders whose recording
+    files are taken, not their subfolders'), absolute, in the order given (a folder's sorted by name)."""
     found: list[Path] = []
     for path in inputs:
         path = Path(path).expanduser().absolute()
         if path.is_dir():
-            inside = sorted(p for p in path.glob("*.mkv") if p.is_file())
+            inside = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in RECORDING_SUFFIXES)
             if not inside:
-                raise BatchInputError(f"The folder {path} holds no .mkv recording; "
+                raise BatchInputError(f"The folder {path} holds no .mkv or .bag recording; "
                                       "give recordings or a folder of them.")
             found.extend(inside)
         elif not path.exists():
             raise BatchInputError(f"The recording {path} does not exist.")
-        elif path.suffix.lower() != ".mkv":
-            raise BatchInputError(f"{path} is not a .mkv recording; give Azure Kinect .mkv files or a folder of them.")
+        elif path.suffix.lower() not in RECORDING_SUFFIXES:
+            raise BatchInputError(f"{path} is not a .mkv or .bag recording; give k4a .mkv or RealSense .bag files "
+                                  "or a folder of them.")
         else:
             found.append(path)
     return list(dict.fromkeys(found))
@@ -150,7 +154,7 @@ def plan_batch(inputs: Sequence[Path], out: Path, settings: BatchSettings) -> li
     both, as is an empty selection."""
     recordings = find_recordings(inputs)
     if not recordings:
-        raise BatchInputError("No recording was given; name .mkv files or a folder of them.")
+        raise BatchInputError("No recording was given; name .mkv or .bag files or a folder of them.")
     by_stem: dict[str, Path] = {}
     for recording in recordings:
         if recording.stem in by_stem:

@@ -119,7 +119,7 @@ def _failed(result: RecordingResult, error: Exception, job: BatchJob, log: Calla
 
     result.status = "failed"
     if isinstance(error, (*user_errors(), FileNotFoundError)):
-        link = str(job.folder / f"{job.name}.mkv")  # the sentence names the recording, not its link
+        link = str(job.folder / f"{job.name}{job.recording.suffix}")  # the sentence names the recording, not its link
         result.kind, result.reason = "input", str(error).replace(link, str(job.recording))
     else:
         log(traceback.format_exc())
@@ -214,11 +214,11 @@ _STAGES: tuple[tuple[str, Callable[[_Task], dict | None]], ...] = (
 
 # ---------------------------------------------------------------------- files of a task
 def linked_recording(job: BatchJob) -> Path:
-    """``DIR/<stem>/<stem>.mkv``, a symbolic link to the recording, so that the caches that
+    """``DIR/<stem>/<stem>.mkv`` (or ``.bag``), a symbolic link to the recording, so that the caches that
     :mod:`core.pose_init` and :mod:`core.frameset` keep beside a recording land in the job's
     folder; the recording itself where no link can be made (a file of that name is in the way,
     a filesystem without links)."""
-    link = job.folder / f"{job.name}.mkv"
+    link = job.folder / f"{job.name}{job.recording.suffix}"
     try:
         if link.exists() and link.resolve() == job.recording.resolve():
             return link

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from app.batch_plan import BatchInputError, BatchJob, BatchSettings, plan_batch
+from app.batch_plan import BatchInputError, BatchJob, BatchSettings, find_recordings, plan_batch
 from app.cli import main
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
@@ -150,7 +150,16 @@ def test_recordings_that_would_share_a_folder_are_refused(tmp_path):
     assert code == 2 and "rename one" in stderr and len(stderr.strip().splitlines()) == 1
     (tmp_path / "empty").mkdir()
     code, _, stderr = run_main(["batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out")])
-    assert code == 2 and "holds no .mkv recording" in stderr
+    assert code == 2 and "holds no .mkv or .bag recording" in stderr
+
+
+def test_a_batch_takes_mkv_and_bag_recordings_and_refuses_other_files(tmp_path):
+    for name in ("b.bag", "a.mkv", "notes.txt"):
+        (tmp_path / name).write_bytes(b"x")
+    assert [path.name for path in find_recordings([tmp_path])] == ["a.mkv", "b.bag"]
+    assert [job.folder.name for job in plan_batch([tmp_path / "b.bag"], tmp_path / "out", BatchSettings())] == ["b"]
+    with pytest.raises(BatchInputError, match="is not a .mkv or .bag recording"):
+        find_recordings([tmp_path / "notes.txt"])
 
 
 def test_new_motions_export_again_without_refitting(tmp_path):
