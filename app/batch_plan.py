@@ -287,10 +287,12 @@ def _plain(value: Any) -> Any:
     raise TypeError(f"cannot write {type(value).__name__} as JSON")
 
 
-def summary(results: Sequence[RecordingResult]) -> str:
-    """The closing lines: how many were fitted, and each failure with its reason."""
+def summary(results: Sequence[RecordingResult], unchanged: frozenset[str] | set[str] = frozenset()) -> str:
+    """The closing lines: how many were fitted, and each failure with its reason (``unchanged``:
+    names whose failure is an earlier run's, of a recording that has not changed since)."""
     done = [r for r in results if r.status == "done"]
     failed = [r for r in results if r.status != "done"]
     lines = [f"{len(done)} of {len(results)} recordings done" + (f", {len(failed)} failed:" if failed else ".")]
-    lines += [f"  {r.name}: {r.reason or r.status}" for r in failed]
+    lines += [f"  {r.name}: {r.reason or r.status}" + (" (an earlier run's failure; the recording has not changed)"
+                                                      if r.name in unchanged else "") for r in failed]
     return "\n".join(lines)

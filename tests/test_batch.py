@@ -121,7 +121,8 @@ def test_a_rerun_does_nothing(batch, monkeypatch):
     glb = batch["out"] / "a" / "avatar.glb"
     written = glb.stat().st_mtime_ns
     code, stdout, _ = run_main(["batch", str(batch["recordings"]), "--out", str(batch["out"]), *FLAGS])
-    assert code == 1 and "c: " in stdout, "the unchanged corrupt recording is not retried, and still reported"
+    assert code == 0 and "c: " in stdout and "earlier run's failure" in stdout, \
+        "the unchanged corrupt recording is not retried, and still reported; this run failed nothing"
     (batch["recordings"] / "c.mkv").unlink()
     code, stdout, _ = run_main(["batch", str(batch["recordings"]), "--out", str(batch["out"]), *FLAGS])
     assert code == 0 and "2 of 2 recordings done." in stdout
