@@ -500,7 +500,7 @@ def sample_texture(mesh: TexturedMesh, face: np.ndarray, barycentric: np.ndarray
 def training_views(avatar, frames: np.ndarray, mesh: TexturedMesh, recording: str | Path) -> Iterable[FrameView]:
     """The colour frame and the avatar's skinned mesh (depth-camera frame) of each training
     frame ``k`` in ``frames`` (rows of ``avatar.frame_indices``), read in recording order."""
-    from capture.mkv_reader import MkvReader
+    from capture.source import open_recording
     from core.rig import pose_transforms, rig_avatar, skin
     import trimesh
 
@@ -508,7 +508,7 @@ def training_views(avatar, frames: np.ndarray, mesh: TexturedMesh, recording: st
     poses, trans = avatar.model.poses(torch.as_tensor(frames, device=avatar.device))
     transforms = pose_transforms(avatar, poses.detach(), trans.detach())
     wanted = {int(avatar.frame_indices[k]): row for row, k in enumerate(frames)}
-    with MkvReader(recording) as reader:
+    with open_recording(recording) as reader:
         for frame in reader:
             row = wanted.get(frame.index)
             if row is None or frame.color is None:
@@ -530,11 +530,11 @@ def texture_avatar(avatar, folder: str | Path, recording: str | Path, config: Ap
     ``folder/canonical.ply`` when it is there, else meshed at ``mesh_resolution``. None when stopped.
     """
     from capture.frames import CaptureError
-    from capture.mkv_reader import MkvReader
+    from capture.source import open_recording
     import trimesh
 
     try:
-        with MkvReader(recording) as reader:
+        with open_recording(recording) as reader:
             calibration, colour_mode = reader.calibration, reader.color_mode
     except CaptureError as error:
         raise AppearanceError(str(error)) from None

@@ -89,6 +89,7 @@ def test_a_d435_capture_goes_through_the_pipeline(tmp_path):
     """synth --sensor d435 writes a .bag with its ground truth; poses, preprocessing and a tiny fit read it."""
     from app.cli import main
     from capture.synthetic import load_ground_truth
+    from core.appearance import has_appearance
     from core.pipeline import fit_recording
 
     bag = tmp_path / "d435.bag"
@@ -97,3 +98,4 @@ def test_a_d435_capture_goes_through_the_pipeline(tmp_path):
     assert load_ground_truth(bag).info["sensor"] == "d435"
     avatar = fit_recording(bag, tmp_path / "avatar", preset="tiny", mesh_resolution=32)
     assert (avatar / "canonical.ply").exists()
+    assert has_appearance(avatar), "the .bag's colour frames colour the avatar too"
