@@ -9,13 +9,12 @@ bars with Texture) and ``12-grey.png`` (the same with View → Colour off).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from scripts.screenshots import ensure_display  # noqa: E402
+from scripts.screenshots import on_display  # noqa: E402
 
 
 def main() -> int:
@@ -23,14 +22,7 @@ def main() -> int:
     parser.add_argument("avatar", type=Path)
     parser.add_argument("--out", type=Path, default=Path("screenshots"))
     args = parser.parse_args()
-    server = ensure_display()
-    os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
-    try:
-        return shoot(args.avatar, args.out)
-    finally:
-        if server is not None:
-            server.terminate()
-            server.wait()
+    return on_display(lambda: shoot(args.avatar, args.out))
 
 
 def shoot(avatar: Path, out: Path) -> int:

@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 SCREEN = "1600x1000x24"
@@ -47,20 +48,25 @@ def ensure_display() -> subprocess.Popen | None:
     return server
 
 
+def on_display(run: Callable[[], int]) -> int:
+    """``run()`` on the xcb platform of a display (Xvfb started, and stopped after, when none is set)."""
+    server = ensure_display()
+    os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
+    try:
+        return run()
+    finally:
+        if server is not None:
+            server.terminate()
+            server.wait()
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("screenshots"))
     parser.add_argument("--avatar", type=Path, default=None,
                         help="animate and export this fitted avatar (default: the screenshot session's tiny fit)")
     args = parser.parse_args()
-    server = ensure_display()
-    os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
-    try:
-        return take_screenshots(args.out, args.avatar)
-    finally:
-        if server is not None:
-            server.terminate()
-            server.wait()
+    return on_display(lambda: take_screenshots(args.out, args.avatar))
 
 
 def take_screenshots(out: Path, avatar: Path | None = None) -> int:
