@@ -124,53 +124,82 @@ class RecordingResult:
 
 
 # ---------------------------------------------------------------------- planning
-RECORDING_SUFFIXES = (".mkv", ".bag")  # the recording files a batch takes: k4a .mkv, RealSense .bag
-
-
 def find_recordings(inputs: Sequence[Path]) -> list[Path]:
-    """The ``.mkv`` and ``.bag`` recordings named by ``inputs`` (files, or folders whose recording
-    files are taken, not their subfolders'), absolute, in the order given (a folder's sorted by name)."""
+    """The recordings named by ``inputs``, absolute, in the order given: a file or an RGB-D image
+    folder as it is (what :func:`capture.source.open_recording` takes; whether it reads is checked by
+    :func:`reject_unreadable`), a folder of recordings as its ``.mkv``/``.bag`` files and RGB-D
+    subfolders sorted by name (:func:`capture.source.recordings_in`, not deeper)."""
+    from capture.source import is_rgbd_folder, recording_path, recordings_in
+
     found: list[Path] = []
     for path in inputs:
-        path = Path(path).expanduser().absolute()
-        if path.is_dir():
-            inside = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in RECORDING_SUFFIXES)
+        path = recording_path(Path(path).expanduser().absolute())
+        if not path.exists():
+            raise BatchInputError(f"The recording {path} does not exist.")
+        if path.is_dir() and not is_rgbd_folder(path):
+            inside = recordings_in(path)
             if not inside:
-                raise BatchInputError(f"The folder {path} holds no .mkv or .bag recording; "
+                raise BatchInputError(f"The folder {path} holds no recording (.mkv, .bag or RGB-D image folder); "
                                       "give recordings or a folder of them.")
             found.extend(inside)
-        elif not path.exists():
-            raise BatchInputError(f"The recording {path} does not exist.")
-        elif path.suffix.lower() not in RECORDING_SUFFIXES:
-            raise BatchInputError(f"{path} is not a .mkv or .bag recording; give k4a .mkv or RealSense .bag files "
-                                  "or a folder of them.")
         else:
             found.append(path)
     return list(dict.fromkeys(found))
 
 
-def plan_batch(inputs: Sequence[Path], out: Path, settings: BatchSettings) -> list[BatchJob]:
-    """One job per recording, each writing into ``out/<recording stem>/``.
+def recording_name(path: Path) -> str:
+    """A recording's name in the batch: a file's stem, a folder's name."""
+    return path.name if path.is_dir() else path.stem
 
-    Two recordings with the same stem would share a folder: that is a BatchInputError naming
+
+def plan_batch(inputs: Sequence[Path], out: Path, settings: BatchSettings) -> list[BatchJob]:
+    """One job per recording, each writing into ``out/<recording name>/``.
+
+    Two recordings with the same name would share a folder: that is a BatchInputError naming
     both, as is an empty selection."""
     recordings = find_recordings(inputs)
     if not recordings:
-        raise BatchInputError("No recording was given; name .mkv or .bag files or a folder of them.")
-    by_stem: dict[str, Path] = {}
-    for recording in recordings:
-        if recording.stem in by_stem:
-            raise BatchInputError(f"{by_stem[recording.stem]} and {recording} would both be written to "
-                                  f"{out / recording.stem}; rename one or run them in separate batches.")
-        by_stem[recording.stem] = recording
+        raise BatchInputError("No recording was given; name .mkv or .bag files, RGB-D image folders "
+                              "or a folder of them.")
+    by_name: dict[str, Path] = {}
     out = Path(out).expanduser().absolute()
-    return [BatchJob(recording, out / recording.stem, settings) for recording in recordings]
+    for recording in recordings:
+        name = recording_name(recording)
+        if name in by_name:
+            raise BatchInputError(f"{by_name[name]} and {recording} would both be written to "
+                                  f"{out / name}; rename one or run them in separate batches.")
+        by_name[name] = recording
+    return [BatchJob(recording, out / name, settings) for name, recording in by_name.items()]
+
+
+def reject_unreadable(jobs: Sequence[BatchJob]) -> list[RecordingResult]:
+    """Open each job that needs work with :func:`capture.source.open_recording`; one it cannot read
+    gets a failed result (its one sentence, kind ``input``, saved as its task would save it) and is
+    returned, so no task starts for it and a rerun skips it while it is unchanged."""
+    from capture.frames import CaptureError
+    from capture.source import open_recording
+
+    rejected = []
+    for job in jobs:
+        if not needs_work(job)[0]:
+            continue
+        try:
+            open_recording(job.recording).close()
+        except (CaptureError, OSError) as error:
+            reason = str(error) if isinstance(error, CaptureError) else f"{job.recording} cannot be read ({error})."
+            result = RecordingResult(str(job.recording), job.name, status="failed", reason=reason, kind="input",
+                                     preset=job.settings.preset, recording_stamp=recording_stamp(job.recording))
+            save_result(job, result)
+            rejected.append(result)
+    return rejected
 
 
 def recording_stamp(path: Path) -> list[int]:
-    """[size in bytes, modification time in ns] of a recording: a changed file is refitted."""
-    info = Path(path).stat()
-    return [info.st_size, info.st_mtime_ns]
+    """[size in bytes, newest modification time in ns] of a recording (a folder's over its files):
+    a changed recording is refitted."""
+    from capture.source import recording_stamp as stamp
+
+    return list(stamp(path))
 
 
 # whose output each reads

@@ -131,7 +131,7 @@ def _failed(result: RecordingResult, error: Exception, job: BatchJob, log: Calla
 
     result.status = "failed"
     if isinstance(error, (*user_errors(), FileNotFoundError)):
-        link = str(job.folder / f"{job.name}{job.recording.suffix}")  # the sentence names the recording, not its link
+        link = str(job.folder / job.recording.name)  # the sentence names the recording, not its link
         result.kind, result.reason = "input", str(error).replace(link, str(job.recording))
     else:
         log(traceback.format_exc())
@@ -226,11 +226,11 @@ _STAGES: tuple[tuple[str, Callable[[_Task], dict | None]], ...] = (
 
 # ---------------------------------------------------------------------- files of a task
 def linked_recording(job: BatchJob) -> Path:
-    """``DIR/<stem>/<stem>.mkv`` (or ``.bag``), a symbolic link to the recording, so that the caches that
-    :mod:`core.tracking.pose_init` and :mod:`core.fit.frameset` keep beside a recording land in the job's
-    folder; the recording itself where no link can be made (a file of that name is in the way,
-    a filesystem without links)."""
-    link = job.folder / f"{job.name}{job.recording.suffix}"
+    """``DIR/<name>/<name>.mkv`` (``.bag``, an RGB-D folder's name), a symbolic link to the recording, so
+    that the caches that :mod:`core.tracking.pose_init` and :mod:`core.fit.frameset` keep beside a
+    recording land in the job's folder; the recording itself where no link can be made (a file of
+    that name is in the way, a filesystem without links)."""
+    link = job.folder / job.recording.name
     try:
         if link.exists() and link.resolve() == job.recording.resolve():
             return link

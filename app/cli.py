@@ -168,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     batch = sub.add_parser("batch", help="fit, mesh and export many recordings, one Ray task each (docs/batch.md)")
     batch.add_argument("recordings", nargs="+", type=check.input_path("recording or folder"), metavar="RECORDING",
-                       help="k4a .mkv or RealSense .bag recordings, or folders of them")
+                       help=".mkv, .bag or RGB-D folder recordings, or folders of them")
     batch.add_argument("--out", type=check.output_folder, required=True,
                        help="batch folder: OUT/<recording name>/ per recording, OUT/batch.csv and .json")
     batch.add_argument("--preset", choices=CLI_PRESETS, default="standard")

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn, cast
 
+from capture.source import is_rgbd_folder
 from core.files import folder_problem, write_problem
 
 Check = Callable[[str], object]
@@ -77,14 +78,13 @@ def recording(text: str) -> Path:
         raise argparse.ArgumentTypeError(f"the recording {path} does not exist")
     if not os.access(path, os.R_OK):
         raise argparse.ArgumentTypeError(f"the recording {path} cannot be read (permission denied)")
-    if path.is_dir() and not any((path / name).exists() for name in _RGBD_FOLDER_MARKS):
+    if path.is_dir() and not is_rgbd_folder(path):
         raise argparse.ArgumentTypeError(f"{path} is a folder but not an RGB-D sequence (no depth.txt, depth/ or "
                                          "pina_rgbd.json); give a .mkv, a .bag or an RGB-D folder (docs/sensors.md)")
     return path
 
 
 recording.__name__ = "recording"
-_RGBD_FOLDER_MARKS = ("depth.txt", "pina_rgbd.json", "depth")  # TUM, ours, Open3D (capture.rgbd_folder)
 
 
 def input_path(what: str) -> Check:

@@ -136,25 +136,47 @@ def open_recording(path: str | os.PathLike) -> Recording:
     (:func:`capture.rgbd_folder.open_folder`). Raises CaptureError, one sentence, for
     anything else or a file that cannot be read.
     """
-    path = Path(path)
+    path = recording_path(path)
     if not path.exists():
         raise CaptureError(f"{path} does not exist; give a .mkv, a .bag or an RGB-D image folder.")
     if path.is_dir():
         from capture.rgbd_folder import open_folder
 
         return open_folder(path)
-    suffix = path.suffix.lower()
-    if suffix == ".bag":
+    if path.suffix.lower() == ".bag":
         from capture.realsense_bag import BagRecording
 
         return BagRecording(path)
-    if suffix != ".mkv" and path.name.lower() in ("depth.txt", "rgb.txt", "pina_rgbd.json", "camera_intrinsic.json"):
-        from capture.rgbd_folder import open_folder
-
-        return open_folder(path.parent)
     from capture.mkv_reader import MkvReader
 
     return MkvReader(path)
+
+
+RGBD_FOLDER_MARKS = ("depth.txt", "pina_rgbd.json", "depth")  # what makes a folder an RGB-D sequence: TUM, ours, Open3D
+_FOLDER_FILES = ("depth.txt", "rgb.txt", "pina_rgbd.json", "camera_intrinsic.json")  # named for their folder
+
+
+def recording_path(path: str | os.PathLike) -> Path:
+    """The path :func:`open_recording` reads for ``path``: an RGB-D folder's for one of its
+    index files (``depth.txt``, ``pina_rgbd.json``, ...), else ``path`` itself."""
+    path = Path(path)
+    if path.suffix.lower() != ".mkv" and path.name.lower() in _FOLDER_FILES:
+        return path.parent
+    return path
+
+
+def is_rgbd_folder(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a folder that :func:`open_recording` reads as RGB-D images (it has
+    one of :data:`RGBD_FOLDER_MARKS`; whether its images are whole is checked when it is opened)."""
+    path = Path(path)
+    return path.is_dir() and any((path / mark).exists() for mark in RGBD_FOLDER_MARKS)
+
+
+def recordings_in(folder: str | os.PathLike) -> list[Path]:
+    """The recordings directly in ``folder``, sorted by name: its ``.mkv`` and ``.bag`` files
+    and its RGB-D image subfolders (deeper folders are not searched)."""
+    return sorted(path for path in Path(folder).iterdir()
+                  if (path.is_file() and path.suffix.lower() in RECORDING_SUFFIXES) or is_rgbd_folder(path))
 
 
 def recording_stamp(path: str | os.PathLike) -> tuple[int, int]:

@@ -1,8 +1,8 @@
 """``pina-studio batch``: many recordings on a local Ray, one failing alone, a killed worker retried.
 
 One batch runs for the whole module (Ray's start-up and the fits cost most of a minute on 2
-cores): three recordings of 4 frames with the ``tiny`` preset, ``c`` corrupt, and ``b``'s first
-attempt killing its own worker (SIGKILL) at the first stage-2 iteration of its fit. Ray's
+cores): four recordings of 4 frames with the ``tiny`` preset, ``c`` corrupt, ``d`` an RGB-D image
+folder, and ``b``'s first attempt killing its own worker (SIGKILL) at the first stage-2 iteration of its fit. Ray's
 temporary files go to a short folder under /tmp (``RAY_TMPDIR``), and the command keeps its
 authentication token in the environment (nothing under ``~/.ray``).
 """
@@ -16,6 +16,7 @@ import os
 from pathlib import Path
 
 import pytest
+from test_rgbd_folder import write_open3d
 
 from app.batch_plan import BatchInputError, BatchJob, BatchSettings, find_recordings, plan_batch
 from app.cli import main
@@ -42,6 +43,8 @@ def table(out: Path) -> dict[str, dict[str, str]]:
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory):
     """The recordings folder, the batch folder and (exit code, stdout, stderr) of the first run."""
+    from capture.rgbd_folder import write_own_folder
+    from capture.source import open_recording
     from capture.synthetic import write_synthetic_capture
 
     root = tmp_path_factory.mktemp("batch")
@@ -51,6 +54,8 @@ def batch(tmp_path_factory):
         write_synthetic_capture(recordings / f"{name}.mkv", subject="body", motion="turn", num_frames=4, fps=15,
                                 seed=seed, resolution=64)
     (recordings / "c.mkv").write_bytes(os.urandom(3000))  # corrupt: not Matroska
+    with open_recording(recordings / "a.mkv") as recording:
+        write_own_folder(recordings / "d", recording.calibration, list(recording), fps=recording.fps)
     ray_tmp = Path("/tmp") / f"ray-{root.name}-{os.getpid()}"  # short: Ray's socket paths must stay < 108 bytes
     token = Path.home() / ".ray" / "auth_token"
     token_before = token.stat().st_mtime_ns if token.exists() else None
@@ -66,24 +71,26 @@ def batch(tmp_path_factory):
 
 
 @needs_ray
-def test_two_avatars_are_written_and_the_corrupt_recording_fails_alone(batch):
+def test_three_avatars_are_written_and_the_corrupt_recording_fails_alone(batch):
     import pygltflib
 
     code, stdout, _ = batch["first"]
-    assert code == 1
-    assert "2 of 3 recordings done, 1 failed:" in stdout
+    assert code == 2, "a recording that cannot be read is a bad argument"
+    assert "3 of 4 recordings done, 1 failed:" in stdout
     rows = table(batch["out"])
-    assert [rows[name]["status"] for name in "abc"] == ["done", "done", "failed"]
+    assert [rows[name]["status"] for name in "abcd"] == ["done", "done", "failed", "done"]
+    assert rows["c"]["attempts"] == "0", "no task started for a recording that cannot be opened"
     reason = rows["c"]["reason"]
     assert str(batch["recordings"] / "c.mkv") in reason and "not a Matroska" in reason, "the reader's one sentence"
     assert f"c: {reason}" in stdout
-    for name in "ab":
+    for name in "abd":
         glb = pygltflib.GLTF2().load(rows[name]["glb"])
         assert len(glb.skins[0].joints) == 24 and glb.animations[0].name == "walk_in_place"
         assert Path(rows[name]["mesh"]).is_file()
-        assert float(rows[name]["fit_s"]) > 0 and rows[name]["iou"] != "", "timed, and scored against its F_gt/"
+        assert float(rows[name]["fit_s"]) > 0
+    assert rows["a"]["iou"] != "" and rows["d"]["iou"] == "", "scored where an F_gt/ is beside the recording"
     document = json.loads((batch["out"] / "batch.json").read_text())
-    assert [row["status"] for row in document["rows"]] == ["done", "done", "failed"]
+    assert [row["status"] for row in document["rows"]] == ["done", "done", "failed", "done"]
     assert not (batch["recordings"] / "a.poses.npz").exists(), "caches go to the batch folder, not the recordings'"
 
 
@@ -125,17 +132,17 @@ def test_a_rerun_does_nothing(batch, monkeypatch):
         "the unchanged corrupt recording is not retried, and still reported; this run failed nothing"
     (batch["recordings"] / "c.mkv").unlink()
     code, stdout, _ = run_main(["batch", str(batch["recordings"]), "--out", str(batch["out"]), *FLAGS])
-    assert code == 0 and "2 of 2 recordings done." in stdout
+    assert code == 0 and "3 of 3 recordings done." in stdout
     assert glb.stat().st_mtime_ns == written
-    assert [row["ran"] for row in table(batch["out"]).values()] == ["", ""]
+    assert [row["ran"] for row in table(batch["out"]).values()] == ["", "", ""]
 
 
 def test_a_batch_without_ray_says_how_to_install_it(tmp_path, monkeypatch):
     import sys
 
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray → ImportError
-    (tmp_path / "x.mkv").write_bytes(b"not yet fitted")
-    code, _, stderr = run_main(["batch", str(tmp_path / "x.mkv"), "--out", str(tmp_path / "out")])
+    write_open3d(tmp_path / "x")
+    code, _, stderr = run_main(["batch", str(tmp_path / "x"), "--out", str(tmp_path / "out")])
     assert code == 2 and "Traceback" not in stderr
     assert 'pip install -e ".[batch]"' in stderr and len(stderr.strip().splitlines()) == 1
 
@@ -151,16 +158,44 @@ def test_recordings_that_would_share_a_folder_are_refused(tmp_path):
     assert code == 2 and "rename one" in stderr and len(stderr.strip().splitlines()) == 1
     (tmp_path / "empty").mkdir()
     code, _, stderr = run_main(["batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out")])
-    assert code == 2 and "holds no .mkv or .bag recording" in stderr
+    assert code == 2 and "holds no recording (.mkv, .bag or RGB-D image folder)" in stderr
 
 
-def test_a_batch_takes_mkv_and_bag_recordings_and_refuses_other_files(tmp_path):
+def test_a_batch_takes_every_kind_of_recording_that_open_recording_reads(tmp_path):
     for name in ("b.bag", "a.mkv", "notes.txt"):
         (tmp_path / name).write_bytes(b"x")
-    assert [path.name for path in find_recordings([tmp_path])] == ["a.mkv", "b.bag"]
-    assert [job.folder.name for job in plan_batch([tmp_path / "b.bag"], tmp_path / "out", BatchSettings())] == ["b"]
-    with pytest.raises(BatchInputError, match="is not a .mkv or .bag recording"):
-        find_recordings([tmp_path / "notes.txt"])
+    write_open3d(tmp_path / "c.v2")
+    (tmp_path / "misc").mkdir()
+    assert [path.name for path in find_recordings([tmp_path])] == ["a.mkv", "b.bag", "c.v2"], \
+        "recording files and RGB-D folders; not other files, nor folders that hold no sequence"
+    with pytest.raises(BatchInputError, match="holds no recording"):
+        find_recordings([tmp_path / "c.v2" / "depth"])  # an Open3D folder's depth/ images
+    jobs = plan_batch([tmp_path / "b.bag", tmp_path / "c.v2" / "camera_intrinsic.json"], tmp_path / "out",
+                      BatchSettings())
+    assert [(job.name, job.recording.name) for job in jobs] == [("b", "b.bag"), ("c.v2", "c.v2")]
+
+
+def test_a_recording_that_cannot_be_read_is_one_sentence_and_exit_2(tmp_path, monkeypatch):
+    """It is refused before any task (no Ray is needed for it), its row says why, and a rerun
+    skips it while it is unchanged."""
+    import sys
+
+    from app.batch_plan import reject_unreadable
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # nothing here may need Ray
+    (tmp_path / "notes.txt").write_text("not a recording")
+    write_open3d(tmp_path / "seq")
+    (tmp_path / "seq" / "camera_intrinsic.json").unlink()
+    code, stdout, stderr = run_main(["batch", str(tmp_path / "notes.txt"), str(tmp_path / "seq"),
+                                     "--out", str(tmp_path / "out")])
+    assert code == 2 and "Traceback" not in stdout + stderr
+    assert "0 of 2 recordings done, 2 failed:" in stdout
+    rows = table(tmp_path / "out")
+    assert "notes.txt is not" in rows["notes"]["reason"] and "camera_intrinsic.json" in rows["seq"]["reason"]
+    jobs = plan_batch([tmp_path / "notes.txt"], tmp_path / "out", BatchSettings())
+    assert reject_unreadable(jobs) == [], "unchanged: its saved failure stands"
+    code, stdout, _ = run_main(["batch", str(tmp_path / "notes.txt"), "--out", str(tmp_path / "out")])
+    assert code == 0 and "earlier run's failure" in stdout
 
 
 def test_new_motions_export_again_without_refitting(tmp_path):

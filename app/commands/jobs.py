@@ -42,10 +42,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_batch(args: argparse.Namespace) -> int:
-    """Fit, mesh and export many recordings, one Ray task each (:mod:`app.batch`); exit 1 when any
-    failed in this run (a bad recording that failed before and has not changed is reported, and skipped)."""
+    """Fit, mesh and export many recordings, one Ray task each (:mod:`app.batch`); exit 2 when a
+    recording cannot be read (the others still run), else 1 when any failed in this run (a bad
+    recording that failed before and has not changed is reported, and skipped)."""
     from app.batch import BatchEngineError, run_batch
-    from app.batch_plan import TABLE_CSV, TABLE_JSON, BatchInputError, BatchSettings, needs_work, plan_batch, summary
+    from app.batch_plan import (
+        TABLE_CSV,
+        TABLE_JSON,
+        BatchInputError,
+        BatchSettings,
+        needs_work,
+        plan_batch,
+        reject_unreadable,
+        summary,
+    )
     from app.batch_progress import BatchView
 
     settings = BatchSettings(preset=args.preset, motions=_batch_motions(args.motion), resolution=args.resolution,
@@ -55,6 +65,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     try:
         jobs = plan_batch(args.recordings, args.out, settings)
         unchanged = {job.name for job in jobs if not needs_work(job)[0]}  # done, or bad input failed before
+        unreadable = reject_unreadable(jobs)
         results = run_batch(jobs, jobs[0].folder.parent, address=args.address, local_cpus=args.local_cpus,
                             view=BatchView(jobs, quiet=args.quiet))
     except (BatchInputError, BatchEngineError) as error:
@@ -62,6 +73,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
     out = jobs[0].folder.parent
     print(summary(results, unchanged))
     print(f"results table: {out / TABLE_CSV} and {out / TABLE_JSON}")
+    if unreadable:
+        return 2
     return 0 if all(result.status == "done" or result.name in unchanged for result in results) else 1
 
 
