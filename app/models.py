@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.recording import DROP_GAP_PERIODS
+from core.files import CANONICAL_MESH, CHECKPOINT, DRAFT_FOLDER, REFINED_POSES
 
 MAX_RECENT_FILES = 8
 RECORD_FPS_CHOICES = (5, 15, 30)
@@ -179,22 +180,10 @@ def fit_stages(draft: bool, polish: bool = False) -> tuple[str, ...]:
     return tuple(stage for stage in FIT_STAGES if stage not in skipped)
 
 
-CHECKPOINT_FILE = "checkpoint.pt"
-"""The fit's checkpoint in the avatar folder (``core.fit.checkpoints.CHECKPOINT``; a test keeps the two equal)."""
-DRAFT_FOLDER = "draft"
-"""The draft fit's folder in the avatar folder (``core.pipeline.DRAFT_FOLDER``)."""
-REFINED_POSES_FILE = "refined_poses.npz"
-"""The refined poses in the avatar folder (``core.pipeline.REFINED_POSES``)."""
-
-
 def default_avatar_folder(recording: str | Path) -> Path:
     """Where a recording's avatar goes by default: ``NAME_avatar/`` beside ``NAME.mkv``."""
     recording = Path(recording)
     return recording.parent / f"{recording.stem}_avatar"
-
-
-CANONICAL_MESH_FILE = "canonical.ply"
-"""The finished fit's canonical mesh in the avatar folder (``core.pipeline.CANONICAL_MESH``)."""
 
 
 class FitFolderState(enum.Enum):
@@ -208,9 +197,9 @@ class FitFolderState(enum.Enum):
 def fit_folder_state(avatar_folder: str | Path) -> FitFolderState:
     """Classify ``avatar_folder`` by its checkpoint and canonical mesh (file times)."""
     folder = Path(avatar_folder)
-    checkpoint, mesh = folder / CHECKPOINT_FILE, folder / CANONICAL_MESH_FILE
+    checkpoint, mesh = folder / CHECKPOINT, folder / CANONICAL_MESH
     if not checkpoint.is_file():
-        drafted = (folder / DRAFT_FOLDER / CHECKPOINT_FILE).is_file() or (folder / REFINED_POSES_FILE).is_file()
+        drafted = (folder / DRAFT_FOLDER / CHECKPOINT).is_file() or (folder / REFINED_POSES).is_file()
         return FitFolderState.RESUMABLE if drafted else FitFolderState.NEW
     if mesh.is_file() and mesh.stat().st_mtime_ns >= checkpoint.stat().st_mtime_ns:
         return FitFolderState.FINISHED

@@ -1,4 +1,4 @@
-"""Writing files so that a crash never leaves a half one behind."""
+"""Writing files so that a crash never leaves a half one behind; the names of an avatar folder's files."""
 
 from __future__ import annotations
 
@@ -7,6 +7,12 @@ import secrets
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
+
+# An avatar folder's files, named here (no torch) so that the window reads the folder without loading the fit
+CHECKPOINT = "checkpoint.pt"  # the fit's checkpoint (core.fit.checkpoints)
+CANONICAL_MESH = "canonical.ply"  # the finished fit's canonical mesh (core.pipeline)
+DRAFT_FOLDER = "draft"  # the draft fit's checkpoint, in the avatar folder until the poses are refined
+REFINED_POSES = "refined_poses.npz"  # the training frames' refined poses, so that a resumed fit skips the draft
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -> None:

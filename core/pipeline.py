@@ -33,8 +33,7 @@ import torch
 
 from core.avatar.avatar import Avatar
 from core.export.appearance import AppearanceConfig, AppearanceError, BakeReport, texture_avatar
-from core.files import write_atomic
-from core.fit.checkpoints import CHECKPOINT
+from core.files import CANONICAL_MESH, CHECKPOINT, DRAFT_FOLDER, REFINED_POSES, write_atomic
 from core.fit.config import PRESETS, FitConfig
 from core.fit.data import FitData, select_frames
 from core.fit.frameset import FrameSet, frameset_for_recording
@@ -45,9 +44,6 @@ if TYPE_CHECKING:
     from core.body.body import BodyModel
     from core.tracking.pose_init import PoseTrack
 
-CANONICAL_MESH = "canonical.ply"
-DRAFT_FOLDER = "draft"  # the draft fit's checkpoint, in the avatar folder until the poses are refined
-REFINED_POSES = "refined_poses.npz"  # the training frames' refined poses, so that a resumed fit skips the draft
 
 Report = Callable[[FitProgress], None]
 DEFAULT_TEXTURE = AppearanceConfig()

@@ -17,10 +17,6 @@ import pytest
 from conftest_gui import no_leftover_workers, studio_settings, window  # noqa: F401 (fixtures)
 
 from app.models import (
-    CANONICAL_MESH_FILE,
-    CHECKPOINT_FILE,
-    DRAFT_FOLDER,
-    REFINED_POSES_FILE,
     FitFolderState,
     FitMonitor,
     canonical_to_view,
@@ -29,6 +25,7 @@ from app.models import (
     fit_stages,
 )
 from app.workers import ProgressMailbox
+from core.files import CANONICAL_MESH, CHECKPOINT, DRAFT_FOLDER, REFINED_POSES
 from core.fit.loop import FitProgress
 
 FIT_TIMEOUT_MS = 300_000  # the first fit in a process builds the body model and fits the poses
@@ -108,27 +105,26 @@ def test_folder_state_decides_fit_resume_or_refit(tmp_path):
     assert default_avatar_folder(tmp_path / "take.mkv") == tmp_path / "take_avatar"
     assert fit_folder_state(tmp_path) is FitFolderState.NEW
     (tmp_path / DRAFT_FOLDER).mkdir()
-    (tmp_path / DRAFT_FOLDER / CHECKPOINT_FILE).write_bytes(b"x")  # a draft fit was interrupted
+    (tmp_path / DRAFT_FOLDER / CHECKPOINT).write_bytes(b"x")  # a draft fit was interrupted
     assert fit_folder_state(tmp_path) is FitFolderState.RESUMABLE
-    (tmp_path / DRAFT_FOLDER / CHECKPOINT_FILE).unlink()
-    (tmp_path / REFINED_POSES_FILE).write_bytes(b"x")  # the fit after the draft had not begun
+    (tmp_path / DRAFT_FOLDER / CHECKPOINT).unlink()
+    (tmp_path / REFINED_POSES).write_bytes(b"x")  # the fit after the draft had not begun
     assert fit_folder_state(tmp_path) is FitFolderState.RESUMABLE
-    checkpoint = tmp_path / CHECKPOINT_FILE
+    checkpoint = tmp_path / CHECKPOINT
     checkpoint.write_bytes(b"x")
     assert fit_folder_state(tmp_path) is FitFolderState.RESUMABLE
-    (tmp_path / CANONICAL_MESH_FILE).write_bytes(b"x")
+    (tmp_path / CANONICAL_MESH).write_bytes(b"x")
     os.utime(checkpoint, ns=(0, 0))
     assert fit_folder_state(tmp_path).value == "Refit"
 
 
-def test_file_names_and_frames_agree_with_core():
-    from core.fit.checkpoints import CHECKPOINT
-    from core.pipeline import CANONICAL_MESH
-    from core.pipeline import DRAFT_FOLDER as core_draft
-    from core.pipeline import REFINED_POSES as core_refined
+def test_the_models_need_no_torch_and_the_view_frame_agrees_with_core():
+    import subprocess
+    import sys
 
-    assert (CHECKPOINT_FILE, CANONICAL_MESH_FILE) == (CHECKPOINT, CANONICAL_MESH)
-    assert (DRAFT_FOLDER, REFINED_POSES_FILE) == (core_draft, core_refined)
+    code = "import sys, app.models; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() \
+        == "False", "the window reads an avatar folder without loading the fit"
     # canonical y up, facing +z → the viewport's image-down y, the avatar facing the viewer (−z)
     assert canonical_to_view(np.array([[0.1, 1.0, 0.2]])).tolist() == [[0.1, -1.0, -0.2]]
 
@@ -185,7 +181,7 @@ def test_fit_cancel_resume_then_the_mesh_appears(fit_window, qtbot, tmp_path):
     qtbot.waitUntil(lambda: not window.fit_is_running(), timeout=FIT_TIMEOUT_MS)
     assert len(live_meshes) >= 2 and live_meshes[0] < 100               # meshes came during the fit, not at its end
     result = finished.args[0]
-    assert result.folder == tmp_path / "avatar" and (result.folder / CANONICAL_MESH_FILE).exists()
+    assert result.folder == tmp_path / "avatar" and (result.folder / CANONICAL_MESH).exists()
     curves = window.fit_monitor.losses
     assert curves["off"][0][0] == stopped_at + 1                          # resumed, not restarted
     assert {"sdf", "normal", "off", "eikonal"} <= set(curves)

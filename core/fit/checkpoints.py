@@ -9,9 +9,8 @@ from pathlib import Path
 
 import torch
 
+from core.files import CHECKPOINT as CHECKPOINT  # re-exported: the fit's checkpoint name
 from core.fit.config import FitConfig
-
-CHECKPOINT = "checkpoint.pt"
 
 
 class FitWarning(UserWarning):
