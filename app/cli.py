@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tex = sub.add_parser("texture", help="bake (again) an avatar's colour texture from its recording")
     tex.add_argument("avatar", type=check.input_path("avatar"))
-    tex.add_argument("recording", type=check.input_file("recording"), nargs="?",
+    tex.add_argument("recording", type=check.recording, nargs="?",
                      help="default: the recording the avatar was fitted on")
     tex.add_argument("--size", type=int, choices=(512, 1024, 2048, 4096), default=2048, help="texture side (texels)")
     tex.add_argument("--frames", type=check.integer(1), default=100, help="training frames used at most")

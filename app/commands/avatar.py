@@ -46,9 +46,10 @@ def cmd_texture(args: argparse.Namespace) -> int:
 
     avatar = load_avatar(args.avatar, args.device)
     recording = args.recording or avatar.meta.get("recording")
-    if not recording or not Path(recording).is_file():
+    if not recording or not Path(recording).exists():
         raise AppearanceError(f"The recording this avatar was fitted on ({recording or 'unknown'}) is not there; "
                               f"give it: `pina-studio texture {args.avatar} RECORDING.mkv`.")
+    _check_length(avatar, args.avatar, recording)
     config = AppearanceConfig(texture_size=args.size, max_frames=args.frames)
     bar = FitBar(args.quiet)
     try:
@@ -65,14 +66,43 @@ def cmd_texture(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_length(avatar: Any, folder: Path, recording: str | Path) -> None:
+    """AppearanceError when ``recording`` ends before the avatar's last training frame: it is not
+    (or no longer all of) the recording the avatar was fitted on, so its frames cannot colour it."""
+    from capture.source import open_recording
+    from core.export.appearance import AppearanceError
+
+    with open_recording(recording) as reader:
+        count = reader.frame_count
+    last = int(avatar.frame_indices.max())
+    if count <= last:
+        fitted = avatar.meta.get("recording") or "its recording"
+        raise AppearanceError(f"{recording} has {plural(count, 'frame')}, but the avatar in {folder} was fitted on "
+                              f"frames up to {last} of {fitted}: give the recording it was fitted on.")
+
+
+def has_texture(folder: Path) -> bool:
+    """Whether the avatar in ``folder`` has its colour (``texture.png`` and ``appearance.npz``); one
+    of the two alone (a deleted texture, a bake cut short) is an AppearanceError saying what to do."""
+    from core.export.appearance import ATLAS_FILE, TEXTURE_FILE, AppearanceError
+
+    texture, atlas = (Path(folder) / TEXTURE_FILE), (Path(folder) / ATLAS_FILE)
+    if texture.is_file() != atlas.is_file():
+        there, missing = (texture, atlas) if texture.is_file() else (atlas, texture)
+        raise AppearanceError(f"The colour of the avatar in {folder} is incomplete ({missing.name} is missing): run "
+                              f"`pina-studio texture {folder}` to bake it again, or delete {there} for a grey avatar.")
+    return texture.is_file()
+
+
 def cmd_mesh(args: argparse.Namespace) -> int:
     """Write the avatar's canonical mesh, or its posed mesh at one training frame."""
-    from core.export.appearance import has_appearance, load_appearance, write_textured_mesh
+    from core.export.appearance import load_appearance, write_textured_mesh
     from core.files import write_atomic
 
     avatar = load_avatar(args.avatar, args.device)
     suffix = args.out.suffix.lower()
-    if args.frame is None and suffix in (".ply", ".obj") and not args.grey and has_appearance(args.avatar):
+    coloured = not args.grey and has_texture(args.avatar)
+    if args.frame is None and suffix in (".ply", ".obj") and coloured:
         textured = load_appearance(args.avatar)
         paths = write_textured_mesh(textured, args.out)
         print(f"wrote {', '.join(str(p) for p in paths)}: {len(textured.vertices)} vertices, "
@@ -85,7 +115,7 @@ def cmd_mesh(args: argparse.Namespace) -> int:
             raise UsageError(f"{args.avatar} was fitted on {plural(len(avatar.frame_indices), 'frame')}; "
                                f"--frame must be between 0 and {len(avatar.frame_indices) - 1}.")
         mesh = avatar.posed_mesh(*avatar.frame_pose(args.frame), args.resolution)
-        if suffix == ".ply" and not args.grey and has_appearance(args.avatar):
+        if suffix == ".ply" and coloured:
             mesh.visual.vertex_colors = _frame_colors(avatar, args.avatar, args.frame, mesh.vertices)
     write_atomic(args.out, lambda file: mesh.export(file, file_type=args.out.suffix.lower().lstrip(".")))
     print(f"wrote {args.out}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
@@ -132,10 +162,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.baked and not args.motion:
         raise ExportError("--baked bakes the first --motion into morph targets; give one with --motion.")
     motions = [load_motion(motion, joint_map=args.joint_map) for motion in args.motion]
-    from core.export.appearance import has_appearance, textured_rig, write_textured_mesh
+    from core.export.appearance import textured_rig, write_textured_mesh
 
     avatar = load_avatar(args.avatar, args.device)
-    coloured = has_appearance(args.avatar) and not getattr(args, "grey", False)
+    coloured = not getattr(args, "grey", False) and has_texture(args.avatar)
     if suffix != ".glb" and coloured:
         paths = write_textured_mesh(load_textured(args.avatar), args.out)
         print(f"wrote {', '.join(str(p) for p in paths)} (canonical Da-pose, in colour)")
@@ -169,7 +199,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from core.export.animate import animate, write_mesh_sequence
-    from core.export.appearance import has_appearance, textured_rig
+    from core.export.appearance import textured_rig
     from core.motion.motion import load_motion
 
     out = Path(args.out)
@@ -179,11 +209,12 @@ def cmd_animate(args: argparse.Namespace) -> int:
     if args.fps:
         motion = motion.resample(args.fps)
     avatar = load_avatar(args.avatar, args.device)
+    coloured = has_texture(args.avatar)
     partial = out.with_name(f".{out.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
     try:
         with tqdm(total=motion.num_frames, unit="frame", desc=f"animating ({args.mode})", disable=args.quiet) as bar:
-            textured = textured_rig(avatar, args.avatar) if has_appearance(args.avatar) else None
+            textured = textured_rig(avatar, args.avatar) if coloured else None
             rig = textured if args.mode == "fast" else None
             frames = animate(avatar, motion, args.mode, args.resolution, rig=rig, colour_rig=textured)
             paths = write_mesh_sequence(frames, partial, args.format, progress=lambda frame: bar.update(1))

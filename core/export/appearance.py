@@ -241,6 +241,9 @@ def bake_texture(mesh: TexturedMesh, views: Iterable[FrameView], calibration: Ca
             progress(k + 1, num_views + 1)
     if not parts:
         raise AppearanceError("No colour frame could be used to colour the avatar.")
+    if not any(part[0].size for part in parts):  # the surface is in no frame's view: not its recording
+        raise AppearanceError("No colour frame sees the avatar, so it cannot be coloured: give the recording "
+                              "it was fitted on.")
     index, colour, weight, frame, stacked_normals = _stack_samples(parts)
     del parts
     normals = stacked_normals if config.remove_light else None
