@@ -14,7 +14,7 @@ Modes are named as in k4arecorder files and our calibration tables (``NFOV_UNBIN
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from types import ModuleType
@@ -24,6 +24,7 @@ import numpy as np
 
 from capture.calibration import COLOR_FORMATS, DEPTH_MODES, Calibration, color_resolution_of
 from capture.frames import CaptureError, RGBDFrame
+from capture.source import LiveSource
 
 INSTALL_HINT = ("The Azure Kinect needs pyk4a: install with `pip install pina-studio[kinect]` "
                 "and Microsoft's Azure Kinect SDK.")
@@ -135,7 +136,7 @@ def color_to_rgb(image: np.ndarray, color_format: str, size: tuple[int, int]) ->
     return cv2.cvtColor(image.reshape(height, width, 2), cv2.COLOR_YUV2RGB_YUY2)
 
 
-class KinectSource:
+class KinectSource(LiveSource):
     """A :class:`capture.source.FrameSource` over a live Azure Kinect.
 
     Opens device ``device_id`` in the given modes and frame rate (5, 15 or 30) and reads
@@ -163,18 +164,12 @@ class KinectSource:
             raise CaptureError(f"Could not read the calibration of Azure Kinect {device_id} ({error}).") from None
         self._closed = False
 
-    def __iter__(self) -> Iterator[RGBDFrame]:
-        index = 0
-        while not self._closed:
-            try:
-                capture = self._device.get_capture(timeout=self.timeout_ms)
-            except self._pyk4a.K4AException:
-                self.close()
-                raise CaptureError(UNPLUGGED) from None
-            frame = self._to_frame(capture, index)
-            if frame is not None:
-                yield frame
-                index += 1
+    def _next(self):
+        try:
+            return self._device.get_capture(timeout=self.timeout_ms)
+        except self._pyk4a.K4AException:
+            self.close()
+            raise CaptureError(UNPLUGGED) from None
 
     def _to_frame(self, capture, index: int) -> RGBDFrame | None:
         """One pyk4a capture → an RGBDFrame, or None (with a warning) if it is incomplete."""
@@ -192,18 +187,10 @@ class KinectSource:
                          timestamp_us=int(capture.depth_timestamp_usec), index=index,
                          color_timestamp_us=int(capture.color_timestamp_usec))
 
-    def close(self) -> None:
-        """Stop the cameras and release the device; safe to call twice."""
+    def _release(self) -> None:
         if getattr(self, "_device", None) is not None:
             _stop_device(self._pyk4a, self._device)
             self._device = None
-        self._closed = True
-
-    def __enter__(self) -> KinectSource:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def record_with_sdk(path: str | Path, seconds: float, device_id: int = 0, depth_mode: str = "NFOV_UNBINNED",

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import cast
@@ -29,6 +28,7 @@ import numpy as np
 
 from capture.calibration import COLOR_RESOLUTIONS, DEPTH_MODES, Calibration, CameraIntrinsics
 from capture.frames import CaptureError, RGBDFrame
+from capture.source import LiveSource
 
 INSTALL_HINT = "The Femto needs pyorbbecsdk: install with `pip install pina-studio[orbbec]`."
 PLUG_IN_HINT = ("No Orbbec camera is connected: plug the Femto into its power supply and a USB 3 port, "
@@ -134,7 +134,7 @@ def _color_to_rgb(ob: ModuleType, frame) -> np.ndarray | None:
     return None
 
 
-class OrbbecSource:
+class OrbbecSource(LiveSource):
     """A :class:`capture.source.FrameSource` over a live Femto Bolt / Mega through pyorbbecsdk.
 
     Opens depth (Y16) and colour (MJPG, else RGB) at the given sizes and rate, with frame
@@ -147,7 +147,7 @@ class OrbbecSource:
     def __init__(self, depth_size: tuple[int, int] = (640, 576), color_size: tuple[int, int] = (1280, 720),
                  fps: int = 30, timeout_ms: int = 1000) -> None:
         ob = self._ob = _import_pyorbbecsdk()
-        self.fps, self.timeout_ms, self._closed = fps, timeout_ms, False
+        self.fps, self.timeout_ms, self._closed, self._misses = fps, timeout_ms, False, 0
         try:
             self._pipeline = ob.Pipeline()
         except Exception:
@@ -194,21 +194,13 @@ class OrbbecSource:
         depth_mode, color_mode = k4a_mode_names(depth, color)  # recordings store MJPG colour
         return Calibration(depth, color, R, t, depth_mode, color_mode, sensor=str(name))
 
-    def __iter__(self) -> Iterator[RGBDFrame]:
-        index, misses = 0, 0
-        while not self._closed:
-            frames = self._pipeline.wait_for_frames(self.timeout_ms)
-            if frames is None:
-                misses += 1
-                if misses >= 2:
-                    self.close()
-                    raise CaptureError(UNPLUGGED)
-                continue
-            misses = 0
-            frame = self._to_frame(frames, index)
-            if frame is not None:
-                yield frame
-                index += 1
+    def _next(self):
+        frames = self._pipeline.wait_for_frames(self.timeout_ms)
+        self._misses = 0 if frames is not None else self._misses + 1
+        if self._misses >= 2:
+            self.close()
+            raise CaptureError(UNPLUGGED)
+        return frames
 
     def _to_frame(self, frames, index: int) -> RGBDFrame | None:
         depth_frame, color_frame = frames.get_depth_frame(), frames.get_color_frame()
@@ -224,18 +216,10 @@ class OrbbecSource:
         return RGBDFrame(depth=depth, color=color, timestamp_us=int(depth_frame.get_timestamp_us()), index=index,
                          color_timestamp_us=int(color_frame.get_timestamp_us()))
 
-    def close(self) -> None:
-        """Stop the pipeline; safe to call twice."""
+    def _release(self) -> None:
         if getattr(self, "_pipeline", None) is not None:
             try:
                 self._pipeline.stop()
             except Exception:
                 pass  # unplugged: nothing left to stop
             self._pipeline = None
-        self._closed = True
-
-    def __enter__(self) -> OrbbecSource:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

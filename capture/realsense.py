@@ -20,7 +20,6 @@ converted to the frames' millimetres.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
 from types import ModuleType
 
 import numpy as np
@@ -29,6 +28,7 @@ from capture.calibration import CameraIntrinsics
 from capture.frames import CaptureError, RGBDFrame
 from capture.realsense_format import color_to_rgb, column_major_rotation, realsense_calibration, realsense_intrinsics
 from capture.rgbd_folder import to_millimetres
+from capture.source import LiveSource
 
 INSTALL_HINT = "The RealSense needs pyrealsense2: install with `pip install pina-studio[realsense]`."
 PLUG_IN_HINT = "No RealSense camera is connected: plug it into a USB 3 port and close other programs that use it."
@@ -64,7 +64,7 @@ def _intrinsics_of(profile) -> CameraIntrinsics:
     return realsense_intrinsics(i.width, i.height, i.fx, i.fy, i.ppx, i.ppy, i.model, i.coeffs)
 
 
-class RealSenseSource:
+class RealSenseSource(LiveSource):
     """A :class:`capture.source.FrameSource` over a live RealSense through pyrealsense2.
 
     Starts a pipeline with depth (z16) and colour (rgb8) at the given sizes and rate, reads
@@ -101,18 +101,12 @@ class RealSenseSource:
             self.close()
             raise CaptureError(f"Could not read the RealSense calibration ({error}).") from None
 
-    def __iter__(self) -> Iterator[RGBDFrame]:
-        index = 0
-        while not self._closed:
-            try:
-                frames = self._pipeline.wait_for_frames(self.timeout_ms)
-            except RuntimeError:
-                self.close()
-                raise CaptureError(UNPLUGGED) from None
-            frame = self._to_frame(frames, index)
-            if frame is not None:
-                yield frame
-                index += 1
+    def _next(self):
+        try:
+            return self._pipeline.wait_for_frames(self.timeout_ms)
+        except RuntimeError:
+            self.close()
+            raise CaptureError(UNPLUGGED) from None
 
     def _to_frame(self, frames, index: int) -> RGBDFrame | None:
         """One frameset → an RGBDFrame (depth in mm, RGB colour, µs), or None with a warning."""
@@ -127,18 +121,10 @@ class RealSenseSource:
                          timestamp_us=int(round(depth.get_timestamp() * 1000)), index=index,
                          color_timestamp_us=int(round(color.get_timestamp() * 1000)))
 
-    def close(self) -> None:
-        """Stop the pipeline; safe to call twice."""
+    def _release(self) -> None:
         if getattr(self, "_pipeline", None) is not None:
             try:
                 self._pipeline.stop()
             except RuntimeError:
                 pass  # already stopped or unplugged
             self._pipeline = None
-        self._closed = True
-
-    def __enter__(self) -> RealSenseSource:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -79,6 +79,50 @@ class Recording(FrameSource, Protocol):
     def __enter__(self) -> Recording: ...
 
 
+class LiveSource:
+    """The shared half of a live camera (:mod:`capture.kinect`, :mod:`capture.orbbec`,
+    :mod:`capture.realsense`): frames until :meth:`close`, ``close`` safe to call twice, the
+    context manager.
+
+    Subclasses implement :meth:`_next` (the camera's next frame set; it closes the source and
+    raises CaptureError when the camera stopped), :meth:`_to_frame` and :meth:`_release`.
+    """
+
+    _closed = False
+
+    def __iter__(self) -> Iterator[RGBDFrame]:
+        index = 0
+        while not self._closed:
+            raw = self._next()
+            frame = None if raw is None else self._to_frame(raw, index)
+            if frame is not None:
+                yield frame
+                index += 1
+
+    def _next(self) -> object | None:
+        """The camera's next frame set, or None for a wait that timed out once (try again)."""
+        raise NotImplementedError
+
+    def _to_frame(self, raw, index: int) -> RGBDFrame | None:
+        """One frame set → an RGBDFrame, or None (with a warning) when it is incomplete."""
+        raise NotImplementedError
+
+    def _release(self) -> None:
+        """Stop the camera and drop its handle; nothing to do when it is already released."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Stop the camera and release it; safe to call twice."""
+        self._release()
+        self._closed = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 class IndexedRecording:
     """The shared half of a recording whose frames are addressed by index: iteration, the
     context manager, ``duration_s`` from the timestamps (µs) of :meth:`_timestamps_us`.
