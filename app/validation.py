@@ -162,14 +162,19 @@ def resolution(text: str) -> int:
     return cast(int, integer(MIN_RESOLUTION, MAX_RESOLUTION)(text))
 
 
+def _number(text: str) -> float:
+    """``text`` as a float, or the argparse error saying it is not a number."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
 def positive_float(largest: float) -> Check:
     """A number above zero and at most ``largest`` (seconds, frames per second): beyond it
     the work would not end or not fit in memory."""
     def check(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        value = _number(text)
         if not (math.isfinite(value) and 0 < value <= largest):
             raise argparse.ArgumentTypeError(f"must be above 0 and at most {largest:g}, not {text}")
         return value
@@ -179,10 +184,7 @@ def positive_float(largest: float) -> Check:
 def non_negative_float(largest: float) -> Check:
     """A number from 0 to ``largest`` (a share of a GPU per task: 0 none, 0.5 two tasks on one)."""
     def check(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        value = _number(text)
         if not (math.isfinite(value) and 0 <= value <= largest):
             raise argparse.ArgumentTypeError(f"must be between 0 and {largest:g}, not {text}")
         return value

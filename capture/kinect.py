@@ -24,7 +24,7 @@ import numpy as np
 
 from capture.calibration import COLOR_FORMATS, DEPTH_MODES, Calibration, color_resolution_of
 from capture.frames import CaptureError, RGBDFrame
-from capture.source import LiveSource
+from capture.source import LiveSource, import_sdk
 
 INSTALL_HINT = ("The Azure Kinect needs pyk4a: install with `pip install pina-studio[kinect]` "
                 "and Microsoft's Azure Kinect SDK.")
@@ -40,11 +40,7 @@ _IMAGE_FORMATS = {"MJPG": "COLOR_MJPG", "NV12": "COLOR_NV12", "YUY2": "COLOR_YUY
 
 def _import_pyk4a() -> ModuleType:
     """pyk4a, or CaptureError with what to install (it also fails to import without the SDK)."""
-    try:
-        import pyk4a
-    except ImportError:  # pyk4a absent, or its k4a library (the SDK) not found
-        raise CaptureError(INSTALL_HINT) from None
-    return pyk4a
+    return import_sdk("pyk4a", INSTALL_HINT)
 
 
 def kinect_status() -> tuple[bool, str]:

@@ -28,7 +28,7 @@ import numpy as np
 
 from capture.calibration import COLOR_RESOLUTIONS, DEPTH_MODES, Calibration, CameraIntrinsics
 from capture.frames import CaptureError, RGBDFrame
-from capture.source import LiveSource
+from capture.source import LiveSource, import_sdk
 
 INSTALL_HINT = "The Femto needs pyorbbecsdk: install with `pip install pina-studio[orbbec]`."
 PLUG_IN_HINT = ("No Orbbec camera is connected: plug the Femto into its power supply and a USB 3 port, "
@@ -39,11 +39,7 @@ AZURE_SDK = "Azure Kinect SDK"
 
 
 def _import_pyorbbecsdk() -> ModuleType:
-    try:
-        import pyorbbecsdk
-    except ImportError:  # absent, or its native SDK library not found
-        raise CaptureError(INSTALL_HINT) from None
-    return pyorbbecsdk
+    return import_sdk("pyorbbecsdk", INSTALL_HINT)
 
 
 def orbbec_status() -> tuple[bool, str]:

@@ -28,7 +28,7 @@ from capture.calibration import CameraIntrinsics
 from capture.frames import CaptureError, RGBDFrame
 from capture.realsense_format import color_to_rgb, column_major_rotation, realsense_calibration, realsense_intrinsics
 from capture.rgbd_folder import to_millimetres
-from capture.source import LiveSource
+from capture.source import LiveSource, import_sdk
 
 INSTALL_HINT = "The RealSense needs pyrealsense2: install with `pip install pina-studio[realsense]`."
 PLUG_IN_HINT = "No RealSense camera is connected: plug it into a USB 3 port and close other programs that use it."
@@ -37,11 +37,7 @@ UNPLUGGED = "The RealSense stopped sending frames (unplugged?)."
 
 # ------------------------------------------------------------------------ live camera
 def _import_pyrealsense2() -> ModuleType:
-    try:
-        import pyrealsense2 as rs
-    except ImportError:
-        raise CaptureError(INSTALL_HINT) from None
-    return rs
+    return import_sdk("pyrealsense2", INSTALL_HINT)
 
 
 def realsense_status() -> tuple[bool, str]:

@@ -21,9 +21,11 @@ RealSense ``.bag``, or an RGB-D image folder (TUM, Open3D/Redwood, ``pina_rgbd.j
 
 from __future__ import annotations
 
+import importlib
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from types import ModuleType
 from typing import Protocol, runtime_checkable
 
 from capture.calibration import Calibration
@@ -77,6 +79,15 @@ class Recording(FrameSource, Protocol):
     def frame(self, index: int) -> RGBDFrame: ...
 
     def __enter__(self) -> Recording: ...
+
+
+def import_sdk(name: str, install_hint: str) -> ModuleType:
+    """A camera SDK's Python module, or CaptureError with ``install_hint`` (the module is absent,
+    or its native library was not found)."""
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        raise CaptureError(install_hint) from None
 
 
 class LiveSource:

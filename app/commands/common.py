@@ -4,6 +4,7 @@ loading an avatar."""
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -102,6 +103,15 @@ def texture_progress(done: int, total: int) -> Any:
     from core.fit.loop import FitProgress
 
     return FitProgress("texture", done, total, {}, 0.0, float("nan"))
+
+
+def count_progress(bar: Any) -> Callable[[int, int], None]:
+    """A ``progress(done, total)`` callback (frames) that moves the tqdm ``bar``."""
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+    return progress
 
 
 class FractionBar:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands.common import UsageError
+from app.commands.common import UsageError, count_progress
 from capture.frames import CaptureError, plural
 
 
@@ -107,12 +107,7 @@ def cmd_poses(args: argparse.Namespace) -> int:
     from core.tracking.pose_init import fit_recording_poses
 
     with tqdm(unit="frame", desc="fitting poses (2 passes)", disable=args.quiet) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
-
-        track = fit_recording_poses(args.file, device=args.device, progress=progress, reuse=not args.refit,
+        track = fit_recording_poses(args.file, device=args.device, progress=count_progress(bar), reuse=not args.refit,
                                     detect_keypoints=not args.no_keypoints)
     fitted = int(track.valid.sum())
     print(f"{fitted} of {len(track.valid)} frames fitted, mean residual {track.mean_residual_mm:.1f} mm")
@@ -135,13 +130,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
         motion = load_motion(args.motion, joint_map=args.joint_map)
     frames = max(1, round(args.seconds * args.fps)) if args.seconds else None
     with tqdm(unit="frame", desc="rendering", disable=args.quiet) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
-
         summary = write_synthetic_capture(args.out, subject=args.subject, motion=motion, num_frames=frames,
-                                          fps=args.fps, seed=args.seed, noise=not args.clean, progress=progress,
+                                          fps=args.fps, seed=args.seed, noise=not args.clean,
+                                          progress=count_progress(bar),
                                           textured=getattr(args, "printed", False),
                                           sensor=getattr(args, "sensor", "kinect"))
     print(f"wrote {summary.path} ({summary.frames} frames, {summary.duration_s:.2f} s) "
