@@ -173,7 +173,6 @@ def _edge_widths(y: np.ndarray, luminance: np.ndarray, bands) -> list[float]:
 def image_metrics(avatar_dir: Path, recording: Path, keep_out: int, count: int) -> dict[str, tuple[float, float]]:
     """Mean masked PSNR (dB) and SSIM of the avatar rendered into kept-out colour frames: ``albedo``
     (the texture alone) and ``lit`` (times the light the bake fitted on the training frames)."""
-    import open3d as o3d
     import trimesh
     from skimage.metrics import structural_similarity
 
@@ -207,11 +206,10 @@ def image_metrics(avatar_dir: Path, recording: Path, keep_out: int, count: int) 
                                torch.as_tensor(track.trans[row], dtype=torch.float32))
             posed = skin(rig, pose_transforms(avatar, pose[None], trans[None]))[0].numpy()
             image = reader.frame(index).color.astype(np.float64)
-            _, mask = _render(np.asarray(truth.vertices[index], np.float64), None, calibration, None, o3d,
-                              faces=truth.faces)
+            _, mask = _render(np.asarray(truth.vertices[index], np.float64), None, calibration, None, faces=truth.faces)
             shade = vertex_shading(light, posed, mesh.faces, calibration)
             for name, vertex_shade in (("albedo", None), ("lit", shade)):
-                rendered, hit = _render(posed, mesh, calibration, sample_texture, o3d, vertex_shade=vertex_shade)
+                rendered, hit = _render(posed, mesh, calibration, sample_texture, vertex_shade=vertex_shade)
                 predicted = np.where(hit[..., None], rendered, 0.0)
                 scores[name].append(_compare(predicted, image, mask, structural_similarity))
     return {name: tuple(np.mean(values, axis=0)) for name, values in scores.items()}
@@ -228,28 +226,20 @@ def _compare(predicted: np.ndarray, image: np.ndarray, mask: np.ndarray, structu
     return float(10 * np.log10(255.0**2 / mse)), float(full.mean(axis=2)[mask[box]].mean())
 
 
-def _render(vertices, mesh, calibration, sample_texture, o3d, faces=None, vertex_shade=None):
-    """Raycast a depth-frame mesh into the colour camera: (H, W, 3) texture colour (times the
-    per-vertex ``vertex_shade`` (V,) where given) and (H, W) hit mask."""
+def _render(vertices, mesh, calibration, sample_texture, faces=None, vertex_shade=None):
+    """Raycast a depth-frame mesh into the colour camera (:func:`core.export.texture_render.raycast`):
+    (H, W, 3) texture colour (times the per-vertex ``vertex_shade`` (V,) where given) and (H, W) hit mask."""
+    from core.export.texture_render import raycast
+
     faces = mesh.faces if faces is None else faces
     colour_vertices = vertices @ calibration.depth_to_color_R.T + calibration.depth_to_color_t
-    table = calibration.color.ray_table
-    directions = np.concatenate([np.nan_to_num(table), np.ones(table.shape[:2] + (1,), np.float32)], -1)
-    rays = np.concatenate([np.zeros_like(directions), directions], -1).astype(np.float32)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(colour_vertices.astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
-    result = scene.cast_rays(o3d.core.Tensor(rays))
-    hit = np.isfinite(result["t_hit"].numpy()) & np.isfinite(table).all(-1)
-    image = np.zeros(table.shape[:2] + (3,))
+    hits = raycast(colour_vertices, faces, calibration.color.ray_table)
+    image = np.zeros(hits.hit.shape + (3,))
     if sample_texture is not None:
-        uv = result["primitive_uvs"].numpy()[hit]
-        bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
-        face = result["primitive_ids"].numpy()[hit].astype(np.int64)
-        image[hit] = sample_texture(mesh, face, bary)
+        image[hits.hit] = sample_texture(mesh, hits.face, hits.barycentric)
         if vertex_shade is not None:
-            image[hit] *= np.einsum("nk,nk->n", bary, vertex_shade[mesh.faces[face]])[:, None]
-    return image, hit
+            image[hits.hit] *= np.einsum("nk,nk->n", hits.barycentric, vertex_shade[mesh.faces[hits.face]])[:, None]
+    return image, hits.hit
 
 
 def main() -> None:

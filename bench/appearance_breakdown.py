@@ -79,7 +79,6 @@ def _true_render(truth, index: int, calibration, shaded: bool) -> tuple[np.ndarr
 
 def _true_light(truth, index: int, calibration, light: np.ndarray) -> np.ndarray:
     """(H, W) the bake's light on the TRUE surface's normals (1 off the person)."""
-    import open3d as o3d
     from appearance_bench import _render
 
     from core.export.appearance_bake import vertex_shading
@@ -88,13 +87,12 @@ def _true_light(truth, index: int, calibration, light: np.ndarray) -> np.ndarray
     shade = vertex_shading(light, vertices, truth.faces, calibration)
     mesh = type("Mesh", (), {"faces": truth.faces})()
     ones = lambda mesh, face, bary: np.ones((len(face), 3))  # noqa: E731
-    image, hit = _render(vertices, mesh, calibration, ones, o3d, vertex_shade=shade)
+    image, hit = _render(vertices, mesh, calibration, ones, vertex_shade=shade)
     return np.where(hit, image[..., 0], 1.0)
 
 
 def _avatar_render(avatar, rig, mesh, pose, trans, calibration, light: np.ndarray | None) -> np.ndarray:
     """(H, W, 3) the baked avatar in a pose rendered into the colour camera (times ``light``'s shading where given)."""
-    import open3d as o3d
     from appearance_bench import _render
 
     from core.avatar.rig import pose_transforms, skin
@@ -103,7 +101,7 @@ def _avatar_render(avatar, rig, mesh, pose, trans, calibration, light: np.ndarra
 
     posed = skin(rig, pose_transforms(avatar, pose[None], trans[None]))[0].numpy()
     shade = vertex_shading(light, posed, mesh.faces, calibration) if light is not None else None
-    rendered, hit = _render(posed, mesh, calibration, sample_texture, o3d, vertex_shade=shade)
+    rendered, hit = _render(posed, mesh, calibration, sample_texture, vertex_shade=shade)
     return np.where(hit[..., None], rendered, 0.0)
 
 

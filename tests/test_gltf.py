@@ -472,17 +472,26 @@ def test_an_exported_clip_reimports_as_the_same_motion(avatar, rig, motions, tmp
 
 
 # ----------------------------------------------------------------------- the texture
+def colour_field(points: np.ndarray) -> np.ndarray:
+    """(N, 3) colour 0..255 of canonical points (N, 3): each channel a wave of the position (15 cm
+    period), so that a viewer's colours can be checked by position."""
+    phases = 2 * np.pi * points / 0.15
+    return 128 + 100 * np.stack([np.sin(phases[:, 1]), np.cos(phases[:, 0]), np.sin(phases[:, 2] + phases[:, 1])], 1)
+
+
 @pytest.fixture(scope="module")
 def textured_rig(rig):
-    """The tiny rig split along an xatlas atlas, with a 256² texture: red above the canonical
-    origin's height (y > 0), blue below, so a viewer's colours can be checked by position."""
+    """The tiny rig split along an xatlas atlas, with a 256² texture of :func:`colour_field`, its
+    charts padded as the bake pads them."""
     from core.export.appearance import rasterize_atlas, unwrap
+    from core.export.appearance_bake import pad_charts
 
     mesh = unwrap(rig.vertices, rig.faces, 256)
     texels = rasterize_atlas(mesh, 256)
     points = np.einsum("tk,tkd->td", texels.barycentric, rig.vertices[rig.faces[texels.face]])
-    texture = np.full((256, 256, 3), 128, np.uint8)
-    texture[texels.rows, texels.cols] = np.where((points[:, 1] > 0)[:, None], [220, 40, 30], [30, 60, 220])
+    texture, covered = np.zeros((256, 256, 3)), np.zeros((256, 256), bool)
+    texture[texels.rows, texels.cols], covered[texels.rows, texels.cols] = colour_field(points), True
+    texture = np.clip(np.rint(pad_charts(texture, covered, 4)), 0, 255).astype(np.uint8)
     split = mesh.uv_vertex
     return dataclasses.replace(rig, vertices=rig.vertices[split], faces=mesh.uv_faces, normals=rig.normals[split],
                                joints=rig.joints[split], weights=rig.weights[split], uv=mesh.uv, texture=texture)
@@ -506,3 +515,90 @@ def test_textured_glb_has_a_base_colour_texture_and_validates(textured_export, t
                             text=True)
     report = json.loads(result.stdout)
     assert report["errors"] == 0 and report["warnings"] == 0, report["messages"]
+
+
+# ----------------------------------------------------------------------- the texture, in a viewer's pixels
+COLOUR_TOLERANCE = 8.0
+"""Largest median |difference| (0..255, per channel) of a viewer's unlit render from ours inside the
+avatar's silhouette: measured 2–5 in three.js and Blender (the file's JPEG, chroma subsampled, and the
+viewers' mipmaps or pixel filter against our plain bilinear lookup), against ≥ 58 for flipped UVs and
+≥ 64 without the texture (docs/experiments/appearance.md)."""
+VIEW_SIZE = (180, 240)  # width, height of the compared renders, pixels
+
+
+@pytest.fixture(scope="module")
+def view_camera(avatar, textured_rig, motions) -> tuple[float, float, float, float]:
+    """x, y, z (world metres) and vertical field of view (degrees) of a camera in front of the
+    textured rig at keyframe 0 of the arm raises, looking along −z, the avatar filling most of the frame."""
+    posed = fast_mesh(avatar, textured_rig, motions[1], 0)
+    low, high = posed.min(0), posed.max(0)
+    centre, fov = (low + high) / 2, 30.0
+    extent = max(high[1] - low[1], (high[0] - low[0]) * VIEW_SIZE[1] / VIEW_SIZE[0])
+    distance = 1.2 * extent / 2 / np.tan(np.radians(fov / 2))
+    return float(centre[0]), float(centre[1]), float(high[2] + distance), fov
+
+
+def our_unlit_render(avatar, rig, motion: Motion, camera, flip_v: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Our render (core.export.texture_render) of the textured rig at keyframe 0 of ``motion`` from
+    ``camera``: (H, W, 3) colour 0..255 and (H, W) silhouette; ``flip_v`` reads the texture upside down."""
+    from core.export.appearance import TexturedMesh
+    from core.export.texture_render import pinhole_ray_table, render_texture
+
+    posed = fast_mesh(avatar, rig, motion, 0)
+    in_camera = (posed - np.array(camera[:3])) * np.array([1.0, -1.0, -1.0])  # y up, −z ahead → y down, z ahead
+    uv = np.stack([rig.uv[:, 0], 1 - rig.uv[:, 1]], 1) if flip_v else rig.uv
+    mesh = TexturedMesh(in_camera, rig.faces, np.arange(len(posed)), uv, rig.faces, rig.texture)
+    return render_texture(mesh, in_camera, pinhole_ray_table(camera[3], *VIEW_SIZE))
+
+
+def colour_difference(theirs: np.ndarray, ours: np.ndarray, silhouette: np.ndarray) -> np.ndarray:
+    """(3,) median |difference| per channel inside ``silhouette`` less 2 px (antialiased edges left out)."""
+    from scipy import ndimage
+
+    inside = ndimage.binary_erosion(silhouette, iterations=2)
+    return np.median(np.abs(theirs[inside].astype(float) - ours[inside]), axis=0)
+
+
+def three_js_unlit(glb: Path, camera, node_tools: Path, out: Path) -> np.ndarray:
+    """(H, W, 3) RGB three.js's unlit render of keyframe 0 of the arm raises from ``camera``."""
+    if shutil.which("chromium") is None:
+        pytest.skip("Chromium is not installed (Debian: apt-get install chromium)")
+    result = subprocess.run([sys.executable, str(node_tools / "check.py"), str(glb), "--clip", "arm_raises",
+                             "--frame", "0", "--unlit", "--camera=" + ",".join(map(str, camera)),
+                             "--size", ",".join(map(str, VIEW_SIZE)), "--out", str(out)],
+                            capture_output=True, text=True, timeout=HANG_GUARD_S)
+    assert result.returncode == 0, result.stderr + result.stdout
+    return cv2.cvtColor(cv2.imread(str(out / "frame_0.png")), cv2.COLOR_BGR2RGB)
+
+
+def test_three_js_renders_the_texture_like_our_render(textured_export, avatar, textured_rig, motions, view_camera,
+                                                      node_tools, tmp_path):
+    three = three_js_unlit(textured_export, view_camera, node_tools, tmp_path)
+    ours, silhouette = our_unlit_render(avatar, textured_rig, motions[1], view_camera)
+    assert silhouette.mean() > 0.2
+    assert np.all(colour_difference(three, ours, silhouette) <= COLOUR_TOLERANCE)
+    flipped, _ = our_unlit_render(avatar, textured_rig, motions[1], view_camera, flip_v=True)
+    assert colour_difference(three, flipped, silhouette).max() > 4 * COLOUR_TOLERANCE  # the check can tell
+
+
+def test_three_js_without_the_texture_fails_the_colour_check(avatar, textured_rig, rig, motions, view_camera,
+                                                             node_tools, tmp_path):
+    plain = export_glb(avatar, tmp_path / "plain.glb", motions, rig=rig)
+    three = three_js_unlit(plain, view_camera, node_tools, tmp_path)
+    ours, silhouette = our_unlit_render(avatar, textured_rig, motions[1], view_camera)
+    assert colour_difference(three, ours, silhouette).max() > 4 * COLOUR_TOLERANCE
+
+
+def test_blender_renders_the_texture_like_our_render(blender_compare, textured_export, avatar, textured_rig, motions,
+                                                     view_camera, tmp_path):
+    script = BLENDER_COMPARE.parent / "blender_texture_check.py"
+    result = subprocess.run([str(blender_compare.find_blender_python()), str(script), str(textured_export),
+                             "--render", str(tmp_path / "blender.png"), "--clip", "arm_raises", "--keyframe", "0",
+                             "--camera=" + ",".join(map(str, view_camera)), "--size", ",".join(map(str, VIEW_SIZE))],
+                            capture_output=True, text=True, timeout=HANG_GUARD_S)
+    assert result.returncode == 0, result.stderr + result.stdout
+    rendered = cv2.imread(str(tmp_path / "blender.png"), cv2.IMREAD_UNCHANGED)
+    blender, alpha = cv2.cvtColor(rendered[..., :3], cv2.COLOR_BGR2RGB), rendered[..., 3] > 127
+    ours, silhouette = our_unlit_render(avatar, textured_rig, motions[1], view_camera)
+    assert (alpha != silhouette).mean() < 0.01  # the same pose, seen by the same camera
+    assert np.all(colour_difference(blender, ours, silhouette) <= COLOUR_TOLERANCE)

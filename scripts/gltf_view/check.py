@@ -7,8 +7,11 @@ AnimationMixer to that keyframe's time, and this script writes ``DIR/frame_K.png
 rendered frame, front view) and ``DIR/frame_K.json`` (``vertices``: three.js's skinned and
 morphed vertex positions, world frame, metres, in the file's vertex order), then prints the
 max and mean distance in mm to :func:`core.export.gltf.read_posed_vertices`, our own evaluation of
-the same file. Exit code 0 when every frame is within ``--tolerance-mm``, 1 when one is not,
-2 when the viewer cannot run (no Chromium, ``npm ci`` not run here, page error, time-out).
+the same file. ``--camera X,Y,Z,FOV`` renders from a fixed camera (world metres, looking along −z,
+y up, vertical field of view in degrees) instead of one framed on the mesh, and ``--unlit`` shows
+the material's base colour texture without light (both for comparing colours with our own render).
+Exit code 0 when every frame is within ``--tolerance-mm``, 1 when one is not, 2 when the viewer
+cannot run (no Chromium, ``npm ci`` not run here, page error, time-out).
 
 Needs Debian's ``chromium`` and ``npm ci`` in this folder (see scripts/setup.sh dev). Nothing
 is fetched from the network: a local HTTP server on 127.0.0.1 serves the page, three.js from
@@ -69,8 +72,9 @@ def _handler(glb: Path, results: queue.Queue, asked: threading.Event | None = No
             if asked is not None:
                 asked.set()
             name = self.path.split("?", 1)[0].lstrip("/") or "view.html"
-            file = glb if name == "model.glb" else (HERE / name).resolve()
-            if file != glb and (HERE not in file.parents or not file.is_file()):
+            # Not resolved: node_modules may be a link out of this folder (a git worktree's).
+            file = glb if name == "model.glb" else HERE / name
+            if file != glb and (".." in Path(name).parts or not file.is_file()):
                 self.send_error(404)
                 return
             data = file.read_bytes()
@@ -93,8 +97,9 @@ def _handler(glb: Path, results: queue.Queue, asked: threading.Event | None = No
 
 
 def view_frames(glb: str | Path, clip: str, frames: list[int], timeout_s: float = 1800.0,
-                size: tuple[int, int] = (480, 640)) -> list[dict]:
-    """Render keyframes ``frames`` of animation ``clip`` in headless Chromium.
+                size: tuple[int, int] = (480, 640), camera: str | None = None, unlit: bool = False) -> list[dict]:
+    """Render keyframes ``frames`` of animation ``clip`` in headless Chromium (``size`` width, height;
+    ``camera`` "x,y,z,fov" and ``unlit`` as the module doc says).
 
     Returns one dict per frame: ``vertices`` (V, 3) float64 metres, ``png`` bytes,
     ``time`` seconds, ``morph_influences`` (T,). Raises :class:`ViewerError`.
@@ -107,7 +112,8 @@ def view_frames(glb: str | Path, clip: str, frames: list[int], timeout_s: float 
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _handler(Path(glb).resolve(), results, asked))
     threading.Thread(target=server.serve_forever, daemon=True).start()
     url = (f"http://127.0.0.1:{server.server_address[1]}/view.html?clip={clip}"
-           f"&frames={','.join(map(str, frames))}&width={size[0]}&height={size[1]}")
+           f"&frames={','.join(map(str, frames))}&width={size[0]}&height={size[1]}"
+           + (f"&camera={camera}" if camera else "") + ("&unlit=1" if unlit else ""))
     try:
         for _ in range(START_TRIES):
             with tempfile.TemporaryDirectory(prefix="gltf-view-") as profile:
@@ -195,10 +201,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("gltf_view_out"))
     parser.add_argument("--tolerance-mm", type=float, default=1.0)
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds the page may stay silent (a hang)")
+    parser.add_argument("--size", default="480,640", help="WIDTH,HEIGHT of the rendered frames, pixels")
+    parser.add_argument("--camera", help="X,Y,Z,FOV: a fixed camera (world metres, looking along -z; degrees)")
+    parser.add_argument("--unlit", action="store_true", help="the base colour texture as it is, no light")
     args = parser.parse_args(argv)
     frames = args.frame or [0]
+    width, height = (int(value) for value in args.size.split(","))
     try:
-        viewed = view_frames(args.glb, args.clip, frames, args.timeout)
+        viewed = view_frames(args.glb, args.clip, frames, args.timeout, (width, height), args.camera, args.unlit)
     except ViewerError as error:
         print(f"check.py: {error}", file=sys.stderr)
         return EXIT_VIEWER

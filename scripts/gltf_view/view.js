@@ -1,7 +1,10 @@
 // Loads /model.glb with three.js's GLTFLoader, sets the animation mixer to keyframes of one
 // clip, and for each keyframe posts to /result the skinned (and morphed) vertex positions in
 // world space (SkinnedMesh.getVertexPosition) and a PNG of the rendered frame. Query string:
-// clip (index or name), frames (comma-separated keyframe indices), width, height.
+// clip (index or name), frames (comma-separated keyframe indices), width, height; optional camera=x,y,z,fov
+// (a fixed camera at that world point, metres, looking along -z with y up, vertical field of view in
+// degrees; default: framed on the mesh from the front) and unlit=1 (each mesh shows its material's base
+// colour and texture as they are, no light: a MeshBasicMaterial with the file's map, for colour checks).
 import * as THREE from "three";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
 
@@ -52,6 +55,20 @@ function makeStage() {
   return { renderer, scene, camera };
 }
 
+function fixedCamera(camera, spec) {
+  const [x, y, z, fov] = spec.split(",").map(Number);
+  camera.fov = fov;
+  camera.updateProjectionMatrix();
+  camera.position.set(x, y, z);
+  camera.lookAt(x, y, z - 1);
+}
+
+function makeUnlit(root) {
+  root.traverse((object) => {
+    if (object.isMesh) object.material = new THREE.MeshBasicMaterial({ map: object.material.map, color: object.material.color });
+  });
+}
+
 function frameCamera(camera, positions) {
   const box = new THREE.Box3().setFromArray(positions);
   const centre = box.getCenter(new THREE.Vector3());
@@ -68,6 +85,7 @@ async function main() {
   const clip = findClip(gltf.animations, params.get("clip") || "0");
   const mesh = findSkinnedMesh(gltf.scene);
   mesh.frustumCulled = false;
+  if (params.get("unlit") === "1") makeUnlit(gltf.scene);
   const mixer = new THREE.AnimationMixer(gltf.scene);
   const action = mixer.clipAction(clip);
   action.setLoop(THREE.LoopOnce, 1);
@@ -78,7 +96,8 @@ async function main() {
     mixer.setTime(times[frame]);
     gltf.scene.updateMatrixWorld(true);
     const positions = skinnedPositions(mesh);
-    frameCamera(stage.camera, positions);
+    if (params.get("camera")) fixedCamera(stage.camera, params.get("camera"));
+    else frameCamera(stage.camera, positions);
     stage.renderer.render(stage.scene, stage.camera);
     await post("/result", {
       clip: clip.name, frame, time: times[frame], vertices: Array.from(positions),
