@@ -22,6 +22,7 @@ from core.tracking.keypoints import (
     Keypoints2D,
     LiftOptions,
     MediapipeDetector,
+    keypoint_rays,
     keypoint_source,
     lift_keypoints,
     mediapipe_available,
@@ -71,6 +72,24 @@ def test_a_keypoint_is_lifted_to_the_front_surface_at_its_pixel_and_moved_back_t
     assert np.isnan(lifted[JOINT_INDEX["left_elbow"]]).all()  # no person points at its pixel
     known = np.isfinite(lifted).all(1)
     assert known.sum() == 1
+
+
+def test_a_sure_keypoints_ray_runs_from_the_colour_camera_through_its_joint():
+    calibration = kinect_like_calibration()
+    wrist, elbow = np.array([0.1, -0.2, 1.8]), np.array([-0.2, 0.1, 2.2])  # depth-camera frame, metres
+    pixels, _ = calibration.color.project(calibration.depth_to_color(np.stack([wrist, elbow])))
+    joint_ids = np.array([JOINT_INDEX["left_wrist"], JOINT_INDEX["left_elbow"]])
+    keypoints = Keypoints2D(pixels, np.array([0.9, 0.2]), joint_ids)
+
+    rays = keypoint_rays(keypoints, calibration)
+
+    joints = np.zeros((24, 3))
+    joints[JOINT_INDEX["left_wrist"]] = wrist
+    assert rays.angles(joints)[JOINT_INDEX["left_wrist"]] < 1e-4
+    joints[JOINT_INDEX["left_wrist"]] = wrist + [0.05, 0.0, 0.0]  # 5 cm across the ray, ~1.8 m from the camera
+    assert rays.angles(joints)[JOINT_INDEX["left_wrist"]] == pytest.approx(0.05 / 1.8, rel=0.1)
+    assert np.isnan(rays.directions[JOINT_INDEX["left_elbow"]]).all()  # too unsure
+    assert np.isfinite(rays.directions).all(1).sum() == 1
 
 
 class TrueKeypoints:
@@ -154,7 +173,7 @@ def test_a_lost_arm_is_found_again_from_the_keypoints(body):
         for index in range(frames):
             frame = source.frame(index)
             cloud, floor = person_cloud_and_floor(frame, calibration)
-            points = lifter(frame, calibration, cloud) if with_keypoints else None
+            points = lifter(frame, calibration, cloud).points if with_keypoints else None
             result.append(make_observation(cloud, options, image_size=size, keypoints=points, depth_mm=frame.depth,
                                            floor=floor))
         return result

@@ -14,7 +14,7 @@ from core.body.body import BodyModel
 from core.body.joints import JOINT_INDEX, NUM_JOINTS
 from core.tracking.fitter import PoseFitter
 from core.tracking.gauss_newton import FitResult
-from core.tracking.observation import Observation
+from core.tracking.observation import KeypointRays, Observation
 from core.tracking.offline import ARM_JOINTS, combine_passes, halfway_seen, interpolate_hidden_arms
 from core.tracking.options import PoseFitOptions
 
@@ -62,6 +62,35 @@ def test_an_arm_the_forward_pass_lost_is_taken_from_the_backward_pass(body, clip
         combined = combine_passes(fitter, observation, backward, forward)
         assert _left_wrist_error_mm(body, fitter, combined, truth) < 30.0
         assert seen.shape == (2,) and (seen > 0.5).all()  # both arms in view, facing the camera
+
+
+def _rays_at(joints: np.ndarray, side: str) -> KeypointRays:
+    """Rays from the camera's centre through the ``side`` arm's elbow and wrist of ``joints`` (24, 3)."""
+    directions = np.full((NUM_JOINTS, 3), np.nan)
+    for part in ("elbow", "wrist"):
+        joint = JOINT_INDEX[f"{side}_{part}"]
+        directions[joint] = joints[joint] / np.linalg.norm(joints[joint])
+    return KeypointRays(np.zeros(3), directions)
+
+
+def test_sure_keypoints_choose_between_the_passes_arms(body, clip):
+    """Where the detector is sure of an arm's elbow or wrist, the pass whose arm lies nearest its rays
+    wins, even against the depth: rays through the forward pass's raised arm take that arm."""
+    observations, true_joints = clip
+    fitter = PoseFitter(body, PoseFitOptions())
+    first = fitter.fit_first(observations[0])
+    backward = fitter.track(observations[1:2], first, None)
+    pose = backward.pose.clone()
+    pose[0, JOINT_INDEX["left_shoulder"], 2] -= WRONG_RAISE_RAD
+    forward = dataclasses.replace(backward, pose=pose)
+    with torch.no_grad():
+        raised = body(forward.pose, forward.trans, fitter.phenotype).joints[0].numpy()
+    truth = true_joints[1]
+    for rays, error_mm in ((_rays_at(truth, "left"), lambda error: error < 30.0),
+                           (_rays_at(raised, "left"), lambda error: error > 150.0)):
+        observation = dataclasses.replace(observations[1], keypoint_rays=rays)
+        combined = combine_passes(fitter, observation, forward, backward)
+        assert error_mm(_left_wrist_error_mm(body, fitter, combined, truth))
 
 
 def _arm_poses(angles: list[float]) -> np.ndarray:

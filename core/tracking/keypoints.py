@@ -31,6 +31,7 @@ import numpy as np
 from capture.calibration import Calibration
 from capture.frames import RGBDFrame
 from core.body.skeleton import JOINT_INDEX, NUM_JOINTS
+from core.tracking.observation import KeypointRays
 from core.tracking.pointcloud import PointCloud
 
 # mediapipe Pose landmark index → our joint (the person's own left and right).
@@ -151,6 +152,28 @@ def lift_keypoints(keypoints: Keypoints2D, calibration: Calibration, cloud: Poin
 _JOINT_NAMES = {index: name for name, index in JOINT_INDEX.items()}
 
 
+def keypoint_rays(keypoints: Keypoints2D, calibration: Calibration,
+                  options: LiftOptions = LiftOptions()) -> KeypointRays:
+    """The colour camera's rays (depth-camera frame) through the keypoints the detector is sure of
+    (``min_confidence``), whether or not person points lie there."""
+    directions = np.full((NUM_JOINTS, 3), np.nan)
+    sure = keypoints.confidence >= options.min_confidence
+    xy, valid = calibration.color.undistort(keypoints.pixels[sure])
+    in_color = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    in_depth = in_color @ calibration.depth_to_color_R  # rotated back: R^T applied to each row
+    directions[keypoints.joints[sure][valid]] = (in_depth / np.linalg.norm(in_depth, axis=1, keepdims=True))[valid]
+    return KeypointRays(-calibration.depth_to_color_R.T @ calibration.depth_to_color_t, directions)
+
+
+@dataclasses.dataclass(frozen=True)
+class LiftedKeypoints:
+    """A frame's keypoints as the tracker takes them: ``points`` (24, 3) lifted by depth
+    (:func:`lift_keypoints`) and the colour camera's ``rays`` through them (:func:`keypoint_rays`)."""
+
+    points: np.ndarray
+    rays: KeypointRays
+
+
 class KeypointLifter:
     """A :data:`core.tracking.pose_init.KeypointSource`: detects keypoints in a frame's colour image and
     lifts them (:func:`lift_keypoints`). Detections are kept per frame index, so the tracker's
@@ -160,13 +183,16 @@ class KeypointLifter:
         self.detector, self.options = detector, options
         self._detections: dict[int, Keypoints2D | None] = {}
 
-    def __call__(self, frame: RGBDFrame, calibration: Calibration, cloud: PointCloud) -> np.ndarray | None:
+    def __call__(self, frame: RGBDFrame, calibration: Calibration, cloud: PointCloud) -> LiftedKeypoints | None:
         if frame.color is None:
             return None
         if frame.index not in self._detections:
             self._detections[frame.index] = self.detector(frame.color)
         detected = self._detections[frame.index]
-        return None if detected is None else lift_keypoints(detected, calibration, cloud, self.options)
+        if detected is None:
+            return None
+        return LiftedKeypoints(lift_keypoints(detected, calibration, cloud, self.options),
+                               keypoint_rays(detected, calibration, self.options))
 
 
 def keypoint_source(enabled: bool = True) -> KeypointLifter | None:

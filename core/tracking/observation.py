@@ -15,6 +15,28 @@ from core.tracking.options import CAMERA_UP, HIDDEN_SOLE_M, PoseFitOptions
 from core.tracking.pointcloud import Plane, PointCloud
 
 
+@dataclasses.dataclass(frozen=True)
+class KeypointRays:
+    """The colour camera's rays through a frame's sure 2-D keypoints, in the depth-camera frame:
+    ``origin`` (3,) metres, the colour camera's centre; ``directions`` (24, 3) unit vectors in
+    :mod:`core.body.skeleton` joint order, NaN where the detector gave no sure keypoint. Unlike the
+    lifted keypoints they need no person points at the pixel (a forearm the segmentation cut off)."""
+
+    origin: np.ndarray
+    directions: np.ndarray
+
+    def angles(self, joints: np.ndarray) -> np.ndarray:
+        """(24,) radians between each ray and the direction to its joint (``joints`` (24, 3), depth-camera
+        frame; NaN where no ray): the 2-D keypoint's image distance, as seen from the colour camera."""
+        towards = joints - self.origin
+        cross = np.linalg.norm(np.cross(towards, self.directions), axis=1)
+        return np.arctan2(cross, (towards * self.directions).sum(1))
+
+    def swapped(self, mirror: list[int]) -> KeypointRays:
+        """The rays with each joint's taken from joint ``mirror[joint]`` (left and right exchanged)."""
+        return KeypointRays(self.origin, self.directions[mirror])
+
+
 @dataclasses.dataclass
 class Observation:
     """One frame's person points, prepared for the fit (torch, on the fit's device).
@@ -37,6 +59,8 @@ class Observation:
             None: beside the silhouette a body point is in free space only where the camera
             saw the scene behind it (or nothing), not where something else stands at or in front
             of its depth (e.g. a forearm the person segmentation cut off as a separate object).
+        keypoint_rays: the colour camera's rays through the sure 2-D keypoints, or None; they judge
+            between the two passes' arms (:func:`core.tracking.offline.combine_passes`).
     """
 
     points: torch.Tensor
@@ -51,6 +75,7 @@ class Observation:
     pixel_index: np.ndarray | None = None
     scene_depth: np.ndarray | None = None
     floor: Plane | None = None
+    keypoint_rays: KeypointRays | None = None
 
     @property
     def up(self) -> np.ndarray:
@@ -61,7 +86,7 @@ class Observation:
 def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.device | str = "cpu",
                      image_size: tuple[int, int] | None = None, keypoints: np.ndarray | None = None,
                      rng: np.random.Generator | None = None, depth_mm: np.ndarray | None = None,
-                     floor: Plane | None = None) -> Observation | None:
+                     floor: Plane | None = None, keypoint_rays: KeypointRays | None = None) -> Observation | None:
     """The fit's view of a person cloud, or None when it has fewer than ``options.min_points``.
 
     ``image_size`` ``(width, height)`` of the depth image bounds the silhouette (body points
@@ -69,6 +94,7 @@ def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.d
     ``depth_mm`` (H, W) uint16, the frame's whole depth image (millimetres), refines the
     silhouette test (see :attr:`Observation.scene_depth`); its size must be ``image_size``.
     ``floor``: the floor plane the segmentation found (gravity prior, contact, stature).
+    ``keypoint_rays``: see :attr:`Observation.keypoint_rays`.
     """
     finite = np.isfinite(cloud.points).all(1)
     if cloud.normals is not None:
@@ -92,6 +118,7 @@ def make_observation(cloud: PointCloud, options: PoseFitOptions, device: torch.d
         cloud_points=np.asarray(cloud.points, np.float32), cloud_normals=np.asarray(cloud.normals, np.float32),
         pixel_index=pixel_index,
         scene_depth=None if depth_mm is None else np.asarray(depth_mm, np.float32) / 1000.0, floor=floor,
+        keypoint_rays=keypoint_rays,
     )
 
 
@@ -155,7 +182,9 @@ def sided_keypoints(observation: Observation, joints: np.ndarray) -> Observation
     same = np.nansum(keypoint_distances(joints, keypoints)[_SIDE_KEYPOINTS])
     crossed = np.nansum(keypoint_distances(joints, swapped)[_SIDE_KEYPOINTS])
     if crossed < 0.5 * same and same - crossed > _SIDE_SWAP_MARGIN_M:
-        return dataclasses.replace(observation, keypoints=torch.as_tensor(swapped).to(observation.keypoints))
+        rays = observation.keypoint_rays
+        return dataclasses.replace(observation, keypoints=torch.as_tensor(swapped).to(observation.keypoints),
+                                   keypoint_rays=None if rays is None else rays.swapped(_MIRRORED_JOINTS))
     return observation
 
 

@@ -6,8 +6,9 @@ one. The second, backward pass of :func:`core.tracking.pose_init.fit_pose_track`
 gives each frame a second estimate and the frames after it, so:
 
 * **per-arm choice** (:func:`combine_passes`): each frame takes the two passes' poses halfway
-  (their lags behind the motion cancel), but an arm whose forward or backward pose explains the
-  depth better (:meth:`core.tracking.gauss_newton.GaussNewtonTracker.cost_mm`) than the halfway one takes
+  (their lags behind the motion cancel), but an arm whose forward or backward pose lies nearer the
+  detector's sure 2-D keypoints, or without them explains the depth better
+  (:meth:`core.tracking.gauss_newton.GaussNewtonTracker.cost_mm`) than the halfway one, takes
   that pass's pose: a forearm the forward pass lost for a run of frames, the backward pass,
   coming from a later frame where it is right, often has;
 * **hidden arms interpolated in time** (:func:`interpolate_hidden_arms`): where the camera does
@@ -29,7 +30,7 @@ from core.body.joints import JOINT_INDEX
 from core.tracking.arms import ARM_SIDES, with_arm
 from core.tracking.fitter import PoseFitter
 from core.tracking.gauss_newton import FitResult, FrameState, midway
-from core.tracking.observation import Observation
+from core.tracking.observation import Observation, sided_keypoints
 
 ARM_JOINTS = {side: [JOINT_INDEX[f"{side}_{part}"] for part in ("shoulder", "elbow", "wrist", "hand")]
               for side in ARM_SIDES}
@@ -42,7 +43,9 @@ _SAME_ARM_RAD = 0.05  # passes whose arm joints all agree this closely (radians)
 def combine_passes(fitter: PoseFitter, observation: Observation, forward: FitResult,
                    backward: FitResult) -> FitResult:
     """One frame's fit from its forward and backward fits (one-row results): halfway
-    (:func:`core.tracking.gauss_newton.midway`), each arm taken from the pass whose arm lowers the frame's cost
+    (:func:`core.tracking.gauss_newton.midway`), each arm where the passes disagree taken from the
+    pass, or halfway, whose elbow and wrist lie nearest the sure 2-D keypoints' rays
+    (:func:`_keypoint_angles`), or without those from the pass whose arm lowers the frame's cost
     (:meth:`core.tracking.gauss_newton.GaussNewtonTracker.cost_mm`) most below the halfway arm's, where by more
     than ``arm_switch_margin_mm``; with its residual (mm)."""
     tracker = fitter._tracker
@@ -52,6 +55,7 @@ def combine_passes(fitter: PoseFitter, observation: Observation, forward: FitRes
     margin = fitter.options.arm_switch_margin_mm
     if margin is None:
         return fitter.midway(observation, forward, backward)
+    observation = sided_keypoints(observation, tracker.posed(state).joints)
     cost: float | None = None
     for side in ARM_SIDES:
         rows = np.array(ARM_JOINTS[side]) - 1
@@ -59,13 +63,33 @@ def combine_passes(fitter: PoseFitter, observation: Observation, forward: FitRes
         turn = (first.inv() * second).magnitude()
         if turn.max() < _SAME_ARM_RAD:
             continue
-        cost = tracker.cost_mm(state, observation) if cost is None else cost
         candidates = [dataclasses.replace(state, local=with_arm(state.local, source.local, side)) for source in passes]
+        off_keypoints = _keypoint_angles(fitter, observation, [state, *candidates], side)
+        if off_keypoints is not None:
+            state = [state, *candidates][int(np.argmin(off_keypoints))]
+            cost = None
+            continue
+        cost = tracker.cost_mm(state, observation) if cost is None else cost
         costs = [tracker.cost_mm(candidate, observation) for candidate in candidates]
         best = int(np.argmin(costs))
         if costs[best] < cost - margin:
             state, cost = candidates[best], costs[best]
     return fitter._result_of(state, tracker.residual_mm(state, observation))
+
+
+def _keypoint_angles(fitter: PoseFitter, observation: Observation, states: list[FrameState],
+                     side: str) -> np.ndarray | None:
+    """(S,) mean angle (radians) between the ``side`` arm's elbow and wrist of each state and the
+    colour camera's rays through their sure 2-D keypoints (:class:`core.tracking.observation.KeypointRays`),
+    over the joints that have one; None where neither has. The depth cannot tell a forearm against the
+    torso, or cut off from the person's points, from a wrong one; the detector's image can."""
+    rays = observation.keypoint_rays
+    joints = [JOINT_INDEX[f"{side}_elbow"], JOINT_INDEX[f"{side}_wrist"]]
+    if rays is None or not np.isfinite(rays.directions[joints]).any():
+        return None
+    assert fitter._tracker is not None  # the passes were tracked by it
+    angles = np.stack([rays.angles(fitter._tracker.posed(state).joints)[joints] for state in states])
+    return np.nanmean(angles, axis=1)
 
 
 def halfway_seen(fitter: PoseFitter, observation: Observation, forward: FitResult, backward: FitResult) -> np.ndarray:

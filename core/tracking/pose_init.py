@@ -49,12 +49,13 @@ from core.files import write_atomic
 from core.tracking.clothing import CLOTHING_PARAMS
 from core.tracking.fitter import PoseFitter
 from core.tracking.gauss_newton import FitResult, FrameState
+from core.tracking.keypoints import LiftedKeypoints, keypoint_source
 from core.tracking.observation import Observation, make_observation
 from core.tracking.offline import arm_seen, combine_passes, halfway_seen, hidden_arms_interpolated
 from core.tracking.options import PoseFitOptions
 from core.tracking.pointcloud import PointCloud, person_cloud_and_floor
 
-POSES_VERSION = 16  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
+POSES_VERSION = 17  # 2: gravity prior and floor contact; 3: hidden body points, stature phenotype; 4: arm recovery;
 # 5: per-axis joint prior (knee hinges, thigh twist); 6: clothing thickness per body part;
 # 7: lost arms found at 0.6 % stray points; 8: the clothing thickness expected to change 2 mm a frame, not 1 cm;
 # 9: a backward pass, each pose halfway between the two; 10: each frame's points subsampled by its own seed;
@@ -63,8 +64,10 @@ POSES_VERSION = 16  # 2: gravity prior and floor contact; 3: hidden body points,
 # 14: the colour frames' 2-D keypoints and first-frame arm hypotheses;
 # 15: each arm from the better pass (core.tracking.offline)
 # 16: a stereo camera's (RealSense D400) person points smoothed in disparity (core.tracking.depth_filter)
-KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | None"]
-"""Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown."""
+# 17: the sure 2-D keypoints judge between the two passes' arms (core.tracking.offline)
+KeypointSource = Callable[[RGBDFrame, Calibration, PointCloud], "np.ndarray | LiftedKeypoints | None"]
+"""Optional 3-D keypoints of a frame: (24, 3) metres, depth-camera frame, NaN where unknown, or
+with the colour camera's rays through them (:class:`core.tracking.keypoints.LiftedKeypoints`)."""
 
 
 class PoseInitError(CaptureError):
@@ -214,8 +217,6 @@ def fit_recording_poses(path: str | os.PathLike, *, device: str | torch.device =
         if reuse and (cached := load_cached(path, selected)) is not None:
             return cached
         if keypoints is None and detect_keypoints:
-            from core.tracking.keypoints import keypoint_source
-
             keypoints = keypoint_source()
         track = fit_pose_track(_RecordingFrames(reader, selected), count=len(selected), device=device,
                                progress=progress, should_stop=should_stop, options=options, keypoints=keypoints,
@@ -340,14 +341,15 @@ def _observe(item: PointCloud | tuple[RGBDFrame, Calibration], position: int, op
     are subsampled with a stream seeded by ``options.seed`` and the frame's position, so that both
     passes of the tracker see the same points of a frame."""
     if isinstance(item, PointCloud):
-        cloud, index, size, points_3d, depth_mm, floor = item, position, image_size, None, None, None
+        cloud, index, size, points_3d, depth_mm, floor, rays = item, position, image_size, None, None, None, None
     else:
         frame, calibration = item
         cloud, floor = person_cloud_and_floor(frame, calibration)
         index, size, depth_mm = frame.index, (calibration.depth.width, calibration.depth.height), frame.depth
-        points_3d = keypoints(frame, calibration, cloud) if keypoints is not None else None
+        found = keypoints(frame, calibration, cloud) if keypoints is not None else None
+        points_3d, rays = (found.points, found.rays) if isinstance(found, LiftedKeypoints) else (found, None)
     rng = np.random.default_rng([options.seed, position])
-    return make_observation(cloud, options, device, size, points_3d, rng, depth_mm, floor), size, index
+    return make_observation(cloud, options, device, size, points_3d, rng, depth_mm, floor, rays), size, index
 
 
 class _Tracker:
