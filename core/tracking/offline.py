@@ -38,16 +38,20 @@ ARM_JOINTS = {side: [JOINT_INDEX[f"{side}_{part}"] for part in ("shoulder", "elb
 
 
 _SAME_ARM_RAD = 0.05  # passes whose arm joints all agree this closely (radians) are not compared
+KEYPOINT_MARGIN_RAD = 0.005
+"""How much nearer (radians, ~3 colour pixels) the sure 2-D keypoints' rays must find another candidate arm
+than the depth cost's choice to take it: below that the detector's own offsets would decide (on the routine,
+where the passes agree on the arms, a margin of 0 cost 0.3 mm; docs/experiments/arm-tracking.md#judge)."""
 
 
 def combine_passes(fitter: PoseFitter, observation: Observation, forward: FitResult,
                    backward: FitResult) -> FitResult:
     """One frame's fit from its forward and backward fits (one-row results): halfway
     (:func:`core.tracking.gauss_newton.midway`), each arm where the passes disagree taken from the
-    pass, or halfway, whose elbow and wrist lie nearest the sure 2-D keypoints' rays
-    (:func:`_keypoint_angles`), or without those from the pass whose arm lowers the frame's cost
-    (:meth:`core.tracking.gauss_newton.GaussNewtonTracker.cost_mm`) most below the halfway arm's, where by more
-    than ``arm_switch_margin_mm``; with its residual (mm)."""
+    pass whose arm lowers the frame's cost (:meth:`core.tracking.gauss_newton.GaussNewtonTracker.cost_mm`)
+    most below the halfway arm's, where by more than ``arm_switch_margin_mm``, unless the forward, backward
+    or halfway arm's elbow and wrist lie more than :data:`KEYPOINT_MARGIN_RAD` nearer the sure 2-D
+    keypoints' rays (:func:`_keypoint_angles`): then the nearest; with its residual (mm)."""
     tracker = fitter._tracker
     assert tracker is not None  # the passes were tracked by it
     passes = (FrameState.of(forward, 0), FrameState.of(backward, 0))
@@ -64,16 +68,15 @@ def combine_passes(fitter: PoseFitter, observation: Observation, forward: FitRes
         if turn.max() < _SAME_ARM_RAD:
             continue
         candidates = [dataclasses.replace(state, local=with_arm(state.local, source.local, side)) for source in passes]
-        off_keypoints = _keypoint_angles(fitter, observation, [state, *candidates], side)
-        if off_keypoints is not None:
-            state = [state, *candidates][int(np.argmin(off_keypoints))]
-            cost = None
-            continue
         cost = tracker.cost_mm(state, observation) if cost is None else cost
         costs = [tracker.cost_mm(candidate, observation) for candidate in candidates]
         best = int(np.argmin(costs))
-        if costs[best] < cost - margin:
-            state, cost = candidates[best], costs[best]
+        chosen = candidates[best] if costs[best] < cost - margin else state
+        off_keypoints = _keypoint_angles(fitter, observation, [chosen, state, *candidates], side)
+        if off_keypoints is not None and off_keypoints[1:].min() < off_keypoints[0] - KEYPOINT_MARGIN_RAD:
+            chosen = [state, *candidates][int(np.argmin(off_keypoints[1:]))]
+        if chosen is not state:
+            state, cost = chosen, None
     return fitter._result_of(state, tracker.residual_mm(state, observation))
 
 
