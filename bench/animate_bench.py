@@ -41,6 +41,7 @@ from fit_bench import phenotype_item
 from result_file import add_arguments, write_result
 
 from core.avatar.avatar import Avatar
+from core.avatar.drape import drape, full_field_positions, garment_drape, hang_arms
 from core.avatar.rig import pose_transforms, rig_avatar, skin
 from core.body.body import BodyModel
 from core.export.animate import animate
@@ -129,16 +130,18 @@ def figures(metrics, frames: int) -> dict[str, float]:
 
 def motion_tear(avatar: Avatar, rig, motion, edges: np.ndarray, mode: str) -> float:
     """The largest tear (cm, :func:`core.model.loose.tear_cm`) over every frame of ``motion``: the rig's
-    vertices skinned by its top-4 weights (fast) or by the full learned field (exact)."""
+    vertices skinned by its top-4 weights (fast) or by the full learned field with the arms' share
+    hung (exact), then draped (:mod:`core.avatar.drape`), as each mode moves them."""
     transforms = pose_transforms(avatar, motion.poses, motion.trans)
     if mode == "fast":
-        posed = skin(rig, transforms)
+        posed = drape(garment_drape(avatar, rig.vertices), skin(rig, transforms), transforms)
     else:
         with torch.no_grad():
-            weights = avatar.model.skinning(torch.as_tensor(rig.vertices, device=avatar.device))
-            blended = torch.einsum("vj,fjab->fvab", weights, transforms[:, :, :3, :])
             points = torch.as_tensor(rig.vertices, device=avatar.device)
-            posed = (blended[..., :3] @ points[None, :, :, None])[..., 0] + blended[..., 3]
+            weights = avatar.model.skinning(points)
+            garment = garment_drape(avatar, rig.vertices)
+            hung = hang_arms(weights, garment.arms)
+            posed = drape(garment, full_field_positions(points, hung, transforms), transforms)
     posed = posed.cpu().numpy()
     return max(tear_cm(rig.vertices, frame, edges) for frame in posed)
 

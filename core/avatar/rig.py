@@ -15,6 +15,7 @@ import dataclasses
 import numpy as np
 import torch
 
+from core.avatar.drape import garment_drape, hang_arms
 from core.model.compute import cpu_compute
 
 DEFAULT_INFLUENCES = 4  # glTF's JOINTS_0/WEIGHTS_0 carry four joints per vertex
@@ -62,7 +63,8 @@ def top_k_weights(weights: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Te
 def rig_avatar(avatar, resolution: int = 256, influences: int = DEFAULT_INFLUENCES,
                pose: torch.Tensor | None = None, mesh=None) -> Rig:
     """Extract the canonical mesh (conditioned on ``pose``, the training mean if None) and
-    attach the learned skinning field's top-``influences`` weights at its vertices.
+    attach the learned skinning field's top-``influences`` weights at its vertices, with a loose
+    garment's arm share hung from the hips (:func:`core.avatar.drape.hang_arms`).
 
     ``mesh`` (a trimesh in canonical space) skips the extraction when the caller has one.
     """
@@ -71,6 +73,7 @@ def rig_avatar(avatar, resolution: int = 256, influences: int = DEFAULT_INFLUENC
     vertices = torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32, device=avatar.device)
     with torch.no_grad(), cpu_compute(avatar.device, avatar.config.threads):
         weights = torch.cat([avatar.model.skinning(chunk) for chunk in vertices.split(65536)])
+    weights = hang_arms(weights, garment_drape(avatar, vertices.cpu().numpy()).arms.to(weights.device))
     joints, weights = top_k_weights(weights, influences)
     return Rig(vertices=vertices.cpu().numpy(), faces=np.asarray(mesh.faces, dtype=np.int64),
                normals=np.asarray(mesh.vertex_normals, dtype=np.float32),

@@ -29,6 +29,7 @@ import torch
 import trimesh
 
 from core.avatar.avatar import Avatar
+from core.avatar.drape import drape, draped_surface, full_field_positions, garment_drape, hang_arms
 from core.avatar.rig import Rig, pose_transforms, rig_avatar, skin, vertex_normals
 from core.body.skeleton import JOINT_NAMES, axis_angle_to_matrix
 from core.files import write_atomic
@@ -81,13 +82,16 @@ def animate(avatar: Avatar, motion: Motion, mode: str = "fast", resolution: int 
 
 
 def _fast_frames(avatar: Avatar, motion: Motion, rig: Rig) -> Iterator[AnimationFrame]:
-    """The rig skinned by each frame's transforms, with normals from the posed faces."""
+    """The rig skinned by each frame's transforms and draped (:func:`core.avatar.drape.drape`),
+    with normals from the posed faces."""
     transforms = pose_transforms(avatar, motion.poses, motion.trans)
     faces = torch.as_tensor(rig.faces, device=transforms.device)
     colors = rig_colors(rig)
+    garment = garment_drape(avatar, rig.vertices)
     for index in range(motion.num_frames):
         with torch.no_grad(), cpu_compute(avatar.device, avatar.config.threads):
-            vertices = skin(rig, transforms[index : index + 1])
+            frame = transforms[index : index + 1]
+            vertices = drape(garment, skin(rig, frame), frame)
             normals = vertex_normals(vertices, faces)
         yield AnimationFrame(index, motion.num_frames, vertices[0].cpu().numpy().astype(np.float32), rig.faces,
                              normals[0].cpu().numpy().astype(np.float32), colors)
@@ -107,18 +111,28 @@ def rig_colors(rig: Rig) -> np.ndarray | None:
 
 def _exact_frames(avatar: Avatar, motion: Motion, resolution: int, rig: Rig,
                   colour_rig: Rig | None = None) -> Iterator[AnimationFrame]:
-    """Each frame's posed SDF meshed by :meth:`Avatar.posed_mesh`, coloured by ``colour_rig`` if given."""
+    """Each frame's posed SDF meshed by :meth:`Avatar.posed_mesh`, then moved as the rig's vertices
+    move under the full learned weights when their arm share is hung from the hips and they are
+    draped (:mod:`core.avatar.drape`); coloured by ``colour_rig`` if given."""
     from core.export.appearance import posed_colors
 
     poses = torch.as_tensor(motion.poses, dtype=torch.float32)
     trans = torch.as_tensor(motion.trans, dtype=torch.float32)
+    canonical = torch.as_tensor(rig.vertices, device=avatar.device)
+    with torch.no_grad(), cpu_compute(avatar.device, avatar.config.threads):
+        weights = torch.cat([avatar.model.skinning(chunk) for chunk in canonical.split(65536)])
+    garment = garment_drape(avatar, rig.vertices)
+    hung = hang_arms(weights, garment.arms)
     for index in range(motion.num_frames):
         mesh = avatar.posed_mesh(poses[index], trans[index], resolution, rig=rig)
-        vertices = np.asarray(mesh.vertices, dtype=np.float32)
-        colors = None
-        if colour_rig is not None:
+        with torch.no_grad():
             transforms = pose_transforms(avatar, poses[index : index + 1], trans[index : index + 1])
-            colors = posed_colors(colour_rig, transforms, vertices)
+            skinned = full_field_positions(canonical, weights, transforms)
+            draped = drape(garment, full_field_positions(canonical, hung, transforms), transforms)
+        surface = np.asarray(mesh.vertices, dtype=np.float32)
+        colors = None if colour_rig is None else posed_colors(colour_rig, transforms, surface)
+        vertices = draped_surface(surface, skinned[0].cpu().numpy(), draped[0].cpu().numpy())
+        mesh = trimesh.Trimesh(vertices, mesh.faces, process=False)
         yield AnimationFrame(index, motion.num_frames, vertices, np.asarray(mesh.faces, dtype=np.int64),
                              np.asarray(mesh.vertex_normals, dtype=np.float32), colors)
 
