@@ -31,6 +31,7 @@ from core.avatar.avatar import AVATAR_FILE, Avatar
 from core.avatar.rig import pose_transforms, rig_avatar, skin
 from core.body import skeleton
 from core.body.body import BodyModel
+from core.export import gltf as gltf_module
 from core.export.gltf import (
     ExportCancelled,
     ExportError,
@@ -207,11 +208,13 @@ def test_gltf_skinning_at_frame_k_matches_the_fast_posed_mesh(export, avatar, ri
         assert distance.max() < 1 * MM
 
 
-def test_baked_targets_follow_each_frames_pose_conditioned_surface(gltf, export, avatar, rig, motions):
+def test_baked_targets_follow_each_frames_pose_conditioned_surface(gltf, export, avatar, rig, motions, monkeypatch):
+    """The pose-dependent part of the targets (the drape, added to it, is tested in test_drape)."""
     primitive = gltf.meshes[0].primitives[0]
     assert len(primitive.targets) == MAX_TARGETS == len(gltf.meshes[0].weights)
     assert all(gltf.accessors[target["POSITION"]].count == rig.num_vertices for target in primitive.targets)
     motion = motions[0]
+    monkeypatch.setattr(gltf_module, "draped_offsets", lambda rig, garment, vertices, transforms: 0.0)
     targets = bake_morph_targets(avatar, rig, motion, MAX_TARGETS)
     # the untrained sphere leaves the canonical box: meshing caps it just outside the box, where
     # the field has no zero level to land on (core.mesh.meshing); the surface proper lies inside

@@ -19,12 +19,14 @@ import trimesh
 from torch import nn
 
 from core.avatar.avatar import Avatar
-from core.avatar.rig import rig_avatar
+from core.avatar.drape import ARMS, drape, garment_drape, hang_arms
+from core.avatar.rig import pose_transforms, rig_avatar, skin
 from core.body.body import BodyModel
 from core.body.body_sdf import BodySDF
 from core.body.skeleton import JOINT_INDEX as J
+from core.export import gltf as gltf_module
 from core.export.animate import animate
-from core.export.gltf import export_glb
+from core.export.gltf import export_glb, read_posed_vertices
 from core.fit.config import PRESETS
 from core.mesh.meshing import check_closed
 from core.model.compute import cpu_compute
@@ -168,3 +170,47 @@ def test_the_skirts_loose_part_tears_less_than_the_body_wide_target_allows(skirt
     assert distance.max() > LOOSE_FROM_M
     frame = next(iter(animate(skirt_avatar, squat(1), "fast", rig=rig)))
     assert tear_cm(rig.vertices, frame.vertices, edges) < 10.0
+
+
+def test_the_drape_hangs_the_skirts_front_from_the_knees_and_leaves_the_rest(skirt_avatar):
+    """Under a squat the skirt's front, which skinning carries forward past the knees, hangs from
+    them instead; points that are not garment, and every point of a standing pose, stay as skinned."""
+    rig = rig_avatar(skirt_avatar, RESOLUTION)
+    garment = garment_drape(skirt_avatar, rig.vertices)
+    for motion, lifted in ((Motion(np.zeros((1, 24, 3)), np.zeros((1, 3)), 30.0, "stand"), False), (squat(1), True)):
+        transforms = pose_transforms(skirt_avatar, motion.poses, motion.trans)
+        skinned = skin(rig, transforms)
+        draped = drape(garment, skinned, transforms)
+        moved = (draped - skinned)[0].norm(dim=-1)
+        assert float(moved[garment.garment == 0].max()) == 0.0
+        if not lifted:
+            assert float(moved.max()) == 0.0
+            continue
+        front = (garment.garment > 0.5) & (torch.as_tensor(rig.vertices[:, 2]) > 0.05)
+        reach = float(draped[0, front, 2].max())  # +z: forward
+        assert reach < float(skinned[0, front, 2].max()) - 0.02
+
+
+def test_hanging_the_arms_moves_their_share_to_the_lower_body_where_the_gate_says():
+    torch.manual_seed(0)
+    weights = torch.softmax(torch.randn(5, 24) * 3, dim=1)
+    gate = torch.tensor([0.0, 1.0, 0.5, 1.0, 0.0])
+    hung = hang_arms(weights, gate)
+    torch.testing.assert_close(hung.sum(1), torch.ones(5))
+    torch.testing.assert_close(hung[gate == 0], weights[gate == 0])
+    assert float(hung[gate == 1][:, list(ARMS)].abs().max()) < 1e-7
+    torch.testing.assert_close(hung[2, list(ARMS)], 0.5 * weights[2, list(ARMS)])
+    others = [j for j in range(24) if j not in ARMS and j not in LOWER_BODY]
+    torch.testing.assert_close(hung[:, others], weights[:, others])
+
+
+def test_a_baked_glb_clip_carries_fast_modes_drape(skirt_avatar, tmp_path, monkeypatch):
+    """With the pose-dependent shape left out, a baked clip's kept frame is fast mode's draped mesh."""
+    monkeypatch.setattr(gltf_module, "_project_to_surface", lambda avatar, vertices, pose: vertices)
+    rig = rig_avatar(skirt_avatar, RESOLUTION)
+    motion = squat(2)
+    path = export_glb(skirt_avatar, tmp_path / "baked.glb", [motion], baked=motion, rig=rig)
+    fast = list(animate(skirt_avatar, motion, "fast", rig=rig))
+    for frame in range(motion.num_frames):
+        viewer = read_posed_vertices(path, 0, frame)
+        assert np.linalg.norm(viewer - fast[frame].vertices, axis=1).max() < 1e-3  # metres

@@ -17,14 +17,17 @@ A *baked* motion also carries the pose-dependent shape (the point of PINA): for 
 ``max_targets`` frames of it, the rig's canonical vertices are moved onto that frame's
 pose-conditioned zero level set by Newton steps ``v ← v − f ∇f / |∇f|²``; each frame's
 displacements become one morph target, and the clip animates the mesh's morph weights so
-that frame k shows its own target, blended linearly between kept frames.
+that frame k shows its own target, blended linearly between kept frames. A baked clip also
+carries fast mode's gravity drape of a loose garment (:mod:`core.avatar.drape`), turned into
+canonical displacements; an unbaked clip is plain skinning, without it.
 
 The targets are stored small with the ratified extension ``KHR_mesh_quantization`` (declared
 used and required): each displacement component as a normalized ``SHORT``, ``f = c / 32767``
 metres. The extension expects morph deltas to share the base positions' dequantisation
 transform; the base ``POSITION`` stays ``FLOAT`` in metres (identity transform), so the
-deltas are metres directly: range ±1 m (a baked delta is at most
-``NEWTON_STEPS · MAX_NEWTON_STEP_M`` = 0.1 m), step 30.5 µm, error at most 15.3 µm. Each
+deltas are metres directly: range ±1 m (the pose-dependent shape moves a vertex at most
+``NEWTON_STEPS · MAX_NEWTON_STEP_M`` = 0.1 m, a skirt's drape tens of centimetres),
+step 30.5 µm, error at most 15.3 µm. Each
 element is padded to 8 bytes (the 4-byte alignment of vertex attributes): 8 bytes per
 vertex and target instead of 12 for ``FLOAT``, and no sparse indices (nearly every vertex
 moves).
@@ -45,7 +48,8 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from core.avatar.rig import Rig, rig_avatar
+from core.avatar.drape import Drape, canonical_offsets, drape, garment_drape
+from core.avatar.rig import Rig, blended_transforms, pose_transforms, rig_avatar
 from core.body import skeleton
 from core.files import write_atomic, write_problem
 from core.model.compute import cpu_compute
@@ -170,16 +174,32 @@ def bake_morph_targets(avatar, rig: Rig, motion: Motion, max_targets: int = DEFA
                        should_stop: Callable[[], bool] | None = None,
                        progress: Callable[[float], None] | None = None) -> dict[int, np.ndarray]:
     """Frame index → (V, 3) float32 canonical displacements (metres) that move the rig's vertices
-    onto that frame's pose-conditioned surface, for the frames :func:`baked_frames` keeps."""
+    onto that frame's pose-conditioned surface, and then by the frame's gravity drape of a loose
+    garment (:func:`draped_offsets`), for the frames :func:`baked_frames` keeps."""
     targets = {}
     frames = baked_frames(motion.num_frames, max_targets)
+    garment = garment_drape(avatar, rig.vertices)
     for done, frame in enumerate(frames):
         _raise_if(should_stop or (lambda: False))
         pose = torch.as_tensor(motion.poses[frame], dtype=torch.float32, device=avatar.device)
-        targets[int(frame)] = _project_to_surface(avatar, rig.vertices, pose) - rig.vertices
+        projected = _project_to_surface(avatar, rig.vertices, pose)
+        transforms = pose_transforms(avatar, motion.poses[frame : frame + 1], motion.trans[frame : frame + 1])
+        targets[int(frame)] = projected - rig.vertices + draped_offsets(rig, garment, projected, transforms)
         if progress is not None:
             progress((done + 1) / len(frames))
     return targets
+
+
+def draped_offsets(rig: Rig, garment: Drape, vertices: np.ndarray, transforms: torch.Tensor) -> np.ndarray:
+    """(V, 3) float32 canonical displacements that the rig's skinning under (1, 24, 4, 4)
+    ``transforms`` turns into the drape (:func:`core.avatar.drape.drape`) of its vertices at
+    ``vertices`` (V, 3): what fast mode adds after skinning, as a morph target before it."""
+    with torch.no_grad():
+        blended = blended_transforms(rig, transforms)[0]
+        points = torch.as_tensor(vertices, dtype=blended.dtype, device=blended.device)
+        skinned = (blended[:, :, :3] @ points[:, :, None])[..., 0] + blended[:, :, 3]
+        draped = drape(garment, skinned[None], transforms)[0]
+        return canonical_offsets(blended, skinned, draped).cpu().numpy().astype(np.float32)
 
 
 def _project_to_surface(avatar, vertices: np.ndarray, pose: torch.Tensor) -> np.ndarray:
