@@ -10,7 +10,9 @@ rigidly (they rest on it), and what then reaches past the knee along the thigh h
 the knee's plane under gravity (−y of the posed frame: the motions' y-up world), keeping its
 length. A thigh that hangs changes nothing. Which points are garment (:func:`garment_drape`)
 comes from the canonical geometry alone: beyond ``LOOSE_FROM_M`` of the body, nearest its lower
-part, fully from ``GARMENT_FULL_M``; each side's share from the learned weights of that leg.
+part, fully from ``GARMENT_FULL_M``; each thigh's share by the point's side of the body's midline.
+The same points' arm weights go to their lower body (:func:`hang_arms`): a skirt's side level
+with the hand hangs from the hips.
 
 Fast mode and the tear measure drape the skinned rig's vertices; exact mode moves each vertex of
 its posed surface by the drape of the nearest posed rig vertex (:func:`draped_surface`); a baked
