@@ -72,7 +72,7 @@ from core.tracking.clothing import CLOTHING_PARAMS
 from core.tracking.options import PoseFitOptions
 from core.tracking.pose_init import PoseTrack, fit_recording_poses
 
-SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
+SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers", "body": "body"}  # body: unclothed (the arm bench)
 
 
 def phenotype_item(item: str) -> tuple[str, float]:
@@ -170,8 +170,12 @@ def perturbed(track: PoseTrack, sigma_rad: float, seed: int) -> PoseTrack:
     return replace(track, poses=poses, trans=trans)
 
 
-def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[float, float]:
-    """Mean joint error (mm) of the training frames' initial and optimised poses against the truth."""
+ARM_JOINTS = {"elbows": [JOINT_INDEX[f"{side}_elbow"] for side in ("left", "right")],
+              "wrists": [JOINT_INDEX[f"{side}_wrist"] for side in ("left", "right")]}
+
+
+def joint_errors_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(F, 24) joint errors (mm) of the training frames' initial and optimised poses against the truth."""
     truth = load_ground_truth(recording)
     frames = np.asarray(avatar.frame_indices)
     model = avatar.model
@@ -184,8 +188,7 @@ def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[fl
                       torch.as_tensor(truth.phenotype))
         start = joints(model.base_poses, model.base_trans, avatar.model_phenotype())
         optimised = joints(*model.poses(), avatar.model_phenotype())
-    return (1000 * np.linalg.norm(start - true, axis=-1).mean(),
-            1000 * np.linalg.norm(optimised - true, axis=-1).mean())
+    return 1000 * np.linalg.norm(start - true, axis=-1), 1000 * np.linalg.norm(optimised - true, axis=-1)
 
 
 class StageClock:
@@ -262,13 +265,18 @@ def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution
     body = BodyModel.load()
     avatar = Avatar.load(out, body)
     metrics = evaluate_avatar(avatar, load_ground_truth(recording), count=10, resolution=resolution).mean
-    start_mm, optimised_mm = joint_error_mm(avatar, body, recording)
+    start_errors, optimised_errors = joint_errors_mm(avatar, body, recording)
+    start_mm, optimised_mm = start_errors.mean(), optimised_errors.mean()
+    arms = "".join(f", {group} {start_errors[:, joints].mean():.1f} -> {optimised_errors[:, joints].mean():.1f}"
+                   for group, joints in ARM_JOINTS.items())
     line = (f"{metrics.summary()}  wall {wall / 60:5.1f} min ({clock.summary()})  peak RSS {peak_rss_gib():.1f} GiB  "
-            f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm")
+            f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm{arms}")
     record = {"iou": round(metrics.iou, 4), "chamfer_l2_cm": round(metrics.chamfer_l2_cm, 3),
               "nc": round(metrics.normal_consistency, 4), "volume_ratio": round(metrics.volume_ratio, 4),
               "wall_min": round(wall / 60, 2), **clock.minutes(), "peak_rss_gib": round(peak_rss_gib(), 2),
-              "joint_error_start_mm": round(float(start_mm), 2), "joint_error_fit_mm": round(float(optimised_mm), 2)}
+              "joint_error_start_mm": round(float(start_mm), 2), "joint_error_fit_mm": round(float(optimised_mm), 2),
+              **{f"{group}_error_fit_mm": round(float(optimised_errors[:, joints].mean()), 2)
+                 for group, joints in ARM_JOINTS.items()}}
     return line, (metrics.iou, metrics.chamfer_l2_cm, metrics.normal_consistency), record
 
 

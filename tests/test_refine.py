@@ -11,12 +11,14 @@ from capture.synthetic import SyntheticSource
 from core.avatar.avatar import Avatar
 from core.body import skeleton
 from core.body.body import BodyModel
+from core.body.skeleton import JOINT_INDEX
 from core.fit.config import PRESETS
 from core.fit.data import FitData
 from core.fit.frameset import build_frameset
 from core.fit.loop import fit
 from core.model.pina import canonical_body
 from core.pipeline import trained_avatar
+from core.tracking.arms import arm_local
 from core.tracking.fitter import PoseFitter
 from core.tracking.gauss_newton import FrameState, GaussNewtonTracker
 from core.tracking.observation import make_observation
@@ -129,3 +131,28 @@ def test_an_arm_tracked_on_the_wrong_side_is_moved_by_the_limb_candidates(displa
     poses, trans = refine_poses(WrongArm(), observations)
     with_candidates = _wrist_errors_mm(avatar, truths, poses, trans)
     assert alone > 200.0 and with_candidates[wrong] < 60.0, (alone, with_candidates)
+
+
+def test_a_run_of_frames_with_both_forearms_bent_wrongly_is_brought_back(displaced_arm_avatar, observations, frames):
+    """Training frames 0-2 whose optimised poses bend both forearms 1.5 rad forwards: frame 0's
+    neighbours and mirrored arm are as wrong as its own, and the refit alone keeps the bend; the
+    first frame's arm hypotheses and the sweep back from frame 3 bring every wrist back."""
+    avatar, truths = displaced_arm_avatar, frames[2]
+    bends = {JOINT_INDEX[f"{side}_elbow"]: arm_local(side, 0.0, elbow=1.5)[JOINT_INDEX[f"{side}_elbow"] - 1]
+             for side in ("left", "right")}
+
+    class BentForearms:  # the avatar, but with frames 0-2's optimised forearms bent
+        def __getattr__(self, name):
+            return getattr(avatar, name)
+
+        def frame_pose(self, k):
+            pose, trans = avatar.frame_pose(k)
+            if k < 3:
+                pose = pose.clone()
+                for joint, bend in bends.items():
+                    pose[joint] += torch.as_tensor(bend, dtype=pose.dtype)
+            return pose, trans
+
+    alone = _wrist_errors_mm(avatar, truths, *refine_poses(BentForearms(), observations, limb_candidates=False))
+    with_candidates = _wrist_errors_mm(avatar, truths, *refine_poses(BentForearms(), observations))
+    assert alone[0] > 150.0 and (with_candidates < 60.0).all(), (alone, with_candidates)

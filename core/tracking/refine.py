@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from core.tracking.arms import ARM_SIDES, mirrored_arms, with_arm
+from core.tracking.arms import ARM_SIDES, first_arm_hypotheses, mirrored_arms, with_arm
 from core.tracking.fitter import PoseFitter
 from core.tracking.gauss_newton import FrameState, GaussNewtonTracker
 from core.tracking.observation import Observation
@@ -76,7 +76,8 @@ def refine_poses(avatar, observations: list[Observation | None], options: PoseFi
     ``observations[k]``: training frame k's observation (:func:`core.tracking.pose_init.recording_observations`;
     None: the pose stays as it is). With ``limb_candidates``, each arm may also be replaced by a
     candidate the surface explains clearly better (:func:`_best_arms`): the fit's gradients only
-    nudge a limb, and cannot move one the tracker put on the wrong side of the body. Returns
+    nudge a limb, and cannot move one the tracker put on the wrong side of the body; a second sweep,
+    from the last frame back, gives each frame the refined arms of the frames after it. Returns
     (F, 24, 3) axis-angle poses and (F, 3) pelvis positions (float32, camera frame), or None when
     ``should_stop`` said so. ``progress(done, total)`` after each frame.
     """
@@ -84,6 +85,7 @@ def refine_poses(avatar, observations: list[Observation | None], options: PoseFi
     fitter = PoseFitter(avatar.body_model, options)
     tracker = GaussNewtonTracker(fitter, avatar_surface(avatar, seed=options.seed))
     starts = [_optimised_state(avatar, k) for k in range(len(observations))]
+    total = len(observations) * (2 if limb_candidates else 1)
     refined: list[FrameState] = []
     for k, observation in enumerate(observations):
         if should_stop is not None and should_stop():
@@ -96,7 +98,13 @@ def refine_poses(avatar, observations: list[Observation | None], options: PoseFi
             state = _best_arms(tracker, observation, state, neighbours)
         refined.append(state)
         if progress is not None:
-            progress(k + 1, len(observations))
+            progress(k + 1, total)
+    for done, k in enumerate(reversed(range(len(observations))) if limb_candidates else [], len(observations) + 1):
+        if should_stop is not None and should_stop():
+            return None
+        _sweep_back(tracker, observations, refined, k)
+        if progress is not None:
+            progress(done, total)
     return (np.asarray([state.pose() for state in refined], np.float32),
             np.asarray([state.trans for state in refined], np.float32))
 
@@ -113,12 +121,14 @@ def _best_arms(tracker: GaussNewtonTracker, observation: Observation, state: Fra
     of them, :meth:`GaussNewtonTracker.stray_points`) replaced by the best of its candidates where that lowers the
     frame's
     cost (:meth:`GaussNewtonTracker.cost_mm`) by more than ``CANDIDATE_MARGIN``: the arms of the
-    neighbouring training frames (refined before it, optimised after it) and the mirror image of its
-    other arm. Each takes ``SCREEN_ITERATIONS`` steps, smoothed towards itself; the best goes on."""
+    neighbouring training frames, the mirror image of its other arm and the first frame's arm
+    hypotheses (:func:`first_arm_hypotheses`: the draft's surface judges them better than the
+    tracker's body could). Each takes ``SCREEN_ITERATIONS`` steps, smoothed towards itself; the best goes on."""
     best, best_cost = state, tracker.cost_mm(state, observation)
     strays = tracker.stray_points(observation, state)
     for side in [side for side in ARM_SIDES if strays[side] > tracker.options.lost_arm_share * len(observation.points)]:
-        sources = [neighbour.local for neighbour in neighbours] + [mirrored_arms(best.local, best.local, [side])]
+        sources = ([neighbour.local for neighbour in neighbours] + [mirrored_arms(best.local, best.local, [side])]
+                   + first_arm_hypotheses(side))
         screened = []
         for source in sources:
             start = dataclasses.replace(best, local=with_arm(best.local, source, side))
@@ -130,3 +140,14 @@ def _best_arms(tracker: GaussNewtonTracker, observation: Observation, state: Fra
         if cost < (1.0 - CANDIDATE_MARGIN) * best_cost:
             best, best_cost = candidate, cost
     return best
+
+
+def _sweep_back(tracker: GaussNewtonTracker, observations: list[Observation | None], refined: list[FrameState],
+                k: int) -> None:
+    """Frame k's arms given the refined arms of the frames after it too (:func:`_best_arms`), in
+    the sweep from the last frame to the first that follows the forward one: that carries a good
+    arm into a run of wrong frames from the run's start only, this from its end."""
+    observation = observations[k]
+    if observation is not None:
+        neighbours = refined[k + 1:k + 1 + NEIGHBOURS] + refined[max(k - NEIGHBOURS, 0):k]
+        refined[k] = _best_arms(tracker, observation, refined[k], neighbours)
