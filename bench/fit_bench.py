@@ -94,18 +94,25 @@ def phenotype_tag(phenotype: dict[str, float]) -> str:
     return "".join(f"_{name}{value:g}" for name, value in sorted(phenotype.items()))
 
 
+def capture_tag(phenotype: dict[str, float], arm_style: str | None = None, scan: Path | None = None) -> str:
+    """The file-name tag of a capture's body and arms (``_weight0.85_arms-elbows_forward``, ``_scan-NAME``)."""
+    return (phenotype_tag(phenotype) + (f"_scan-{scan.stem}" if scan is not None else "")
+            + (f"_arms-{arm_style}" if arm_style else ""))
+
+
 def capture(subject: str, frames: int, folder: Path, phenotype: dict[str, float] | None = None,
-            arm_style: str | None = None) -> Path:
+            arm_style: str | None = None, scan: Path | None = None) -> Path:
     """The cached benchmark capture of ``subject`` (rendered on first use), with Anny's average
-    body or ``phenotype`` (``{"height": 0.75}``, see :func:`phenotype_item`), playing the routine
-    or, with ``arm_style``, the routine with those arms (:mod:`capture.arm_motions`)."""
-    tag = phenotype_tag(phenotype or {}) + (f"_arms-{arm_style}" if arm_style else "")
+    body or ``phenotype`` (``{"height": 0.75}``, see :func:`phenotype_item`) or a scanned body of
+    another model (``scan``: its ``.obj``, subject ``body``), playing the routine or, with
+    ``arm_style``, the routine with those arms (:mod:`capture.arm_motions`)."""
+    tag = capture_tag(phenotype or {}, arm_style, scan)
     path = folder / f"{subject}_{frames}{tag}.mkv"
     if not path.exists():
         started = time.perf_counter()
         motion = arm_style_motion(arm_style, num_frames=frames) if arm_style else "routine"
         write_synthetic_capture(path, subject=subject, motion=motion, num_frames=frames, fps=30, seed=0,
-                                phenotype=phenotype or None)
+                                phenotype=phenotype or None, scan=scan)
         print(f"  rendered {path.name} in {time.perf_counter() - started:.0f} s")
     return path
 
@@ -183,9 +190,8 @@ def joint_errors_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[n
     def joints(pose: torch.Tensor, trans: torch.Tensor, phenotype: torch.Tensor) -> np.ndarray:
         return body(pose.float().cpu(), trans.float().cpu(), phenotype.float().cpu()).joints.numpy()
 
+    true = truth.joints[frames]  # the scanned body's joints are its own skeleton's, not Anny's of its pose
     with torch.no_grad():
-        true = joints(torch.as_tensor(truth.pose[frames]), torch.as_tensor(truth.trans[frames]),
-                      torch.as_tensor(truth.phenotype))
         start = joints(model.base_poses, model.base_trans, avatar.model_phenotype())
         optimised = joints(*model.poses(), avatar.model_phenotype())
     return 1000 * np.linalg.norm(start - true, axis=-1), 1000 * np.linalg.norm(optimised - true, axis=-1)
@@ -330,6 +336,9 @@ def main() -> None:
     parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="a subject of another build than Anny's average (e.g. height=0.75 weight=0.65): its "
                              "own capture and avatars; the pose tracker has to find its body")
+    parser.add_argument("--scan", type=Path, default=None, metavar="OBJ",
+                        help="a scanned body of another model instead of Anny (capture.scan_subject; subject body), "
+                             "e.g. the arm bench's ../shared/data/bodies/scan_man_cc-by.obj")
     add_arguments(parser)
     args = parser.parse_args()
     phenotype = dict(args.phenotype)
@@ -341,7 +350,11 @@ def main() -> None:
                                                ("pretrain_iterations", args.pretrain_iterations),
                                                ("draft_iterations", args.draft_iterations)) if value is not None}
     # avatars of another build, of the true poses or noisy ones apart from the tracked ones'
-    tag = phenotype_tag(phenotype) + ("_true" if args.true_poses else "")
+    if args.scan is not None and (args.subjects != ["body"] or phenotype):
+        parser.error("--scan renders the scanned body unclothed: give --subjects body and no --phenotype")
+    if args.scan is not None and not args.scan.is_file():
+        parser.error(f"--scan {args.scan}: no such file")
+    tag = capture_tag(phenotype, args.arm_style, args.scan) + ("_true" if args.true_poses else "")
     if args.pose_noise:
         tag += f"_noise{args.pose_noise:g}"
     if args.true_parts:
@@ -350,7 +363,7 @@ def main() -> None:
     runs: list[dict] = []
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
     for subject in args.subjects:
-        recording = capture(subject, args.frames, args.work, phenotype, args.arm_style)
+        recording = capture(subject, args.frames, args.work, phenotype, args.arm_style, args.scan)
         for preset in args.presets:
             means = {}
             for optimise_pose in (True, False) if args.ablation else (True,):

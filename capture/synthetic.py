@@ -518,7 +518,8 @@ def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", 
                             num_frames: int | None = None, fps: int = 30, seed: int = 0, noise: bool = True,
                             phenotype: dict[str, float] | None = None, resolution: int = 256,
                             progress: Callable[[int, int], None] | None = None,
-                            textured: bool = False, sensor: str = "kinect") -> SynthSummary:
+                            textured: bool = False, sensor: str = "kinect",
+                            scan: str | os.PathLike | None = None) -> SynthSummary:
     """Render a synthetic capture to ``out_mkv`` (Azure Kinect layout) and its ground truth.
 
     ``sensor``: the camera imitated (:data:`capture.sensors.SENSORS`: ``kinect``, ``femto_bolt``
@@ -538,6 +539,8 @@ def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", 
     (``albedo.npy`` (V, 3) per vertex, the same in every frame since the prints move with the
     surface, ``albedo_coords.npy``/``albedo_regions.npy`` to evaluate it anywhere on the surface,
     ``color_gains.npy`` (N, 3) the drift of each frame). Shape and depth are the same either way.
+    ``scan``: a scanned body of another model (:class:`capture.scan_subject.ScanSubject`'s ``.obj``)
+    plays the motion instead of Anny (``subject`` ``body``: no garments, no texture).
     """
     from capture.recording import record
 
@@ -548,7 +551,8 @@ def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", 
     if out.suffix.lower() != model.suffix:
         raise CaptureError(f"A synthetic {model.title} capture is written as a {model.suffix}; "
                            f"name it {out.stem}{model.suffix} instead of {out.name}.")
-    body = BodySubject(motion, phenotype, garments_for(subject), num_frames, fps, seed, resolution, textured)
+    body = (_scan_subject(scan, motion, subject, num_frames, fps, textured) if scan is not None else
+            BodySubject(motion, phenotype, garments_for(subject), num_frames, fps, seed, resolution, textured))
     drift = ColorDrift(seed, fps) if textured else None
     if sensor == "kinect":  # exactly the renderer's defaults, so Kinect captures stay bit-identical
         source = SyntheticSource(body, fps=fps, seed=seed, noise=None if noise else SensorNoise.none(),
@@ -572,6 +576,17 @@ def write_synthetic_capture(out_mkv: str | os.PathLike, subject: str = "skirt", 
         summary = record(source, out, on_frame=on_frame)
     writer.close()
     return SynthSummary(out, writer.folder, summary.frames, fps, summary.duration_s)
+
+
+def _scan_subject(scan: str | os.PathLike, motion: str | Motion, subject: str, num_frames: int | None, fps: int,
+                  textured: bool):
+    """The scanned body of :func:`write_synthetic_capture` (no garments or prints to put on it)."""
+    from capture.scan_subject import ScanSubject
+
+    if subject != "body" or textured:
+        raise CaptureError(f"A scanned body is rendered as it is: subject 'body' without texture, not {subject!r}"
+                           f"{' textured' if textured else ''}.")
+    return ScanSubject(scan, motion=motion, num_frames=num_frames, fps=fps)
 
 
 class _GroundTruthWriter:

@@ -212,3 +212,16 @@ def test_a_scanned_body_is_rigged_with_its_own_skeleton_and_poses_like_ours():
     wrist, elbow = J["left_wrist"], J["left_elbow"]
     forearm = bent.body_pose(0).joints[wrist] - bent.body_pose(0).joints[elbow]
     assert forearm[1] < -0.05  # the forearm points forwards (world −y, towards the camera)
+
+
+@pytest.mark.skipif(not SCAN.exists(), reason="the scanned body is not at ../shared/data/bodies (shared/ absent)")
+def test_a_capture_of_a_scanned_body_holds_the_scan_as_its_ground_truth(tmp_path):
+    """``write_synthetic_capture(scan=…)``: the scan's mesh and its own skeleton's joints in the
+    ground truth (what fit_bench's ``--scan`` evaluates against); garments on a scan are refused."""
+    summary = write_synthetic_capture(tmp_path / "scan.mkv", "body", "routine", num_frames=1, scan=SCAN)
+    truth = load_ground_truth(summary.path)
+    scan = trimesh.load(SCAN, process=False, force="mesh")
+    assert truth.vertices.shape == (1, len(scan.vertices), 3) and truth.joints.shape == (1, 24, 3)
+    assert np.linalg.norm(truth.vertices[0] - truth.joints[0, J["pelvis"]], axis=1).min() < 0.2  # its own pelvis
+    with pytest.raises(CaptureError, match="scanned body"):
+        write_synthetic_capture(tmp_path / "dressed.mkv", "trousers", num_frames=1, scan=SCAN)
