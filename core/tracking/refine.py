@@ -116,19 +116,20 @@ def _optimised_state(avatar, k: int) -> FrameState:
 
 
 def _best_arms(tracker: GaussNewtonTracker, observation: Observation, state: FrameState,
-               neighbours: list[FrameState]) -> FrameState:
+               neighbours: list[FrameState], own: bool = True) -> FrameState:
     """``state`` with each arm that leaves observed points unexplained (more than ``lost_arm_share``
-    of them, :meth:`GaussNewtonTracker.stray_points`) replaced by the best of its candidates where that lowers the
-    frame's
-    cost (:meth:`GaussNewtonTracker.cost_mm`) by more than ``CANDIDATE_MARGIN``: the arms of the
-    neighbouring training frames, the mirror image of its other arm and the first frame's arm
-    hypotheses (:func:`first_arm_hypotheses`: the draft's surface judges them better than the
-    tracker's body could). Each takes ``SCREEN_ITERATIONS`` steps, smoothed towards itself; the best goes on."""
+    of them, :meth:`GaussNewtonTracker.stray_points`) replaced by the best of its candidates where
+    that lowers the frame's cost (:meth:`GaussNewtonTracker.cost_mm`) by more than
+    ``CANDIDATE_MARGIN``: the arms of the ``neighbours`` and, with ``own``, the mirror image of its
+    other arm and the first frame's arm hypotheses (:func:`first_arm_hypotheses`; the draft's
+    surface judges them better than the tracker's body could). Each takes ``SCREEN_ITERATIONS``
+    steps, smoothed towards itself; the best goes on."""
     best, best_cost = state, tracker.cost_mm(state, observation)
     strays = tracker.stray_points(observation, state)
     for side in [side for side in ARM_SIDES if strays[side] > tracker.options.lost_arm_share * len(observation.points)]:
-        sources = ([neighbour.local for neighbour in neighbours] + [mirrored_arms(best.local, best.local, [side])]
-                   + first_arm_hypotheses(side))
+        sources = [neighbour.local for neighbour in neighbours]
+        if own:
+            sources += [mirrored_arms(best.local, best.local, [side]), *first_arm_hypotheses(side)]
         screened = []
         for source in sources:
             start = dataclasses.replace(best, local=with_arm(best.local, source, side))
@@ -144,10 +145,10 @@ def _best_arms(tracker: GaussNewtonTracker, observation: Observation, state: Fra
 
 def _sweep_back(tracker: GaussNewtonTracker, observations: list[Observation | None], refined: list[FrameState],
                 k: int) -> None:
-    """Frame k's arms given the refined arms of the frames after it too (:func:`_best_arms`), in
-    the sweep from the last frame to the first that follows the forward one: that carries a good
-    arm into a run of wrong frames from the run's start only, this from its end."""
+    """Frame k's arms given the refined arms of the frames after it (:func:`_best_arms`, its own
+    candidates tried already), in the sweep from the last frame to the first that follows the
+    forward one: that carries a good arm into a run of wrong frames from the run's start only, this
+    from its end."""
     observation = observations[k]
     if observation is not None:
-        neighbours = refined[k + 1:k + 1 + NEIGHBOURS] + refined[max(k - NEIGHBOURS, 0):k]
-        refined[k] = _best_arms(tracker, observation, refined[k], neighbours)
+        refined[k] = _best_arms(tracker, observation, refined[k], refined[k + 1:k + 1 + NEIGHBOURS], own=False)
