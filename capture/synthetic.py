@@ -586,7 +586,7 @@ def _scan_subject(scan: str | os.PathLike, motion: str | Motion, subject: str, n
     if subject != "body" or textured:
         raise CaptureError(f"A scanned body is rendered as it is: subject 'body' without texture, not {subject!r}"
                            f"{' textured' if textured else ''}.")
-    return ScanSubject(scan, motion=motion, num_frames=num_frames, fps=fps)
+    return ScanSubject(Path(scan), motion=motion, num_frames=num_frames, fps=fps)
 
 
 class _GroundTruthWriter:

@@ -150,5 +150,5 @@ def _sweep_back(tracker: GaussNewtonTracker, observations: list[Observation | No
     forward one: that carries a good arm into a run of wrong frames from the run's start only, this
     from its end."""
     observation = observations[k]
-    if observation is not None:
+    if observation is not None and k + 1 < len(refined):
         refined[k] = _best_arms(tracker, observation, refined[k], refined[k + 1:k + 1 + NEIGHBOURS], own=False)
