@@ -29,7 +29,10 @@ thickness).
 
 ``--arm-style elbows_forward`` (or another style of :mod:`capture.arm_motions`) plays the routine
 with arms that start and move away from the A-pose, as the arm bench of ``bench/pose_bench.py
---arms`` does (``docs/experiments/arm-tracking.md``).
+--arms`` does (``docs/experiments/arm-tracking.md``); with ``--scan OBJ --subjects body`` the body is
+the arm bench's scanned man of another body model (``scan_elbows``: ``--scan
+../shared/data/bodies/scan_man_cc-by.obj --arm-style elbows_forward``). The joint errors' line
+gives the elbows and wrists apart (with ``standard``, "before" is the draft's refined poses).
 
 With ``--seeds 0 1 2`` each fit runs once per seed of the pose tracker's point subsample and
 of the fit's sampling (poses cached per seed) and the mean and spread over the seeds are
