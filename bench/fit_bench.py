@@ -29,7 +29,10 @@ thickness).
 
 ``--arm-style elbows_forward`` (or another style of :mod:`capture.arm_motions`) plays the routine
 with arms that start and move away from the A-pose, as the arm bench of ``bench/pose_bench.py
---arms`` does (``docs/experiments/arm-tracking.md``).
+--arms`` does (``docs/experiments/arm-tracking.md``); with ``--scan OBJ --subjects body`` the body is
+the arm bench's scanned man of another body model (``scan_elbows``: ``--scan
+../shared/data/bodies/scan_man_cc-by.obj --arm-style elbows_forward``). The joint errors' line
+gives the elbows and wrists apart (with ``standard``, "before" is the draft's refined poses).
 
 With ``--seeds 0 1 2`` each fit runs once per seed of the pose tracker's point subsample and
 of the fit's sampling (poses cached per seed) and the mean and spread over the seeds are
@@ -72,7 +75,7 @@ from core.tracking.clothing import CLOTHING_PARAMS
 from core.tracking.options import PoseFitOptions
 from core.tracking.pose_init import PoseTrack, fit_recording_poses
 
-SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers"}
+SUBJECTS = {"skirt": "skirt", "top": "top", "trousers": "trousers", "body": "body"}  # body: unclothed (the arm bench)
 
 
 def phenotype_item(item: str) -> tuple[str, float]:
@@ -94,18 +97,25 @@ def phenotype_tag(phenotype: dict[str, float]) -> str:
     return "".join(f"_{name}{value:g}" for name, value in sorted(phenotype.items()))
 
 
+def capture_tag(phenotype: dict[str, float], arm_style: str | None = None, scan: Path | None = None) -> str:
+    """The file-name tag of a capture's body and arms (``_weight0.85_arms-elbows_forward``, ``_scan-NAME``)."""
+    return (phenotype_tag(phenotype) + (f"_scan-{scan.stem}" if scan is not None else "")
+            + (f"_arms-{arm_style}" if arm_style else ""))
+
+
 def capture(subject: str, frames: int, folder: Path, phenotype: dict[str, float] | None = None,
-            arm_style: str | None = None) -> Path:
+            arm_style: str | None = None, scan: Path | None = None) -> Path:
     """The cached benchmark capture of ``subject`` (rendered on first use), with Anny's average
-    body or ``phenotype`` (``{"height": 0.75}``, see :func:`phenotype_item`), playing the routine
-    or, with ``arm_style``, the routine with those arms (:mod:`capture.arm_motions`)."""
-    tag = phenotype_tag(phenotype or {}) + (f"_arms-{arm_style}" if arm_style else "")
+    body or ``phenotype`` (``{"height": 0.75}``, see :func:`phenotype_item`) or a scanned body of
+    another model (``scan``: its ``.obj``, subject ``body``), playing the routine or, with
+    ``arm_style``, the routine with those arms (:mod:`capture.arm_motions`)."""
+    tag = capture_tag(phenotype or {}, arm_style, scan)
     path = folder / f"{subject}_{frames}{tag}.mkv"
     if not path.exists():
         started = time.perf_counter()
         motion = arm_style_motion(arm_style, num_frames=frames) if arm_style else "routine"
         write_synthetic_capture(path, subject=subject, motion=motion, num_frames=frames, fps=30, seed=0,
-                                phenotype=phenotype or None)
+                                phenotype=phenotype or None, scan=scan)
         print(f"  rendered {path.name} in {time.perf_counter() - started:.0f} s")
     return path
 
@@ -170,8 +180,12 @@ def perturbed(track: PoseTrack, sigma_rad: float, seed: int) -> PoseTrack:
     return replace(track, poses=poses, trans=trans)
 
 
-def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[float, float]:
-    """Mean joint error (mm) of the training frames' initial and optimised poses against the truth."""
+ARM_JOINTS = {"elbows": [JOINT_INDEX[f"{side}_elbow"] for side in ("left", "right")],
+              "wrists": [JOINT_INDEX[f"{side}_wrist"] for side in ("left", "right")]}
+
+
+def joint_errors_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(F, 24) joint errors (mm) of the training frames' initial and optimised poses against the truth."""
     truth = load_ground_truth(recording)
     frames = np.asarray(avatar.frame_indices)
     model = avatar.model
@@ -179,13 +193,11 @@ def joint_error_mm(avatar: Avatar, body: BodyModel, recording: Path) -> tuple[fl
     def joints(pose: torch.Tensor, trans: torch.Tensor, phenotype: torch.Tensor) -> np.ndarray:
         return body(pose.float().cpu(), trans.float().cpu(), phenotype.float().cpu()).joints.numpy()
 
+    true = truth.joints[frames]  # the scanned body's joints are its own skeleton's, not Anny's of its pose
     with torch.no_grad():
-        true = joints(torch.as_tensor(truth.pose[frames]), torch.as_tensor(truth.trans[frames]),
-                      torch.as_tensor(truth.phenotype))
         start = joints(model.base_poses, model.base_trans, avatar.model_phenotype())
         optimised = joints(*model.poses(), avatar.model_phenotype())
-    return (1000 * np.linalg.norm(start - true, axis=-1).mean(),
-            1000 * np.linalg.norm(optimised - true, axis=-1).mean())
+    return 1000 * np.linalg.norm(start - true, axis=-1), 1000 * np.linalg.norm(optimised - true, axis=-1)
 
 
 class StageClock:
@@ -262,13 +274,18 @@ def run(recording: Path, preset: str, optimise_pose: bool, out: Path, resolution
     body = BodyModel.load()
     avatar = Avatar.load(out, body)
     metrics = evaluate_avatar(avatar, load_ground_truth(recording), count=10, resolution=resolution).mean
-    start_mm, optimised_mm = joint_error_mm(avatar, body, recording)
+    start_errors, optimised_errors = joint_errors_mm(avatar, body, recording)
+    start_mm, optimised_mm = start_errors.mean(), optimised_errors.mean()
+    arms = "".join(f", {group} {start_errors[:, joints].mean():.1f} -> {optimised_errors[:, joints].mean():.1f}"
+                   for group, joints in ARM_JOINTS.items())
     line = (f"{metrics.summary()}  wall {wall / 60:5.1f} min ({clock.summary()})  peak RSS {peak_rss_gib():.1f} GiB  "
-            f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm")
+            f"joint error {start_mm:.1f} -> {optimised_mm:.1f} mm{arms}")
     record = {"iou": round(metrics.iou, 4), "chamfer_l2_cm": round(metrics.chamfer_l2_cm, 3),
               "nc": round(metrics.normal_consistency, 4), "volume_ratio": round(metrics.volume_ratio, 4),
               "wall_min": round(wall / 60, 2), **clock.minutes(), "peak_rss_gib": round(peak_rss_gib(), 2),
-              "joint_error_start_mm": round(float(start_mm), 2), "joint_error_fit_mm": round(float(optimised_mm), 2)}
+              "joint_error_start_mm": round(float(start_mm), 2), "joint_error_fit_mm": round(float(optimised_mm), 2),
+              **{f"{group}_error_fit_mm": round(float(optimised_errors[:, joints].mean()), 2)
+                 for group, joints in ARM_JOINTS.items()}}
     return line, (metrics.iou, metrics.chamfer_l2_cm, metrics.normal_consistency), record
 
 
@@ -322,6 +339,9 @@ def main() -> None:
     parser.add_argument("--phenotype", nargs="+", default=[], type=phenotype_item, metavar="NAME=VALUE",
                         help="a subject of another build than Anny's average (e.g. height=0.75 weight=0.65): its "
                              "own capture and avatars; the pose tracker has to find its body")
+    parser.add_argument("--scan", type=Path, default=None, metavar="OBJ",
+                        help="a scanned body of another model instead of Anny (capture.scan_subject; subject body), "
+                             "e.g. the arm bench's ../shared/data/bodies/scan_man_cc-by.obj")
     add_arguments(parser)
     args = parser.parse_args()
     phenotype = dict(args.phenotype)
@@ -333,7 +353,11 @@ def main() -> None:
                                                ("pretrain_iterations", args.pretrain_iterations),
                                                ("draft_iterations", args.draft_iterations)) if value is not None}
     # avatars of another build, of the true poses or noisy ones apart from the tracked ones'
-    tag = phenotype_tag(phenotype) + ("_true" if args.true_poses else "")
+    if args.scan is not None and (args.subjects != ["body"] or phenotype):
+        parser.error("--scan renders the scanned body unclothed: give --subjects body and no --phenotype")
+    if args.scan is not None and not args.scan.is_file():
+        parser.error(f"--scan {args.scan}: no such file")
+    tag = capture_tag(phenotype, args.arm_style, args.scan) + ("_true" if args.true_poses else "")
     if args.pose_noise:
         tag += f"_noise{args.pose_noise:g}"
     if args.true_parts:
@@ -342,7 +366,7 @@ def main() -> None:
     runs: list[dict] = []
     print(f"fit bench: {args.frames}-frame captures of the routine, metrics on 10 frames at {args.resolution}^3")
     for subject in args.subjects:
-        recording = capture(subject, args.frames, args.work, phenotype, args.arm_style)
+        recording = capture(subject, args.frames, args.work, phenotype, args.arm_style, args.scan)
         for preset in args.presets:
             means = {}
             for optimise_pose in (True, False) if args.ablation else (True,):
