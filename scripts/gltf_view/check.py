@@ -22,10 +22,13 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import http.server
 import json
+import os
 import queue
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -116,20 +119,34 @@ def view_frames(glb: str | Path, clip: str, frames: list[int], timeout_s: float 
            + (f"&camera={camera}" if camera else "") + ("&unlit=1" if unlit else ""))
     try:
         for _ in range(START_TRIES):
-            with tempfile.TemporaryDirectory(prefix="gltf-view-") as profile:
+            # Chromium's helper processes may still write to the profile as it closes: its
+            # process group is stopped first, and a file left behind is not an error.
+            with tempfile.TemporaryDirectory(prefix="gltf-view-", ignore_cleanup_errors=True) as profile:
                 log = Path(profile) / "chromium.log"
                 with log.open("wb") as log_file:
-                    browser = subprocess.Popen(_chromium_command(url, profile, size), stdout=log_file, stderr=log_file)
+                    browser = subprocess.Popen(_chromium_command(url, profile, size), stdout=log_file, stderr=log_file,
+                                               start_new_session=True)
                 try:
                     if _started(asked, browser):
                         return _collect(results, len(frames), timeout_s, log, browser)
                 finally:
-                    browser.terminate()
-                    browser.wait(timeout=10)
+                    _stop(browser)
         raise ViewerError(f"Chromium started {START_TRIES} times without opening the page")
     finally:
         server.shutdown()
         server.server_close()
+
+
+def _stop(browser: subprocess.Popen) -> None:
+    """Stop the browser and every process it started (its own session's group)."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(browser.pid, signal.SIGTERM)
+    try:
+        browser.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(browser.pid, signal.SIGKILL)
+        browser.wait(timeout=10)
 
 
 def _started(asked: threading.Event, browser: subprocess.Popen) -> bool:
