@@ -146,29 +146,6 @@ def test_saved_texture_reads_back_and_a_missing_one_says_what_to_do(tmp_path):
 
 # ----------------------------------------------------------------------- bad inputs
 @pytest.fixture(scope="module")
-def plain_avatar(tmp_path_factory):
-    """A saved tiny avatar from before textures (no texture.png), untrained networks."""
-    import types
-
-    import torch
-
-    from core.avatar.avatar import Avatar
-    from core.body.body import BodyModel
-    from core.fit.config import PRESETS
-    from core.fit.data import FitData
-    from core.fit.loop import build_model
-    from core.model.pina import canonical_body
-
-    body_model = BodyModel.load()
-    data = FitData(types.SimpleNamespace(frame_indices=np.arange(2)), np.arange(2), torch.zeros(2, 24, 3),
-                   torch.zeros(2, 3), canonical_body(body_model, body_model.default_phenotype()))
-    torch.manual_seed(0)
-    folder = tmp_path_factory.mktemp("plain_avatar")
-    Avatar.save(build_model(data, PRESETS["tiny"], body_model), data, PRESETS["tiny"], folder)
-    return folder
-
-
-@pytest.fixture(scope="module")
 def colourless_recording(tmp_path_factory):
     """A two-frame recording with a depth track only."""
     from capture.recording import record

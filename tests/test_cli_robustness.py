@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_appearance import plain_avatar  # noqa: F401 (fixture: a tiny avatar of 2 frames, no texture)
+from conftest import save_plain_avatar
 
 from app.cli import main
 
@@ -39,7 +39,7 @@ def short_recording(tmp_path_factory) -> Path:
     return path
 
 
-def test_a_recording_shorter_than_the_avatars_frames_is_refused_before_baking(plain_avatar, short_recording,  # noqa: F811
+def test_a_recording_shorter_than_the_avatars_frames_is_refused_before_baking(plain_avatar, short_recording,
                                                                               capsys):
     before = files(plain_avatar)
     assert main(["texture", str(plain_avatar), str(short_recording), "--size", "512", "--quiet"]) == 2
@@ -48,7 +48,7 @@ def test_a_recording_shorter_than_the_avatars_frames_is_refused_before_baking(pl
     assert files(plain_avatar) == before
 
 
-def test_a_truncated_recording_is_one_sentence(plain_avatar, short_recording, tmp_path, capsys):  # noqa: F811
+def test_a_truncated_recording_is_one_sentence(plain_avatar, short_recording, tmp_path, capsys):
     cut = tmp_path / "cut.mkv"
     cut.write_bytes(short_recording.read_bytes()[:200])
     before = files(plain_avatar)
@@ -58,7 +58,7 @@ def test_a_truncated_recording_is_one_sentence(plain_avatar, short_recording, tm
 
 
 @pytest.fixture
-def textureless(plain_avatar, tmp_path) -> Path:  # noqa: F811
+def textureless(plain_avatar, tmp_path) -> Path:
     """A coloured avatar whose texture.png was deleted (its appearance.npz is left)."""
     from app.commands.common import load_avatar
     from core.export.appearance import TexturedMesh, save_appearance
@@ -92,16 +92,15 @@ def test_grey_still_exports_an_avatar_whose_texture_was_deleted(textureless, tmp
     assert (tmp_path / "a.glb").stat().st_size > 0
 
 
-def test_a_frame_out_of_range_names_the_range(plain_avatar, tmp_path, capsys):  # noqa: F811
+def test_a_frame_out_of_range_names_the_range(plain_avatar, tmp_path, capsys):
     assert main(["mesh", str(plain_avatar), "--frame", "2", "--out", str(tmp_path / "f.ply")]) == 2
     assert "fitted on 2 frames; --frame must be between 0 and 1" in one_sentence(capsys)
     assert not (tmp_path / "f.ply").exists()
 
 
-def test_texture_takes_an_rgbd_folder_and_says_when_no_frame_sees_the_avatar(plain_avatar, tmp_path,  # noqa: F811
-                                                                            capsys):
-    """A folder passes the argument check (it used to be refused as 'a folder'); the untrained
-    avatar, at the camera, is in view of none of its frames: a sentence, not a traceback."""
+def test_texture_takes_an_rgbd_folder_and_says_when_no_frame_sees_the_avatar(tmp_path, capsys):
+    """A folder passes the argument check (it used to be refused as 'a folder'); an avatar 5 m
+    behind the camera is in view of none of its frames: a sentence, not a traceback."""
     from capture.recording import record
     from capture.rgbd_folder import write_own_folder
     from capture.source import open_recording
@@ -112,7 +111,8 @@ def test_texture_takes_an_rgbd_folder_and_says_when_no_frame_sees_the_avatar(pla
         record(source, tmp_path / "two.mkv")
     with open_recording(tmp_path / "two.mkv") as recording:
         folder = write_own_folder(tmp_path / "seq", recording.calibration, list(recording))
-    before = files(plain_avatar)
-    assert main(["texture", str(plain_avatar), str(folder), "--size", "512", "--frames", "1", "--quiet"]) == 2
+    behind = save_plain_avatar(tmp_path / "behind", translation=(0.0, 0.0, -5.0))
+    before = files(behind)
+    assert main(["texture", str(behind), str(folder), "--size", "512", "--frames", "1", "--quiet"]) == 2
     assert "No colour frame sees the avatar" in one_sentence(capsys)
-    assert files(plain_avatar) == before
+    assert files(behind) == before
