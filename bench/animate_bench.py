@@ -41,9 +41,9 @@ from fit_bench import phenotype_item
 from result_file import add_arguments, write_result
 
 from core.avatar.avatar import Avatar
-from core.avatar.drape import drape, full_field_positions, garment_drape, hang_arms
+from core.avatar.drape import drape, garment_drape, hang_arms
 from core.avatar.rig import pose_transforms, rig_avatar, skin
-from core.body.body import BodyModel
+from core.body.body import BodyModel, linear_blend_skinning
 from core.export.animate import animate
 from core.mesh.meshing import check_closed
 from core.mesh.metrics import average, evaluate
@@ -141,7 +141,7 @@ def motion_tear(avatar: Avatar, rig, motion, edges: np.ndarray, mode: str) -> fl
             weights = avatar.model.skinning(points)
             garment = garment_drape(avatar, rig.vertices)
             hung = hang_arms(weights, garment.arms)
-            posed = drape(garment, full_field_positions(points, hung, transforms), transforms)
+            posed = drape(garment, linear_blend_skinning(points[None], hung, transforms), transforms)
     posed = posed.cpu().numpy()
     return max(tear_cm(rig.vertices, frame, edges) for frame in posed)
 

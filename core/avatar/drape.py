@@ -134,14 +134,6 @@ def _rigid(canonical: torch.Tensor, transform: torch.Tensor) -> torch.Tensor:
     return canonical[None] @ transform[:, :3, :3].transpose(1, 2) + transform[:, None, :3, 3]
 
 
-def full_field_positions(canonical: torch.Tensor, weights: torch.Tensor,
-                         transforms: torch.Tensor) -> torch.Tensor:
-    """(N, V, 3) canonical points (V, 3) skinned by their full weights (V, 24) under (N, 24, 4, 4)
-    transforms: how the exact surface's points move before the drape."""
-    blended = torch.einsum("vj,fjab->fvab", weights, transforms[:, :, :3, :])
-    return (blended[..., :3] @ canonical[None, :, :, None])[..., 0] + blended[..., 3]
-
-
 def draped_surface(vertices: np.ndarray, skinned: np.ndarray, draped: np.ndarray) -> np.ndarray:
     """(M, 3) vertices of a posed surface moved by the drape (``draped − skinned``, (V, 3)) of the
     nearest skinned guide point: exact mode's surface has no canonical points of its own."""

@@ -29,8 +29,9 @@ import torch
 import trimesh
 
 from core.avatar.avatar import Avatar
-from core.avatar.drape import drape, draped_surface, full_field_positions, garment_drape, hang_arms
+from core.avatar.drape import drape, draped_surface, garment_drape, hang_arms
 from core.avatar.rig import Rig, pose_transforms, rig_avatar, skin, vertex_normals
+from core.body.body import linear_blend_skinning
 from core.body.skeleton import JOINT_NAMES, axis_angle_to_matrix
 from core.files import write_atomic
 from core.model.compute import cpu_compute
@@ -127,8 +128,8 @@ def _exact_frames(avatar: Avatar, motion: Motion, resolution: int, rig: Rig,
         mesh = avatar.posed_mesh(poses[index], trans[index], resolution, rig=rig)
         with torch.no_grad():
             transforms = pose_transforms(avatar, poses[index : index + 1], trans[index : index + 1])
-            skinned = full_field_positions(canonical, weights, transforms)
-            draped = drape(garment, full_field_positions(canonical, hung, transforms), transforms)
+            skinned = linear_blend_skinning(canonical[None], weights, transforms)
+            draped = drape(garment, linear_blend_skinning(canonical[None], hung, transforms), transforms)
         surface = np.asarray(mesh.vertices, dtype=np.float32)
         colors = None if colour_rig is None else posed_colors(colour_rig, transforms, surface)
         vertices = draped_surface(surface, skinned[0].cpu().numpy(), draped[0].cpu().numpy())
