@@ -71,12 +71,13 @@ def combine_passes(fitter: PoseFitter, observation: Observation, forward: FitRes
         cost = tracker.cost_mm(state, observation) if cost is None else cost
         costs = [tracker.cost_mm(candidate, observation) for candidate in candidates]
         best = int(np.argmin(costs))
-        chosen = candidates[best] if costs[best] < cost - margin else state
-        off_keypoints = _keypoint_angles(fitter, observation, [chosen, state, *candidates], side)
-        if off_keypoints is not None and off_keypoints[1:].min() < off_keypoints[0] - KEYPOINT_MARGIN_RAD:
-            chosen = [state, *candidates][int(np.argmin(off_keypoints[1:]))]
-        if chosen is not state:
-            state, cost = chosen, None
+        options = [state, *candidates]  # halfway, forward, backward
+        chosen = 1 + best if costs[best] < cost - margin else 0
+        off_keypoints = _keypoint_angles(fitter, observation, options, side)
+        if off_keypoints is not None and off_keypoints.min() < off_keypoints[chosen] - KEYPOINT_MARGIN_RAD:
+            chosen = int(np.argmin(off_keypoints))
+        if chosen:
+            state, cost = options[chosen], None
     return fitter._result_of(state, tracker.residual_mm(state, observation))
 
 
