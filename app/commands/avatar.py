@@ -81,27 +81,14 @@ def _check_length(avatar: Any, folder: Path, recording: str | Path) -> None:
                               f"frames up to {last} of {fitted}: give the recording it was fitted on.")
 
 
-def has_texture(folder: Path) -> bool:
-    """Whether the avatar in ``folder`` has its colour (``texture.png`` and ``appearance.npz``); one
-    of the two alone (a deleted texture, a bake cut short) is an AppearanceError saying what to do."""
-    from core.export.appearance import ATLAS_FILE, TEXTURE_FILE, AppearanceError
-
-    texture, atlas = (Path(folder) / TEXTURE_FILE), (Path(folder) / ATLAS_FILE)
-    if texture.is_file() != atlas.is_file():
-        there, missing = (texture, atlas) if texture.is_file() else (atlas, texture)
-        raise AppearanceError(f"The colour of the avatar in {folder} is incomplete ({missing.name} is missing): run "
-                              f"`pina-studio texture {folder}` to bake it again, or delete {there} for a grey avatar.")
-    return texture.is_file()
-
-
 def cmd_mesh(args: argparse.Namespace) -> int:
     """Write the avatar's canonical mesh, or its posed mesh at one training frame."""
-    from core.export.appearance import load_appearance, write_textured_mesh
+    from core.export.appearance import has_appearance, load_appearance, write_textured_mesh
     from core.files import write_atomic
 
     avatar = load_avatar(args.avatar, args.device)
     suffix = args.out.suffix.lower()
-    coloured = not args.grey and has_texture(args.avatar)
+    coloured = not args.grey and has_appearance(args.avatar, incomplete_is_error=True)
     if args.frame is None and suffix in (".ply", ".obj") and coloured:
         textured = load_appearance(args.avatar)
         paths = write_textured_mesh(textured, args.out)
@@ -162,10 +149,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.baked and not args.motion:
         raise ExportError("--baked bakes the first --motion into morph targets; give one with --motion.")
     motions = [load_motion(motion, joint_map=args.joint_map) for motion in args.motion]
-    from core.export.appearance import textured_rig, write_textured_mesh
+    from core.export.appearance import has_appearance, textured_rig, write_textured_mesh
 
     avatar = load_avatar(args.avatar, args.device)
-    coloured = not getattr(args, "grey", False) and has_texture(args.avatar)
+    coloured = not getattr(args, "grey", False) and has_appearance(args.avatar, incomplete_is_error=True)
     if suffix != ".glb" and coloured:
         paths = write_textured_mesh(load_textured(args.avatar), args.out)
         print(f"wrote {', '.join(str(p) for p in paths)} (canonical Da-pose, in colour)")
@@ -199,7 +186,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from core.export.animate import animate, write_mesh_sequence
-    from core.export.appearance import textured_rig
+    from core.export.appearance import has_appearance, textured_rig
     from core.motion.motion import load_motion
 
     out = Path(args.out)
@@ -209,7 +196,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
     if args.fps:
         motion = motion.resample(args.fps)
     avatar = load_avatar(args.avatar, args.device)
-    coloured = has_texture(args.avatar)
+    coloured = has_appearance(args.avatar, incomplete_is_error=True)
     partial = out.with_name(f".{out.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
     try:

@@ -310,9 +310,17 @@ def save_appearance(folder: str | Path, mesh: TexturedMesh, report: BakeReport |
         uv=mesh.uv, uv_faces=mesh.uv_faces, **extra))  # type: ignore[arg-type]  # numpy's stub: allow_pickle
 
 
-def has_appearance(folder: str | Path) -> bool:
+def has_appearance(folder: str | Path, incomplete_is_error: bool = False) -> bool:
+    """Whether the avatar in ``folder`` has its colour (:data:`TEXTURE_FILE` and :data:`ATLAS_FILE`).
+    With ``incomplete_is_error``, one of the two alone (a deleted texture, a bake cut short) is an
+    AppearanceError saying what to do, rather than a grey avatar."""
     folder = Path(folder)
-    return (folder / TEXTURE_FILE).is_file() and (folder / ATLAS_FILE).is_file()
+    texture, atlas = folder / TEXTURE_FILE, folder / ATLAS_FILE
+    if incomplete_is_error and texture.is_file() != atlas.is_file():
+        there, missing = (texture, atlas) if texture.is_file() else (atlas, texture)
+        raise AppearanceError(f"The colour of the avatar in {folder} is incomplete ({missing.name} is missing): run "
+                              f"`pina-studio texture {folder}` to bake it again, or delete {there} for a grey avatar.")
+    return texture.is_file() and atlas.is_file()
 
 
 def load_appearance(folder: str | Path) -> TexturedMesh:
