@@ -32,25 +32,13 @@ sys.path.insert(0, str(ROOT))
 def tracked_views(avatar, mesh, recording: Path, frames: np.ndarray) -> Iterator:
     """:class:`core.export.appearance.FrameView` of each recording frame in ``frames``: its colour image and
     the textured mesh skinned into the pose tracker's pose of that frame (depth-camera frame)."""
-    import torch
-    import trimesh
-
-    from capture.source import open_recording
-    from core.avatar.rig import pose_transforms, rig_avatar, skin
-    from core.export.appearance import FrameView
+    from core.export.appearance import posed_views
     from core.tracking.pose_init import PoseTrack, poses_path
 
     track = PoseTrack.load(poses_path(recording))
     row_of = {int(index): row for row, index in enumerate(track.frame_indices)}
-    rig = rig_avatar(avatar, mesh=trimesh.Trimesh(mesh.vertices, mesh.faces, process=False))
-    with open_recording(recording) as reader:
-        for index in frames:
-            row = row_of[int(index)]
-            pose = torch.as_tensor(track.poses[row], dtype=torch.float32)[None]
-            trans = torch.as_tensor(track.trans[row], dtype=torch.float32)[None]
-            with torch.no_grad():
-                vertices = skin(rig, pose_transforms(avatar, pose, trans))[0].numpy()
-            yield FrameView(reader.frame(int(index)).color, vertices.astype(np.float64))
+    rows = [row_of[int(index)] for index in frames]
+    return posed_views(avatar, mesh, recording, frames, track.poses[rows], track.trans[rows])
 
 
 def chosen_frames(recording: Path, views: int, keep_out: int) -> np.ndarray:

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -397,18 +397,25 @@ def posed_colors(rig, transforms: torch.Tensor, points: np.ndarray) -> np.ndarra
 def training_views(avatar, frames: np.ndarray, mesh: TexturedMesh, recording: str | Path) -> Iterable[FrameView]:
     """The colour frame and the avatar's skinned mesh (depth-camera frame) of each training
     frame ``k`` in ``frames`` (rows of ``avatar.frame_indices``, ascending), read by index."""
+    poses, trans = avatar.model.poses(torch.as_tensor(frames, device=avatar.device))
+    return posed_views(avatar, mesh, recording, avatar.frame_indices[frames], poses.detach(), trans.detach())
+
+
+def posed_views(avatar, mesh: TexturedMesh, recording: str | Path, indices: np.ndarray,
+                poses: torch.Tensor | np.ndarray, trans: torch.Tensor | np.ndarray) -> Iterator[FrameView]:
+    """The colour frame of each recording frame in ``indices`` (ascending; only those are decoded)
+    and ``mesh`` skinned by the avatar's rig into that frame's pose (``poses`` (N, 24, 3) axis-angle,
+    ``trans`` (N, 3) metres, depth-camera frame); frames without colour are left out."""
     import trimesh
 
     from capture.source import open_recording
     from core.avatar.rig import pose_transforms, rig_avatar, skin
 
-
     rig = rig_avatar(avatar, mesh=trimesh.Trimesh(mesh.vertices, mesh.faces, process=False))
-    poses, trans = avatar.model.poses(torch.as_tensor(frames, device=avatar.device))
-    transforms = pose_transforms(avatar, poses.detach(), trans.detach())
+    transforms = pose_transforms(avatar, poses, trans)
     with open_recording(recording) as reader:
-        for row, k in enumerate(frames):  # only the frames used are decoded
-            frame = reader.frame(int(avatar.frame_indices[k]))
+        for row, index in enumerate(indices):
+            frame = reader.frame(int(index))
             if frame.color is None:
                 continue
             with torch.no_grad():
